@@ -1,0 +1,37 @@
+# scanrig: `make demo` builds a rig from the built-in virtual subject; `make test` runs the tests.
+# Both set the project up first (a .venv in the checkout, and the npm parts) when needed.
+
+PYTHON ?= python3.11
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.scanrig-installed
+DEMO   := demo
+
+.PHONY: setup demo test bench bench-quick clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml package.json package-lock.json
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (scanrig needs Python 3.11; set PYTHON=...)" >&2; exit 1; }
+	@command -v npm >/dev/null 2>&1 || { echo "error: npm not found (needed for the glTF validator and the viewer; install Node.js 20+)" >&2; exit 1; }
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e ".[test]"
+	npm ci --no-audit --no-fund --loglevel=error
+	@touch $(STAMP)
+
+demo: setup
+	$(VENV)/bin/scanrig synth $(DEMO)/scans --subject builtin --seed 0
+	$(VENV)/bin/scanrig build $(DEMO)/scans -o $(DEMO)/rig --jobs 2
+
+test: setup
+	$(PY) -m pytest -q
+
+bench: setup
+	$(VENV)/bin/scanrig bench --out bench-results
+
+bench-quick: setup
+	$(VENV)/bin/scanrig bench --quick --out bench-results
+
+clean:
+	rm -rf $(DEMO) bench-results .pytest_cache

@@ -1,0 +1,128 @@
+"""Command-line interface: ``scanrig build | synth | bench``.
+
+User errors (:class:`scanrig.errors.ScanrigError`) print one clear line naming
+the file and exit with status 2; anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from .errors import ScanrigError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Turn 3D scans of facial expressions into a photoreal blendshape rig.")
+console = Console(stderr=True)
+
+
+@contextmanager
+def _progress(label: str):
+    """A rich progress bar; yields a ``(description, done, total)`` callback."""
+    bar = Progress(TextColumn(f"[bold]{label}[/]"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("{task.description}"), TimeElapsedColumn(), console=console,
+                   disable=not console.is_terminal)
+    with bar:
+        task = bar.add_task("", total=None)
+
+        def callback(description: str, done: int, total: int) -> None:
+            bar.update(task, description=description, completed=done, total=total)
+            if bar.disable:
+                console.print(f"{label}: [{done}/{total}] {description}", highlight=False)
+
+        yield callback
+
+
+def _fail(exc: ScanrigError) -> None:
+    console.print(f"[bold red]error:[/] {exc}", highlight=False)
+    raise typer.Exit(2)
+
+
+@app.command()
+def build(
+    scans_dir: Annotated[Path, typer.Argument(help="Folder with one scan per expression (neutral.obj, jawOpen.obj, ...).")],
+    out: Annotated[Path, typer.Option("-o", "--out", help="Rig folder to write.")],
+    neutral: Annotated[str, typer.Option(help="Name of the neutral scan (file stem).")] = "neutral",
+    resolution: Annotated[int, typer.Option(help="Side of the cylindrical maps, pixels.")] = 1024,
+    artist_mesh: Annotated[Path | None, typer.Option(help="OBJ in the neutral scan's frame to use as the rig mesh.")] = None,
+    vertices: Annotated[int, typer.Option(help="Vertex count of the decimated artist mesh (without --artist-mesh).")] = 12000,
+    texture_size: Annotated[int | None, typer.Option(help="Side of the output textures (default: resolution).")] = None,
+    jobs: Annotated[int, typer.Option("--jobs", "-j", help="Expressions processed in parallel.")] = 1,
+    no_cache: Annotated[bool, typer.Option("--no-cache", help="Recompute everything, ignoring RIG_DIR/.cache.")] = False,
+) -> None:
+    """Build a rig: scans folder in, RIG_DIR with rig.glb, shapes/, textures/, maps/, rig.json, report.html out."""
+    from .pipeline import build as run_build
+
+    if artist_mesh is not None and vertices != 12000:
+        _fail(ScanrigError("--artist-mesh and --vertices exclude each other"))
+    try:
+        with _progress("build") as progress:
+            rig = run_build(scans_dir, out, neutral=neutral, resolution=resolution, artist_mesh=artist_mesh,
+                            vertices=vertices, texture_size=texture_size, jobs=jobs, use_cache=not no_cache,
+                            progress=progress)
+    except ScanrigError as exc:
+        _fail(exc)
+    t = rig.metadata["timings"]
+    cached = sum(q.get("cached", False) for q in rig.metadata["quality"].values())
+    console.print(f"rig: {len(rig.names)} expressions, {len(rig.neutral)} vertices, unit {rig.unit}; "
+                  f"{t['total_s']:.1f} s ({cached} expressions from the cache)")
+    print(f"rig:    {out / 'rig.glb'}")
+    print(f"report: {out / 'report.html'}")
+
+
+@app.command()
+def synth(
+    out_dir: Annotated[Path, typer.Argument(help="Folder to write the scans (and ground truth) into.")],
+    subject: Annotated[str, typer.Option(help="builtin (made by scanrig's own code) or ict (ICT-FaceKit).")] = "builtin",
+    expressions: Annotated[str | None, typer.Option(help="Comma-separated expression names (default: the standard set).")] = None,
+    sensor: Annotated[str, typer.Option(help="kinect1, realsense, structure or photogrammetry.")] = "structure",
+    seed: Annotated[int, typer.Option(help="Random seed (head poses, noise, identity).")] = 0,
+    unit: Annotated[str, typer.Option(help="Unit of the written scans: mm, cm or m.")] = "mm",
+    lighting: Annotated[bool, typer.Option(help="Bake a fixed light into the textures (shading varies with pose).")] = False,
+    ict_dir: Annotated[Path | None, typer.Option(help="ICT-FaceKit folder (default $SCANRIG_ICT_DIR or ../shared/data/ict-facekit).")] = None,
+) -> None:
+    """Make a virtual subject's expression scans with exact ground truth."""
+    from .synth import synthesize
+
+    names = [e.strip() for e in expressions.split(",") if e.strip()] if expressions else None
+    try:
+        with _progress("synth") as progress:
+            result = synthesize(out_dir, subject=subject, expressions=names, sensor=sensor, seed=seed, unit=unit,
+                                lighting=lighting, ict_dir=ict_dir, progress=progress)
+    except ScanrigError as exc:
+        _fail(exc)
+    console.print(f"synth: {len(result.expressions)} scans of the {subject} subject ({sensor}) in {out_dir}")
+
+
+@app.command()
+def bench(
+    out: Annotated[Path, typer.Option(help="Folder for bench.json and bench.md.")] = Path("bench-results"),
+    quick: Annotated[bool, typer.Option(help="Small and fast (CI): fewer expressions, lower resolution.")] = False,
+    subject: Annotated[str, typer.Option(help="builtin, ict or all.")] = "all",
+    runs: Annotated[int, typer.Option(help="Timed repetitions of the build (median reported).")] = 3,
+) -> None:
+    """Benchmark accuracy and speed against ground truth and the template-fitting peer."""
+    from .bench.run import run_bench
+
+    try:
+        summary = run_bench(out, quick=quick, subject=subject, runs=runs, console=console)
+    except ScanrigError as exc:
+        _fail(exc)
+    print(json.dumps(summary.get("verdict", {}), indent=2))
+    if not summary.get("passed", True):
+        raise typer.Exit(1)
+
+
+def main() -> None:  # pragma: no cover - console entry point
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(app())

@@ -1,0 +1,428 @@
+"""The build: expression scans to a rig, composing stages 1-8.
+
+``build(scans_dir, out_dir)`` runs, in order:
+
+1. load and validate every scan, landmark and edits file (errors before any
+   output is written);
+2. neutral: landmarks, unit, cylinder, unwrap, artist mesh, neutral texture;
+3. each expression, in parallel (``jobs`` threads; the heavy kernels release
+   the GIL): landmarks, rigid alignment, unwrap, correspondence, extraction;
+4. outputs into a staging folder inside ``out_dir``, then renamed into place.
+
+Results of steps 2 and 3 are cached by content (:mod:`scanrig.cache`), so a
+re-run after adding or editing one scan recomputes only that scan (all of them
+when the neutral or a parameter changes).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import align, correspond, extract, landmarks, unwrap
+from .cache import Cache, digest_files, make_key, scan_inputs
+from .errors import InputError
+from .rig import Rig
+from .scans import Scan, find_scans, load_scan
+
+#: Called as ``progress(description, done, total)`` while the build runs.
+ProgressCallback = Callable[[str, int, int], None]
+
+_DETECT_LOCK = threading.Lock()
+
+
+@dataclass
+class BuildOptions:
+    """Parameters of a build (all but ``jobs`` and ``use_cache`` enter the cache key)."""
+
+    neutral: str = "neutral"
+    resolution: int = 1024
+    artist_mesh: Path | None = None
+    vertices: int = 12000
+    texture_size: int | None = None  # default: the map resolution
+    jobs: int = 1
+    use_cache: bool = True
+
+    def key_params(self, artist_digest: str | None) -> dict:
+        return {"resolution": self.resolution, "vertices": self.vertices, "artist": artist_digest,
+                "texture_size": self.texture_size or self.resolution}
+
+
+@dataclass
+class NeutralStage:
+    """Everything derived from the neutral scan alone."""
+
+    scan_name: str
+    mm_per_unit: float
+    landmarks_source: str
+    cylinder: unwrap.Cylinder
+    maps: unwrap.FaceMaps
+    landmarks_mm: np.ndarray  # (68, 3) head frame (NaN where invalid)
+    landmarks_xy: np.ndarray  # (68, 2) neutral map pixels
+    landmarks_valid: np.ndarray  # (68,) bool
+    frontal: np.ndarray  # (h, w, 3) uint8 frontal render with landmarks drawn (report)
+    artist: extract.ArtistMesh
+    region: np.ndarray  # (H, W) bool face region of the neutral map
+    texture: np.ndarray  # (S, S, 3) float32 neutral texture in the artist layout
+    texture_region: np.ndarray  # (S, S) bool face region in the texture layout
+    timings: dict = field(default_factory=dict)
+
+
+@dataclass
+class ExpressionResult:
+    """One expression's shape, texture, maps and quality figures."""
+
+    name: str
+    vertices_mm: np.ndarray  # (V, 3) head frame
+    filled: np.ndarray  # (V,) bool: vertices filled from the surrounding displacement
+    texture: np.ndarray  # (S, S, 3) float32
+    warped: unwrap.FaceMaps | None  # None when served from the cache (its EXR is already on disk)
+    frontal: np.ndarray  # (h, w, 3) uint8 frontal render with landmarks drawn
+    displacement: np.ndarray  # (H, W) float32 mm, |warped - neutral| over the face region, NaN elsewhere
+    quality: dict
+    timings: dict
+    cached: bool = False
+
+
+def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral", resolution: int = 1024,
+          artist_mesh: str | Path | None = None, vertices: int = 12000, texture_size: int | None = None,
+          jobs: int = 1, use_cache: bool = True, detector: landmarks.LandmarkDetector | None = None,
+          progress: ProgressCallback | None = None) -> Rig:
+    """Build a blendshape rig from a folder of expression scans.
+
+    Parameters
+    ----------
+    scans_dir : path-like
+        One scan per expression, named after it (``neutral.obj``, ``jawOpen.ply``...),
+        optionally with ``<name>.landmarks.json`` and ``<name>.edits.json`` beside.
+    out_dir : path-like
+        The rig folder (created; must not be the scans folder).
+    neutral : str
+        Name of the neutral scan, the rig's rest shape and UV space.
+    resolution : int
+        Side of the cylindrical maps in pixels.
+    artist_mesh : path-like, optional
+        OBJ in the neutral scan's frame and unit to use as the rig topology;
+        by default the neutral face region is decimated to ``vertices``.
+    texture_size : int, optional
+        Side of the output textures (default ``resolution``).
+    jobs : int
+        Expressions processed at once.
+    use_cache : bool
+        Reuse results of unchanged scans from ``out_dir/.cache``.
+    detector : LandmarkDetector, optional
+        Landmark detector (default dlib's 68-point predictor).
+
+    Returns
+    -------
+    Rig
+        Also written to ``out_dir`` (see README: output layout).
+    """
+    from .outputs import write_outputs
+
+    opts = BuildOptions(neutral=neutral, resolution=int(resolution),
+                        artist_mesh=Path(artist_mesh) if artist_mesh else None, vertices=int(vertices),
+                        texture_size=texture_size, jobs=max(1, int(jobs)), use_cache=use_cache)
+    report = progress or (lambda *_: None)
+    t_start = time.perf_counter()
+    scans_dir, out_dir = Path(scans_dir), Path(out_dir)
+
+    # -- 1. validate every input before anything is computed or written ------
+    paths = find_scans(scans_dir)
+    _check_out_dir(out_dir, scans_dir)
+    if opts.neutral not in paths:
+        raise InputError(scans_dir, f"no neutral scan named {opts.neutral!r} (found: {', '.join(paths)}); "
+                         "name it neutral.obj or pass --neutral NAME")
+    if len(paths) < 2:
+        raise InputError(scans_dir, "only the neutral scan is there: a rig needs at least one expression")
+    if opts.resolution < 128 or opts.resolution > 8192:
+        raise InputError(None, f"--resolution {opts.resolution} is out of range (128..8192)")
+    artist_digest = None
+    if opts.artist_mesh is not None:
+        if not opts.artist_mesh.is_file():
+            raise InputError(opts.artist_mesh, "artist mesh not found")
+        artist_digest = digest_files([opts.artist_mesh])
+    edits = {name: _load_edits(path) for name, path in paths.items() if name != opts.neutral}
+    digests = {name: digest_files(scan_inputs(path)) for name, path in paths.items()}
+    params = opts.key_params(artist_digest)
+    cache = Cache(out_dir / ".cache", enabled=opts.use_cache)
+    names = [n for n in paths if n != opts.neutral]
+    keys = {n: make_key("expression", digests[n], digests[opts.neutral], params) for n in names}
+    neutral_key = make_key("neutral", digests[opts.neutral], params)
+
+    cached_expr = {n: cache.load("expression", n, keys[n]) for n in names}
+    cached_expr = {n: c for n, c in cached_expr.items()
+                   if c is not None and (out_dir / "maps" / f"{n}.exr").is_file()}
+    cached_neutral = cache.load("neutral", opts.neutral, neutral_key)
+    to_load = [n for n in paths if n not in cached_expr and not (n == opts.neutral and cached_neutral)]
+    total = len(to_load) + len(names) - len(cached_expr) + 2
+    done = 0
+    scans: dict[str, Scan] = {}
+    t0 = time.perf_counter()
+    for n in to_load:
+        report(f"loading {paths[n].name}", done, total)
+        scans[n] = load_scan(paths[n], name=n)
+        done += 1
+    load_time = time.perf_counter() - t0
+
+    # -- 2. neutral ----------------------------------------------------------
+    report("neutral: landmarks, unwrap, artist mesh", done, total)
+    if cached_neutral is not None:
+        neutral_stage = _neutral_from_cache(cached_neutral, opts)
+    else:
+        neutral_stage = _process_neutral(scans[opts.neutral], opts, detector)
+        _neutral_to_cache(cache, opts.neutral, neutral_key, neutral_stage)
+    done += 1
+
+    # -- 3. expressions, in parallel ----------------------------------------
+    results: dict[str, ExpressionResult] = {}
+    for n, entry in cached_expr.items():
+        results[n] = _expression_from_cache(n, entry)
+    todo = [n for n in names if n not in results]
+
+    def work(name: str) -> ExpressionResult:
+        res = _process_expression(scans[name], neutral_stage, edits[name], opts, detector)
+        scans.pop(name, None)  # free the scan's memory early
+        return res
+
+    with ThreadPoolExecutor(max_workers=opts.jobs) as pool:
+        for res in pool.map(work, todo):
+            results[res.name] = res
+            _expression_to_cache(cache, res.name, keys[res.name], res)
+            done += 1
+            report(f"expression {res.name}", done, total)
+
+    # -- 4. outputs ----------------------------------------------------------
+    report("writing the rig", done, total)
+    s = neutral_stage.mm_per_unit
+    ordered = [results[n] for n in names]
+    rig = Rig(
+        names=names,
+        neutral=(neutral_stage.artist.vertices / s).astype(np.float32),
+        shapes=np.stack([r.vertices_mm / s for r in ordered]).astype(np.float32),
+        faces=neutral_stage.artist.faces.astype(np.int32),
+        uv=neutral_stage.artist.uv.astype(np.float32),
+        neutral_texture=neutral_stage.texture,
+        textures=np.stack([r.texture for r in ordered]),
+        unit=landmarks.unit_name(s),
+        mm_per_unit=float(s),
+    )
+    rig.metadata = _manifest(rig, neutral_stage, ordered, load_time, opts)
+    write_outputs(out_dir, rig, neutral_stage, ordered)
+    rig.metadata["timings"]["total_s"] = round(time.perf_counter() - t_start, 3)
+    report("done", total, total)
+    return rig
+
+
+def _check_out_dir(out_dir: Path, scans_dir: Path) -> None:
+    out, src = out_dir.resolve(), scans_dir.resolve()
+    if out == src or src.is_relative_to(out):
+        raise InputError(out_dir, "the rig folder must not be (or contain) the scans folder: "
+                         "scanrig never writes over its inputs")
+    if out.exists() and not out.is_dir():
+        raise InputError(out_dir, "exists and is not a folder")
+
+
+def _load_edits(scan_path: Path) -> correspond.Edits | None:
+    path = scan_path.with_name(scan_path.stem + ".edits.json")
+    return correspond.load_edits(path) if path.is_file() else None
+
+
+def _detect(scan: Scan, detector) -> landmarks.Landmarks:
+    if detector is None:
+        with _DETECT_LOCK:  # dlib's models are shared by the threads
+            return landmarks.detect_landmarks(scan)
+    return landmarks.detect_landmarks(scan, detector=detector)
+
+
+def _frontal_image(lm: landmarks.Landmarks) -> np.ndarray:
+    if lm.view is None:
+        return np.zeros((8, 8, 3), np.uint8)
+    return landmarks.draw_landmarks(lm.view.image, lm.image_points, lm.valid)
+
+
+def _process_neutral(scan: Scan, opts: BuildOptions, detector) -> NeutralStage:
+    timings = {}
+    t = time.perf_counter()
+    lm = _detect(scan, detector)
+    s = landmarks.mm_per_unit(lm)
+    timings["landmarks_s"] = time.perf_counter() - t
+    vertices_mm = scan.vertices * s
+    points_mm = lm.points * s
+    t = time.perf_counter()
+    cyl = unwrap.fit_cylinder(vertices_mm, points_mm, lm.valid, resolution=opts.resolution)
+    maps = unwrap.unwrap(scan, vertices_mm, cyl)
+    timings["unwrap_s"] = time.perf_counter() - t
+    lm_xy, _ = cyl.to_map(np.where(lm.valid[:, None], points_mm, 0.0))
+    t = time.perf_counter()
+    region = extract.face_region(maps, lm_xy, lm.valid)
+    if opts.artist_mesh is not None:
+        artist = extract.load_artist_mesh(opts.artist_mesh, cylinder=cyl, neutral_maps=maps, mm_per_unit=s)
+    else:
+        artist = extract.make_artist_mesh(maps, region=region, target_vertices=opts.vertices)
+    size = opts.texture_size or opts.resolution
+    texture = extract.bake_texture(artist, maps.color, size=size)
+    texture_region = extract.bake_texture(artist, np.repeat(region[..., None], 3, 2).astype(np.float32),
+                                          size=size)[..., 0] > 0.5
+    timings["artist_mesh_s"] = time.perf_counter() - t
+    return NeutralStage(scan_name=scan.name, mm_per_unit=s, landmarks_source=lm.source, cylinder=cyl,
+                        maps=maps, landmarks_mm=points_mm, landmarks_xy=lm_xy, landmarks_valid=lm.valid.copy(),
+                        frontal=_frontal_image(lm), artist=artist, region=region, texture=texture,
+                        texture_region=texture_region, timings=timings)
+
+
+def _process_expression(scan: Scan, neutral: NeutralStage, edits, opts: BuildOptions,
+                        detector) -> ExpressionResult:
+    timings = {}
+    t = time.perf_counter()
+    lm = _detect(scan, detector)
+    s = landmarks.mm_per_unit(lm)
+    timings["landmarks_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    vertices_mm = scan.vertices * s
+    points_mm = lm.points * s
+    cyl = neutral.cylinder
+    alignment = align.align_to_neutral(
+        vertices_mm, scan.faces, points_mm, lm.valid,
+        neutral.maps.position[neutral.maps.valid], None, neutral.landmarks_mm, neutral.landmarks_valid,
+        path=scan.path)
+    aligned = align.apply(alignment.matrix, vertices_mm)
+    aligned_points = align.apply(alignment.matrix, np.where(lm.valid[:, None], points_mm, 0.0))
+    timings["align_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    maps = unwrap.unwrap(scan, aligned, cyl)
+    lm_xy, _ = cyl.to_map(aligned_points)
+    timings["unwrap_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    both = lm.valid & neutral.landmarks_valid
+    corr = correspond.correspond(maps, neutral.maps, lm_xy, neutral.landmarks_xy, both, edits=edits)
+    timings["correspond_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    shape_mm, filled = extract.extract_shape(neutral.artist, corr.warped)
+    color = np.where(corr.warped.valid[..., None], corr.warped.color, neutral.maps.color)
+    texture = extract.bake_texture(neutral.artist, color, size=opts.texture_size or opts.resolution)
+    timings["extract_s"] = time.perf_counter() - t
+
+    region = neutral.region & corr.warped.valid & neutral.maps.valid
+    disp = np.full(region.shape, np.nan, np.float32)
+    disp[region] = np.linalg.norm(corr.warped.position[region] - neutral.maps.position[region], axis=1)
+    mm_per_px = _mm_per_pixel(neutral)
+    conf = corr.confidence[neutral.region]
+    quality = {
+        "unit_mm_per_unit": float(s),
+        "landmarks": lm.source,
+        "landmarks_found": int(lm.valid.sum()),
+        "alignment_residual_mm": float(alignment.residual_mm),
+        "alignment_landmark_rms_mm": float(alignment.landmark_rms_mm),
+        "landmark_residual_px": float(corr.landmark_residual_px),
+        "landmark_residual_mm": float(corr.landmark_residual_px * mm_per_px),
+        "flow_confidence": float(conf.mean()) if conf.size else 0.0,
+        "filled_vertices": int(filled.sum()),
+        "filled_fraction": float(filled.mean()),
+        "max_displacement_mm": float(np.nanmax(disp)) if np.isfinite(disp).any() else 0.0,
+        "texture_psnr_db": psnr(texture, neutral.texture, neutral.texture_region),
+    }
+    return ExpressionResult(name=scan.name, vertices_mm=shape_mm, filled=filled, texture=texture,
+                            warped=corr.warped, frontal=_frontal_image(lm), displacement=disp,
+                            quality=quality, timings={**timings, **{f"correspond_{k}": v for k, v in
+                                                                    corr.stats.items() if k.endswith("_s")}})
+
+
+def _mm_per_pixel(neutral: NeutralStage) -> float:
+    """Typical surface distance between neighbouring map pixels on the face, mm."""
+    p, v = neutral.maps.position, neutral.maps.valid & neutral.region
+    dx = np.linalg.norm(p[:, 1:] - p[:, :-1], axis=2)[v[:, 1:] & v[:, :-1]]
+    return float(np.median(dx)) if dx.size else 1.0
+
+
+def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    """PSNR (dB, peak 1) between two (S, S, 3) textures over the (S, S) ``mask``."""
+    if not mask.any():
+        return 0.0
+    mse = float(np.mean((a[mask] - b[mask]) ** 2))
+    return float(10 * np.log10(1.0 / max(mse, 1e-12)))
+
+
+def _manifest(rig: Rig, neutral: NeutralStage, results: list[ExpressionResult], load_time: float,
+              opts: BuildOptions) -> dict:
+    from . import __version__
+
+    stage_names = ("landmarks_s", "align_s", "unwrap_s", "correspond_s", "extract_s")
+    per_expr = {r.name: {k: round(v, 4) for k, v in r.timings.items()} for r in results if not r.cached}
+    medians = {k: float(np.median([t[k] for t in per_expr.values()])) for k in stage_names if per_expr}
+    return {
+        "scanrig_version": __version__,
+        "neutral": neutral.scan_name,
+        "expressions": rig.names,
+        "vertex_count": int(len(rig.neutral)),
+        "face_count": int(len(rig.faces)),
+        "unit": rig.unit,
+        "mm_per_unit": rig.mm_per_unit,
+        "scale_to_metres": rig.mm_per_unit / 1000.0,
+        "resolution": opts.resolution,
+        "texture_size": opts.texture_size or opts.resolution,
+        "artist_mesh": str(opts.artist_mesh) if opts.artist_mesh else f"decimated neutral ({opts.vertices})",
+        "cylinder": neutral.cylinder.to_dict(),
+        "quality": {r.name: {**r.quality, "cached": r.cached} for r in results},
+        "timings": {
+            "load_s": round(load_time, 3),
+            "neutral": {k: round(v, 4) for k, v in neutral.timings.items()},
+            "per_expression": per_expr,
+            "median_per_expression_s": {k: round(v, 4) for k, v in medians.items()},
+        },
+    }
+
+
+# -- cache (de)serialisation ---------------------------------------------------
+
+def _maps_arrays(prefix: str, maps: unwrap.FaceMaps) -> dict:
+    return {f"{prefix}position": maps.position, f"{prefix}color": maps.color,
+            f"{prefix}normal": maps.normal, f"{prefix}valid": maps.valid}
+
+
+def _neutral_to_cache(cache: Cache, name: str, key: str, st: NeutralStage) -> None:
+    a = st.artist
+    cache.store("neutral", name, key, {
+        **_maps_arrays("maps_", st.maps), "landmarks_xy": st.landmarks_xy, "landmarks_mm": st.landmarks_mm, "landmarks_valid": st.landmarks_valid,
+        "frontal": st.frontal, "region": st.region, "texture": st.texture, "texture_region": st.texture_region,
+        "artist_vertices": a.vertices, "artist_faces": a.faces, "artist_map_xy": a.map_xy, "artist_uv": a.uv,
+    }, meta={"scan_name": st.scan_name, "mm_per_unit": st.mm_per_unit, "landmarks_source": st.landmarks_source,
+             "cylinder": st.cylinder.to_dict(), "own_layout": bool(a.own_layout), "timings": st.timings})
+
+
+def _neutral_from_cache(d: dict, opts: BuildOptions) -> NeutralStage:
+    meta = d["meta"]
+    maps = unwrap.FaceMaps(position=d["maps_position"], color=d["maps_color"], normal=d["maps_normal"],
+                           valid=d["maps_valid"])
+    artist = extract.ArtistMesh(vertices=d["artist_vertices"], faces=d["artist_faces"], map_xy=d["artist_map_xy"],
+                                uv=d["artist_uv"], own_layout=meta["own_layout"])
+    return NeutralStage(scan_name=meta["scan_name"], mm_per_unit=meta["mm_per_unit"],
+                        landmarks_source=meta["landmarks_source"],
+                        cylinder=unwrap.Cylinder.from_dict(meta["cylinder"]), maps=maps,
+                        landmarks_mm=d["landmarks_mm"], landmarks_xy=d["landmarks_xy"],
+                        landmarks_valid=d["landmarks_valid"], frontal=d["frontal"], artist=artist,
+                        region=d["region"], texture=d["texture"], texture_region=d["texture_region"],
+                        timings=meta["timings"])
+
+
+def _expression_to_cache(cache: Cache, name: str, key: str, r: ExpressionResult) -> None:
+    cache.store("expression", name, key, {
+        "vertices_mm": r.vertices_mm, "filled": r.filled, "texture": r.texture, "frontal": r.frontal,
+        "displacement": r.displacement.astype(np.float16),
+    }, meta={"quality": r.quality, "timings": r.timings})
+
+
+def _expression_from_cache(name: str, d: dict) -> ExpressionResult:
+    return ExpressionResult(name=name, vertices_mm=d["vertices_mm"], filled=d["filled"], texture=d["texture"],
+                            warped=None, frontal=d["frontal"], displacement=d["displacement"].astype(np.float32),
+                            quality=d["meta"]["quality"], timings=d["meta"]["timings"], cached=True)
