@@ -102,8 +102,7 @@ def load_scan(path: str | Path, *, name: str | None = None) -> Scan:
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "scan file not found")
-    if path.suffix.lower() == ".obj":
-        _check_obj_textures(path)
+    obj_has_texture = _check_obj_textures(path) if path.suffix.lower() == ".obj" else True
     try:
         loaded = trimesh.load(path, process=False, maintain_order=True)
     except Exception as exc:  # trimesh raises many types on malformed files
@@ -128,7 +127,8 @@ def load_scan(path: str | Path, *, name: str | None = None) -> Scan:
 
     uv = texture = colors = None
     visual = mesh.visual
-    if isinstance(visual, trimesh.visual.texture.TextureVisuals):
+    # trimesh invents a 2x2 placeholder image for an OBJ without map_Kd: not a texture.
+    if isinstance(visual, trimesh.visual.texture.TextureVisuals) and obj_has_texture:
         image = getattr(visual.material, "baseColorTexture", None) or getattr(visual.material, "image", None)
         if visual.uv is not None and len(visual.uv) == len(vertices) and image is not None:
             uv = np.asarray(visual.uv, dtype=np.float32)
@@ -145,12 +145,14 @@ def load_scan(path: str | Path, *, name: str | None = None) -> Scan:
                 uv=uv, texture=texture, vertex_colors=colors)
 
 
-def _check_obj_textures(path: Path) -> None:
+def _check_obj_textures(path: Path) -> bool:
     """Fail clearly when an OBJ's MTL or texture image is missing or unreadable.
 
     trimesh silently drops a texture it cannot find, which would surface much
-    later as a confusing "no colour" error.
+    later as a confusing "no colour" error.  Returns whether the OBJ references
+    any texture image at all.
     """
+    found = False
     text = path.read_text(errors="replace")
     for mtl_name in re.findall(r"^\s*mtllib\s+(.+?)\s*$", text, flags=re.M):
         mtl = path.parent / mtl_name
@@ -162,6 +164,8 @@ def _check_obj_textures(path: Path) -> None:
             if not tex.is_file():
                 raise InputError(path, f"texture image {tex_name!r} (named in {mtl.name}) not found")
             read_image(tex)  # raises InputError naming the image if it is corrupt
+            found = True
+    return found
 
 
 def uv_to_pixels(uv: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -225,11 +229,16 @@ def write_textured_obj(path: str | Path, vertices: np.ndarray, faces: np.ndarray
                 f"map_Kd {Path(texture_name).as_posix()}\n")
     with atomic_path(path.with_suffix(".mtl")) as tmp:
         tmp.write_text(mtl_text)
-    f1 = np.asarray(faces, dtype=np.int64) + 1
-    lines = [f"mtllib {path.stem}.mtl", f"o {path.stem}"]
-    lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in np.asarray(vertices, dtype=np.float64)]
-    lines += [f"vt {u:.7f} {v:.7f}" for u, v in np.asarray(uv, dtype=np.float64)]
-    lines.append(f"usemtl {path.stem}")
-    lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in f1]
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(uv, dtype=np.float64)
+    f1 = np.repeat(np.asarray(faces, dtype=np.int64) + 1, 2, axis=1)  # v/vt pairs share indices
+    # One C-level %-format per block: ~10x faster than a Python loop over lines.
+    text = "".join([
+        f"mtllib {path.stem}.mtl\no {path.stem}\n",
+        ("v %.6f %.6f %.6f\n" * len(v)) % tuple(v.ravel()),
+        ("vt %.7f %.7f\n" * len(t)) % tuple(t.ravel()),
+        f"usemtl {path.stem}\n",
+        ("f %d/%d %d/%d %d/%d\n" * len(f1)) % tuple(f1.ravel()),
+    ])
     with atomic_path(path) as tmp:
-        tmp.write_text("\n".join(lines) + "\n")
+        tmp.write_text(text)

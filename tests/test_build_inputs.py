@@ -1,0 +1,66 @@
+"""`scanrig build` refuses bad inputs with a clear error and writes nothing."""
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from scanrig.cli import app
+from scanrig.errors import InputError
+from scanrig.pipeline import build
+from scanrig.scans import write_textured_obj
+
+
+def _scan(folder, name):
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    write_textured_obj(folder / f"{name}.obj", v, np.array([[0, 1, 2], [0, 2, 3]]), v[:, :2],
+                       np.full((4, 4, 3), 0.5, np.float32))
+
+
+def test_missing_neutral_names_the_folder_and_writes_nothing(tmp_path):
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    _scan(scans, "smile")
+    _scan(scans, "jawOpen")
+    with pytest.raises(InputError, match="no neutral scan named 'neutral'.*found: jawOpen, smile") as info:
+        build(scans, tmp_path / "rig")
+    assert info.value.path == scans
+    assert not (tmp_path / "rig").exists()
+
+
+def test_rig_folder_cannot_be_the_scans_folder(tmp_path):
+    _scan(tmp_path, "neutral")
+    _scan(tmp_path, "smile")
+    before = sorted(p.name for p in tmp_path.iterdir())
+    with pytest.raises(InputError, match="never writes over its inputs"):
+        build(tmp_path, tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_bad_expression_scan_is_reported_before_any_output(tmp_path):
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    _scan(scans, "neutral")
+    _scan(scans, "smile")
+    (scans / "smile.png").unlink()
+    with pytest.raises(InputError, match=r"smile\.obj: texture image 'smile.png'.*not found"):
+        build(scans, tmp_path / "rig")
+    assert not (tmp_path / "rig").exists()
+
+
+def test_malformed_edits_file_is_reported(tmp_path):
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    _scan(scans, "neutral")
+    _scan(scans, "smile")
+    (scans / "smile.edits.json").write_text("{not json")
+    with pytest.raises(InputError) as info:
+        build(scans, tmp_path / "rig")
+    assert info.value.path.name == "smile.edits.json"
+    assert not (tmp_path / "rig").exists()
+
+
+def test_cli_prints_one_line_error_and_exits_2(tmp_path):
+    result = CliRunner().invoke(app, ["build", str(tmp_path / "nowhere"), "-o", str(tmp_path / "rig")])
+    assert result.exit_code == 2
+    assert "nowhere: scans folder not found" in result.output
+    assert "Traceback" not in result.output
