@@ -267,7 +267,7 @@ def _process_neutral(scan: Scan, opts: BuildOptions, detector) -> NeutralStage:
     else:
         artist = extract.make_artist_mesh(maps, region=region, target_vertices=opts.vertices)
     size = opts.texture_size or opts.resolution
-    texture = extract.bake_texture(artist, maps.color, size=size)
+    texture = extract.bake_texture(artist, maps.color, size=size, valid=maps.valid)
     texture_region = extract.bake_texture(artist, np.repeat(region[..., None], 3, 2).astype(np.float32),
                                           size=size)[..., 0] > 0.5
     timings["artist_mesh_s"] = time.perf_counter() - t
@@ -282,7 +282,7 @@ def _process_expression(scan: Scan, neutral: NeutralStage, edits, opts: BuildOpt
     timings = {}
     t = time.perf_counter()
     lm = _detect(scan, detector)
-    s = landmarks.mm_per_unit(lm)
+    s = _expression_scale(landmarks.mm_per_unit(lm), neutral.mm_per_unit)
     timings["landmarks_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -309,8 +309,8 @@ def _process_expression(scan: Scan, neutral: NeutralStage, edits, opts: BuildOpt
 
     t = time.perf_counter()
     shape_mm, filled = extract.extract_shape(neutral.artist, corr.warped)
-    color = np.where(corr.warped.valid[..., None], corr.warped.color, neutral.maps.color)
-    texture = extract.bake_texture(neutral.artist, color, size=opts.texture_size or opts.resolution)
+    texture = extract.bake_texture(neutral.artist, corr.warped.color, size=opts.texture_size or opts.resolution,
+                                   valid=corr.warped.valid)
     timings["extract_s"] = time.perf_counter() - t
 
     region = neutral.region & corr.warped.valid & neutral.maps.valid
@@ -336,6 +336,19 @@ def _process_expression(scan: Scan, neutral: NeutralStage, edits, opts: BuildOpt
                             warped=corr.warped, frontal=_frontal_image(lm), displacement=disp,
                             quality=quality, timings={**timings, **{f"correspond_{k}": v for k, v in
                                                                     corr.stats.items() if k.endswith("_s")}})
+
+
+def _expression_scale(estimate: float, neutral_scale: float) -> float:
+    """Millimetres per unit of an expression scan.
+
+    A snapped unit (m, cm, mm, in) is exact and used as is; an unknown unit's
+    continuous estimate moves a little with the expression (the eye corners
+    move), so when it is within 20 % of the neutral's, the scans are taken to
+    share the neutral's unit.
+    """
+    if landmarks.unit_name(estimate) != "unit" or abs(np.log(estimate / neutral_scale)) > np.log(1.2):
+        return estimate
+    return neutral_scale
 
 
 def _mm_per_pixel(neutral: NeutralStage) -> float:
@@ -390,14 +403,19 @@ def _maps_arrays(prefix: str, maps: unwrap.FaceMaps) -> dict:
             f"{prefix}normal": maps.normal, f"{prefix}valid": maps.valid}
 
 
+_OPTIONAL_ARTIST = ("surface", "neutral_valid", "source_index")
+
+
 def _neutral_to_cache(cache: Cache, name: str, key: str, st: NeutralStage) -> None:
     a = st.artist
     cache.store("neutral", name, key, {
         **_maps_arrays("maps_", st.maps), "landmarks_xy": st.landmarks_xy, "landmarks_mm": st.landmarks_mm, "landmarks_valid": st.landmarks_valid,
         "frontal": st.frontal, "region": st.region, "texture": st.texture, "texture_region": st.texture_region,
         "artist_vertices": a.vertices, "artist_faces": a.faces, "artist_map_xy": a.map_xy, "artist_uv": a.uv,
+        **{f"artist_{k}": getattr(a, k) for k in _OPTIONAL_ARTIST if getattr(a, k) is not None},
     }, meta={"scan_name": st.scan_name, "mm_per_unit": st.mm_per_unit, "landmarks_source": st.landmarks_source,
-             "cylinder": st.cylinder.to_dict(), "own_layout": bool(a.own_layout), "timings": st.timings})
+             "cylinder": st.cylinder.to_dict(), "own_layout": bool(a.own_layout),
+             "map_shape": list(a.map_shape), "timings": st.timings})
 
 
 def _neutral_from_cache(d: dict, opts: BuildOptions) -> NeutralStage:
@@ -405,7 +423,8 @@ def _neutral_from_cache(d: dict, opts: BuildOptions) -> NeutralStage:
     maps = unwrap.FaceMaps(position=d["maps_position"], color=d["maps_color"], normal=d["maps_normal"],
                            valid=d["maps_valid"])
     artist = extract.ArtistMesh(vertices=d["artist_vertices"], faces=d["artist_faces"], map_xy=d["artist_map_xy"],
-                                uv=d["artist_uv"], own_layout=meta["own_layout"])
+                                uv=d["artist_uv"], own_layout=meta["own_layout"], map_shape=tuple(meta["map_shape"]),
+                                **{k: d.get(f"artist_{k}") for k in _OPTIONAL_ARTIST})
     return NeutralStage(scan_name=meta["scan_name"], mm_per_unit=meta["mm_per_unit"],
                         landmarks_source=meta["landmarks_source"],
                         cylinder=unwrap.Cylinder.from_dict(meta["cylinder"]), maps=maps,

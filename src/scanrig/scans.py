@@ -183,9 +183,16 @@ def sample_texture(texture: np.ndarray, xy: np.ndarray) -> np.ndarray:
     import cv2
 
     xy = np.asarray(xy, dtype=np.float32)
-    flat = xy.reshape(-1, 1, 2)
-    out = cv2.remap(np.ascontiguousarray(texture, dtype=np.float32), flat[..., 0], flat[..., 1],
+    points = xy.reshape(-1, 2)
+    # cv2.remap takes maps of at most 32767 columns: lay the points out in rows.
+    width = 4096
+    n = len(points)
+    padded = np.zeros((-(-n // width) * width, 2), np.float32)
+    padded[:n] = points
+    grid = padded.reshape(-1, width, 2)
+    out = cv2.remap(np.ascontiguousarray(texture, dtype=np.float32), grid[..., 0], grid[..., 1],
                     interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    out = out.reshape(-1, texture.shape[2] if texture.ndim == 3 else 1)[:n]
     return out.reshape(xy.shape[:-1] + (texture.shape[2],))
 
 
