@@ -155,26 +155,21 @@ _DLIB_MODELS: dict[str, tuple] = {}
 def predictor_model_path() -> Path:
     """Path of dlib's 68-point shape predictor from the ``face-recognition-models`` wheel.
 
-    ``face_recognition_models.pose_predictor_model_location()`` imports
-    ``pkg_resources``, which recent setuptools no longer ships; the file is
-    then located beside the package without importing it.
+    The file is located beside the package without importing it: the package's
+    own ``pose_predictor_model_location()`` imports ``pkg_resources``, which
+    recent setuptools no longer ships (and warns about where it does).
 
     Raises
     ------
     StageError
         If the package or the model file is missing.
     """
-    try:
-        import face_recognition_models
-
-        path = Path(face_recognition_models.pose_predictor_model_location())
-    except ImportError:
-        spec = importlib.util.find_spec("face_recognition_models")
-        if spec is None or not spec.submodule_search_locations:
-            raise StageError(None, "the face-recognition-models package is not installed "
-                             "(pip install face-recognition-models); it provides dlib's 68-point "
-                             "landmark model") from None
-        path = Path(list(spec.submodule_search_locations)[0]) / "models" / "shape_predictor_68_face_landmarks.dat"
+    spec = importlib.util.find_spec("face_recognition_models")
+    if spec is None or not spec.submodule_search_locations:
+        raise StageError(None, "the face-recognition-models package is not installed "
+                         "(pip install face-recognition-models); it provides dlib's 68-point "
+                         "landmark model")
+    path = Path(list(spec.submodule_search_locations)[0]) / "models" / "shape_predictor_68_face_landmarks.dat"
     if not path.is_file():
         raise StageError(path, "dlib's 68-point landmark model is missing (reinstall face-recognition-models)")
     return path
@@ -570,7 +565,9 @@ class Landmarks:
     valid : (68,) bool
         Landmarks found and on the surface (or given by hand).
     image_points : (68, 2) float64
-        ``(x, y)`` px in ``view`` (NaN where unknown).
+        ``(x, y)`` px in ``view``: every detected point, including those that
+        fell on a hole of the scan (``valid`` False); NaN where unknown (manual
+        landmarks given as ``null``).
     source : str
         ``"manual"`` or the detector's name (``"dlib"``).
     view : FrontalView or None
@@ -810,8 +807,9 @@ def detect_landmarks(scan: Scan, *, detector: LandmarkDetector | None = None, si
         if new is None or isinstance(new, str):
             break
         view, xy, points, valid = (new_view, *new)
-    image_points = np.where(valid[:, None], xy, np.nan)
-    return Landmarks(points=points, valid=valid, image_points=image_points, source=name, view=view,
+    # Keep every detected 2D point, also those that missed the surface (a hole
+    # in the scan): later stages can still use their image position.
+    return Landmarks(points=points, valid=valid, image_points=np.asarray(xy, np.float64), source=name, view=view,
                      path=scan.path)
 
 
@@ -848,24 +846,29 @@ def _search(scan: Scan, detector: LandmarkDetector, size: int):
             if all(axis @ d < math.cos(math.radians(30)) for d in directions):
                 directions.append(axis)
     fast = getattr(detector, "detect_fast", None)
-    # (detect function, direction index, number of ups).  With a fast variant: for the likeliest
-    # direction a fast sweep of all image rotations then the full detector on the four axis-aligned
-    # ones (a small face needs upsampling), then the same for the opposite direction, then a fast
-    # sweep of the frame's axes.
+    # (detect function, direction index, up indices).  The natural up of the likeliest direction is
+    # tried with the full detector before any rotated view: a fast sweep of rotated views can return
+    # a false face (dlib at upsample 0 sometimes misses a real one that upsample 1 finds).  Then a
+    # fast sweep of all image rotations, the full detector on the four axis-aligned ones (a small
+    # face needs upsampling), the same for the opposite direction, then a fast sweep of the axes.
     if callable(fast):
-        schedule = [(fast, 0, 8), (detector.detect, 0, 4), (fast, 1, 8), (detector.detect, 1, 4)]
-        schedule += [(fast, i, 8) for i in range(2, len(directions))]
+        schedule = [(fast, 0, range(1)), (detector.detect, 0, range(1)), (fast, 0, range(1, 8)),
+                    (detector.detect, 0, range(1, 4)), (fast, 1, range(8)), (detector.detect, 1, range(4))]
+        schedule += [(fast, i, range(8)) for i in range(2, len(directions))]
     else:
-        schedule = [(detector.detect, i, 8) for i in range(len(directions))]
+        schedule = [(detector.detect, i, range(8)) for i in range(len(directions))]
     cache: dict[int, dict[int, FrontalView]] = {}  # renders of the axis-aligned ups, reused by the full pass
     tried = rejected = 0
-    for fn, di, n_up in schedule:
+    for fn, di, up_indices in schedule:
         d = directions[di]
         views = cache.setdefault(di, {})
-        for ui, up in enumerate(_up_candidates(d)[:n_up]):
+        ups = _up_candidates(d)
+        for ui in up_indices:
+            if ui >= len(ups):
+                break
             view = views.get(ui)
             if view is None:
-                view = render_frontal(scan, size=size, view_rotation=look_rotation(d, up))
+                view = render_frontal(scan, size=size, view_rotation=look_rotation(d, ups[ui]))
                 if ui < 4:
                     views[ui] = view
             tried += 1
@@ -874,8 +877,6 @@ def _search(scan: Scan, detector: LandmarkDetector, size: int):
                 rejected += 1
             elif result is not None:
                 return (view, *result), tried, rejected
-        if fn is not fast:
-            views.clear()
     return None, tried, rejected
 
 
@@ -888,8 +889,9 @@ def _try(scan: Scan, view: FrontalView, detect):
     if xy.shape != (N_LANDMARKS, 2):
         raise ValueError(f"landmark detector returned shape {xy.shape}, expected ({N_LANDMARKS}, 2)")
     points, valid, face_ids = lift_to_surface(scan, view, xy)
-    key = list(OUTER_EYE_CORNERS + INNER_EYE_CORNERS) + [NOSE_TIP]
-    if valid.sum() < MIN_VALID or not valid[key].all():
+    # Scans often have holes at the eyes (dark, shiny): one eye corner may miss the surface.
+    corners = list(OUTER_EYE_CORNERS + INNER_EYE_CORNERS)
+    if valid.sum() < MIN_VALID or not valid[NOSE_TIP] or valid[corners].sum() < 3:
         return "rejected"
     if not _seen_from_front(scan, view, points, face_ids):
         return "rejected"
@@ -904,9 +906,10 @@ def _seen_from_front(scan: Scan, view: FrontalView, points: np.ndarray, face_ids
     triangle winding (counter-clockwise = outward, the OBJ/glTF convention) at
     the nose tip decides.
     """
-    _, depth = view.project(points)
-    eyes = float(np.mean(depth[list(OUTER_EYE_CORNERS + INNER_EYE_CORNERS)]))
-    width = float(np.linalg.norm(points[OUTER_EYE_CORNERS[1]] - points[OUTER_EYE_CORNERS[0]]))
+    _, depth = view.project(np.nan_to_num(points))
+    corners = [i for i in OUTER_EYE_CORNERS + INNER_EYE_CORNERS if np.isfinite(points[i]).all()]
+    eyes = float(np.mean(depth[corners]))
+    width = float(np.ptp(points[corners], axis=0).max())
     relief = (eyes - depth[NOSE_TIP]) / max(width, 1e-12)
     if abs(relief) > 0.05:
         return relief > 0

@@ -51,7 +51,7 @@ def write_outputs(out_dir: Path, rig: Rig, neutral, results) -> None:
         for r in results:
             if r.warped is not None:
                 unwrap.write_maps(staging / "maps" / f"{r.name}.exr", r.warped)
-        export.write_shapes(staging, rig, neutral_name=neutral.scan_name)
+        export.write_shapes(staging, rig)
         export.write_glb(staging / "rig.glb", rig)
         export.write_usd(staging / "rig.usda", rig)
         write_text(staging / "rig.json", json.dumps(rig.metadata, indent=2))
@@ -59,7 +59,7 @@ def write_outputs(out_dir: Path, rig: Rig, neutral, results) -> None:
         _commit(staging, out_dir)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    keep = {neutral.scan_name, *rig.names}
+    keep = {"neutral", neutral.scan_name, *rig.names}
     for sub, suffixes in (("shapes", (".obj", ".mtl")), ("textures", (".png",)), ("maps", (".exr",))):
         folder = out_dir / sub
         if folder.is_dir():

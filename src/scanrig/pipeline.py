@@ -181,13 +181,16 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
     done += 1
 
     # -- 3. expressions, in parallel ----------------------------------------
+    reference = align.prepare_neutral(neutral_stage.maps.position[neutral_stage.maps.valid], None,
+                                      neutral_stage.landmarks_mm, neutral_stage.landmarks_valid,
+                                      path=paths[opts.neutral])
     results: dict[str, ExpressionResult] = {}
     for n, entry in cached_expr.items():
         results[n] = _expression_from_cache(n, entry)
     todo = [n for n in names if n not in results]
 
     def work(name: str) -> ExpressionResult:
-        res = _process_expression(scans[name], neutral_stage, edits[name], opts, detector)
+        res = _process_expression(scans[name], neutral_stage, reference, edits[name], opts, detector)
         scans.pop(name, None)  # free the scan's memory early
         return res
 
@@ -261,7 +264,7 @@ def _process_neutral(scan: Scan, opts: BuildOptions, detector) -> NeutralStage:
     timings["unwrap_s"] = time.perf_counter() - t
     lm_xy, _ = cyl.to_map(np.where(lm.valid[:, None], points_mm, 0.0))
     t = time.perf_counter()
-    region = extract.face_region(maps, lm_xy, lm.valid)
+    region = extract.face_region(maps, _complete_landmarks(lm.image_points, lm_xy, lm.valid))
     if opts.artist_mesh is not None:
         artist = extract.load_artist_mesh(opts.artist_mesh, cylinder=cyl, neutral_maps=maps, mm_per_unit=s)
     else:
@@ -277,8 +280,8 @@ def _process_neutral(scan: Scan, opts: BuildOptions, detector) -> NeutralStage:
                         texture_region=texture_region, timings=timings)
 
 
-def _process_expression(scan: Scan, neutral: NeutralStage, edits, opts: BuildOptions,
-                        detector) -> ExpressionResult:
+def _process_expression(scan: Scan, neutral: NeutralStage, reference: align.NeutralReference, edits,
+                        opts: BuildOptions, detector) -> ExpressionResult:
     timings = {}
     t = time.perf_counter()
     lm = _detect(scan, detector)
@@ -289,10 +292,8 @@ def _process_expression(scan: Scan, neutral: NeutralStage, edits, opts: BuildOpt
     vertices_mm = scan.vertices * s
     points_mm = lm.points * s
     cyl = neutral.cylinder
-    alignment = align.align_to_neutral(
-        vertices_mm, scan.faces, points_mm, lm.valid,
-        neutral.maps.position[neutral.maps.valid], None, neutral.landmarks_mm, neutral.landmarks_valid,
-        path=scan.path)
+    alignment = align.align_to_neutral(vertices_mm, scan.faces, points_mm, lm.valid, None, None, None, None,
+                                       path=scan.path, reference=reference)
     aligned = align.apply(alignment.matrix, vertices_mm)
     aligned_points = align.apply(alignment.matrix, np.where(lm.valid[:, None], points_mm, 0.0))
     timings["align_s"] = time.perf_counter() - t
@@ -336,6 +337,21 @@ def _process_expression(scan: Scan, neutral: NeutralStage, edits, opts: BuildOpt
                             warped=corr.warped, frontal=_frontal_image(lm), displacement=disp,
                             quality=quality, timings={**timings, **{f"correspond_{k}": v for k, v in
                                                                     corr.stats.items() if k.endswith("_s")}})
+
+
+def _complete_landmarks(image_points: np.ndarray, map_xy: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(68, 2) map landmarks with the invalid ones (on a hole of the scan, or
+    unknown) estimated by an affine fit from the frontal render to the map over
+    the valid ones; landmarks with no image position take the valid ones' mean."""
+    if valid.all():
+        return map_xy
+    src = np.c_[image_points[valid], np.ones(valid.sum())]
+    affine, *_ = np.linalg.lstsq(src, map_xy[valid], rcond=None)
+    out = map_xy.copy()
+    out[~valid] = np.c_[image_points[~valid], np.ones((~valid).sum())] @ affine
+    unknown = ~np.isfinite(out).all(axis=1)
+    out[unknown] = map_xy[valid].mean(axis=0)
+    return out
 
 
 def _expression_scale(estimate: float, neutral_scale: float) -> float:
