@@ -41,7 +41,7 @@ def _progress(label: str):
         yield callback
 
 
-def _fail(exc: ScanrigError) -> None:
+def _fail(exc: Exception) -> None:
     console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
     raise typer.Exit(2)
 
@@ -119,6 +119,51 @@ def bench(
     print(json.dumps(summary.get("verdict", {}), indent=2))
     if not summary.get("passed", True):
         raise typer.Exit(1)
+
+
+@app.command("view")
+def view_command(
+    rig_dir: Annotated[Path, typer.Argument(help="Rig folder (or a .glb, e.g. a puppet --record output).")],
+    port: Annotated[int, typer.Option(help="Port (0: any free port).")] = 0,
+    host: Annotated[str, typer.Option(help="Address to bind; keep the default to stay local.")] = "127.0.0.1",
+    scans: Annotated[Path | None, typer.Option(help="Scans folder, for the side-by-side with the input scans.")] = None,
+    no_browser: Annotated[bool, typer.Option("--no-browser", help="Do not open a web browser.")] = False,
+) -> None:
+    """Show a rig in the web browser: sliders, masks, live weights, side by side, Enter VR."""
+    from .viewer import view
+
+    try:
+        view(rig_dir, host=host, port=port, scans=scans, open_browser=not no_browser)
+    except (ScanrigError, RuntimeError) as exc:  # RuntimeError: three.js not installed
+        _fail(exc)
+
+
+@app.command("puppet")
+def puppet_command(
+    rig_dir: Annotated[Path, typer.Argument(help="Rig folder to drive.")],
+    video: Annotated[Path | None, typer.Option(help="Video file of a face.")] = None,
+    camera: Annotated[int | None, typer.Option(help="Webcam index (0 = the default camera).")] = None,
+    weights: Annotated[Path | None, typer.Option(help="CSV/JSON of per-frame weights (e.g. Live Link Face CSV).")] = None,
+    listen: Annotated[int | None, typer.Option(help="Local port to receive weights on (UDP and WebSocket; Live Link Face uses 11111).")] = None,
+    listen_host: Annotated[str, typer.Option(help="Address for --listen (0.0.0.0 to accept a phone on the LAN).")] = "127.0.0.1",
+    mapping: Annotated[Path | None, typer.Option(help="JSON/CSV mapping of source names to rig expressions.")] = None,
+    record: Annotated[Path | None, typer.Option(help="Write OUT.glb (rig + weights animation) and OUT.csv.")] = None,
+    no_masks: Annotated[bool, typer.Option("--no-masks", help="Use the unmasked expressions (equation 1).")] = False,
+    no_view: Annotated[bool, typer.Option("--no-view", help="Do not start a viewer.")] = False,
+    no_browser: Annotated[bool, typer.Option("--no-browser", help="Start the viewer but open no browser.")] = False,
+    viewer: Annotated[str | None, typer.Option(help="URL of an open `scanrig view` to drive instead of starting one.")] = None,
+    port: Annotated[int, typer.Option(help="Port of the viewer started here (0: any free port).")] = 0,
+    fps: Annotated[float | None, typer.Option(help="Frame rate of a weights file without times.")] = None,
+) -> None:
+    """Drive a rig live from video, a webcam or streamed weights; optionally record it."""
+    from .puppet import puppet
+
+    try:
+        puppet(rig_dir, video=video, camera=camera, weights=weights, listen=listen, listen_host=listen_host,
+               mapping=mapping, record=record, no_masks=no_masks, view=not no_view,
+               open_browser=not no_browser, port=port, viewer_url=viewer, fps=fps)
+    except (ScanrigError, RuntimeError, ConnectionError) as exc:  # no camera, viewer unreachable
+        _fail(exc)
 
 
 def main() -> None:  # pragma: no cover - console entry point

@@ -1,0 +1,202 @@
+"""A minimal WebSocket (RFC 6455) endpoint and client on plain sockets.
+
+Enough for scanrig's needs (small JSON text messages between the local viewer
+server, its pages and the puppeteer) without a web framework: the opening
+handshake, text/binary messages (fragmented or not), ping/pong and close.
+Messages larger than :data:`MAX_MESSAGE` are refused (the connection closes
+with status 1009).
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import os
+import socket
+import struct
+import threading
+from urllib.parse import urlsplit
+
+GUID = "258EAFA5-E914-47DA-95CA-C5AB0DC85B11"
+MAX_MESSAGE = 1 << 20
+
+OP_CONT, OP_TEXT, OP_BINARY, OP_CLOSE, OP_PING, OP_PONG = 0x0, 0x1, 0x2, 0x8, 0x9, 0xA
+
+
+class ConnectionClosed(Exception):
+    """The peer closed the connection (or it broke)."""
+
+
+def accept_key(key: str) -> str:
+    """``Sec-WebSocket-Accept`` for a client's ``Sec-WebSocket-Key``."""
+    return base64.b64encode(hashlib.sha1((key.strip() + GUID).encode("ascii")).digest()).decode("ascii")
+
+
+def _mask(data: bytes, key: bytes) -> bytes:
+    if not data:
+        return data
+    n = len(data)
+    repeated = (key * (n // 4 + 1))[:n]
+    return (int.from_bytes(data, "little") ^ int.from_bytes(repeated, "little")).to_bytes(n, "little")
+
+
+class WebSocket:
+    """One open WebSocket connection (either side).
+
+    ``send_*`` may be called from any thread; ``receive`` from one thread.
+
+    Parameters
+    ----------
+    sock : socket.socket
+        Connected socket, handshake done.
+    client : bool
+        True on the client side (client frames are masked).
+    reader : file-like, optional
+        Buffered reader already holding bytes read past the handshake.
+    """
+
+    def __init__(self, sock: socket.socket, *, client: bool, reader=None):
+        self.sock = sock
+        self.client = client
+        self._reader = reader if reader is not None else sock.makefile("rb")
+        self._lock = threading.Lock()
+        self.closed = False
+
+    def _read(self, n: int) -> bytes:
+        data = self._reader.read(n) if n else b""
+        if data is None or len(data) < n:
+            self.closed = True
+            raise ConnectionClosed("connection closed by the peer")
+        return data
+
+    def _send_frame(self, opcode: int, payload: bytes) -> None:
+        head = bytes([0x80 | opcode])
+        mask_bit = 0x80 if self.client else 0
+        n = len(payload)
+        if n < 126:
+            head += bytes([mask_bit | n])
+        elif n < 65536:
+            head += bytes([mask_bit | 126]) + struct.pack(">H", n)
+        else:
+            head += bytes([mask_bit | 127]) + struct.pack(">Q", n)
+        if self.client:
+            key = os.urandom(4)
+            head += key
+            payload = _mask(payload, key)
+        with self._lock:
+            if self.closed:
+                raise ConnectionClosed("connection is closed")
+            try:
+                self.sock.sendall(head + payload)
+            except OSError as exc:
+                self.closed = True
+                raise ConnectionClosed(str(exc)) from None
+
+    def send_text(self, text: str) -> None:
+        self._send_frame(OP_TEXT, text.encode("utf-8"))
+
+    def send_bytes(self, data: bytes) -> None:
+        self._send_frame(OP_BINARY, bytes(data))
+
+    def close(self, code: int = 1000) -> None:
+        if not self.closed:
+            try:
+                self._send_frame(OP_CLOSE, struct.pack(">H", code))
+            except ConnectionClosed:
+                pass
+        self.closed = True
+        try:
+            self.sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        try:
+            self.sock.close()
+        except OSError:
+            pass
+
+    def receive(self) -> str | bytes:
+        """The next text (str) or binary (bytes) message; answers pings on the way.
+
+        Raises
+        ------
+        ConnectionClosed
+            When the peer closes or the connection breaks.
+        """
+        parts: list[bytes] = []
+        kind = None
+        while True:
+            b0, b1 = self._read(2)
+            fin, opcode = b0 & 0x80, b0 & 0x0F
+            masked, n = b1 & 0x80, b1 & 0x7F
+            if n == 126:
+                n = struct.unpack(">H", self._read(2))[0]
+            elif n == 127:
+                n = struct.unpack(">Q", self._read(8))[0]
+            if n > MAX_MESSAGE or sum(map(len, parts)) + n > MAX_MESSAGE:
+                self.close(1009)
+                raise ConnectionClosed("message too large")
+            if not self.client and not masked:
+                self.close(1002)  # clients must mask (RFC 6455, 5.1)
+                raise ConnectionClosed("unmasked client frame")
+            key = self._read(4) if masked else b""
+            payload = self._read(n)
+            if masked:
+                payload = _mask(payload, key)
+            if opcode == OP_CLOSE:
+                self.close()
+                raise ConnectionClosed("closed by the peer")
+            if opcode == OP_PING:
+                self._send_frame(OP_PONG, payload)
+                continue
+            if opcode == OP_PONG:
+                continue
+            if opcode in (OP_TEXT, OP_BINARY):
+                kind = opcode
+                parts = [payload]
+            elif opcode == OP_CONT and kind is not None:
+                parts.append(payload)
+            else:
+                self.close(1002)
+                raise ConnectionClosed(f"unexpected opcode {opcode}")
+            if fin:
+                data = b"".join(parts)
+                return data.decode("utf-8") if kind == OP_TEXT else data
+
+
+def connect(url: str, *, timeout: float = 10.0, origin: str | None = None) -> WebSocket:
+    """Open a client WebSocket to ``ws://host:port/path``.
+
+    Raises
+    ------
+    ConnectionError
+        If the server refuses the upgrade.
+    """
+    parts = urlsplit(url)
+    if parts.scheme != "ws":
+        raise ValueError(f"{url}: only ws:// URLs are supported")
+    host, port = parts.hostname or "127.0.0.1", parts.port or 80
+    sock = socket.create_connection((host, port), timeout=timeout)
+    key = base64.b64encode(os.urandom(16)).decode("ascii")
+    path = parts.path or "/"
+    if parts.query:
+        path += "?" + parts.query
+    hostport = f"{host}:{port}" if ":" not in host else f"[{host}]:{port}"
+    lines = [f"GET {path} HTTP/1.1", f"Host: {hostport}", "Upgrade: websocket", "Connection: Upgrade",
+             f"Sec-WebSocket-Key: {key}", "Sec-WebSocket-Version: 13"]
+    if origin:
+        lines.append(f"Origin: {origin}")
+    sock.sendall(("\r\n".join(lines) + "\r\n\r\n").encode("ascii"))
+    reader = sock.makefile("rb")
+    status = reader.readline().decode("latin-1").strip()
+    headers = {}
+    while True:
+        line = reader.readline().decode("latin-1")
+        if line in ("\r\n", "\n", ""):
+            break
+        name, _, value = line.partition(":")
+        headers[name.strip().lower()] = value.strip()
+    if not status.startswith("HTTP/1.1 101") or headers.get("sec-websocket-accept") != accept_key(key):
+        sock.close()
+        raise ConnectionError(f"{url}: WebSocket upgrade refused ({status or 'no answer'})")
+    sock.settimeout(None)
+    return WebSocket(sock, client=True, reader=reader)
