@@ -57,6 +57,7 @@ def build(
     texture_size: Annotated[int | None, typer.Option(help="Side of the output textures (default: resolution).")] = None,
     jobs: Annotated[int, typer.Option("--jobs", "-j", help="Expressions processed in parallel.")] = 1,
     no_cache: Annotated[bool, typer.Option("--no-cache", help="Recompute everything, ignoring RIG_DIR/.cache.")] = False,
+    split_symmetric: Annotated[bool, typer.Option("--split-symmetric", help="Split symmetric expressions into <name>_L and <name>_R.")] = False,
 ) -> None:
     """Build a rig: scans folder in, RIG_DIR with rig.glb, shapes/, textures/, maps/, rig.json, report.html out."""
     from .pipeline import build as run_build
@@ -67,7 +68,7 @@ def build(
         with _progress("build") as progress:
             rig = run_build(scans_dir, out, neutral=neutral, resolution=resolution, artist_mesh=artist_mesh,
                             vertices=vertices, texture_size=texture_size, jobs=jobs, use_cache=not no_cache,
-                            progress=progress)
+                            split_symmetric=split_symmetric, progress=progress)
     except ScanrigError as exc:
         _fail(exc)
     t = rig.metadata["timings"]

@@ -14,6 +14,7 @@ Layout::
     RIG_DIR/shapes/<name>.obj    neutral and every expression (+ .mtl)
     RIG_DIR/textures/<name>.png  matching textures
     RIG_DIR/maps/<name>.exr      cylindrical maps in the neutral UV space
+    RIG_DIR/masks/<region>.png   region masks in the texture layout (16-bit)
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import os
 import shutil
 from pathlib import Path
 
-from . import export, unwrap
+from . import export, masks, unwrap
 from .fileio import write_text
 from .rig import Rig
 
@@ -54,13 +55,16 @@ def write_outputs(out_dir: Path, rig: Rig, neutral, results) -> None:
         export.write_shapes(staging, rig)
         export.write_glb(staging / "rig.glb", rig)
         export.write_usd(staging / "rig.usda", rig)
+        if rig.masks is not None:
+            rig.metadata["masks"] = masks.write_masks(staging, rig.names, rig.masks)
         write_text(staging / "rig.json", json.dumps(rig.metadata, indent=2))
         write_report(staging / "report.html", rig, neutral, results)
         _commit(staging, out_dir)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    keep = {"neutral", neutral.scan_name, *rig.names}
-    for sub, suffixes in (("shapes", (".obj", ".mtl")), ("textures", (".png",)), ("maps", (".exr",))):
+    keep = {"neutral", neutral.scan_name, *rig.names, *(rig.masks.regions if rig.masks is not None else [])}
+    for sub, suffixes in (("shapes", (".obj", ".mtl")), ("textures", (".png",)), ("maps", (".exr",)),
+                          ("masks", (".png",))):
         folder = out_dir / sub
         if folder.is_dir():
             for f in folder.iterdir():

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import align, correspond, extract, landmarks, unwrap
+from . import align, correspond, extract, landmarks, masks, unwrap
 from .cache import Cache, digest_files, make_key, scan_inputs
 from .errors import InputError
 from .rig import Rig
@@ -48,6 +48,7 @@ class BuildOptions:
     texture_size: int | None = None  # default: the map resolution
     jobs: int = 1
     use_cache: bool = True
+    split_symmetric: bool = False
 
     def key_params(self, artist_digest: str | None) -> dict:
         return {"resolution": self.resolution, "vertices": self.vertices, "artist": artist_digest,
@@ -92,8 +93,8 @@ class ExpressionResult:
 
 def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral", resolution: int = 1024,
           artist_mesh: str | Path | None = None, vertices: int = 12000, texture_size: int | None = None,
-          jobs: int = 1, use_cache: bool = True, detector: landmarks.LandmarkDetector | None = None,
-          progress: ProgressCallback | None = None) -> Rig:
+          jobs: int = 1, use_cache: bool = True, split_symmetric: bool = False,
+          detector: landmarks.LandmarkDetector | None = None, progress: ProgressCallback | None = None) -> Rig:
     """Build a blendshape rig from a folder of expression scans.
 
     Parameters
@@ -116,6 +117,9 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
         Expressions processed at once.
     use_cache : bool
         Reuse results of unchanged scans from ``out_dir/.cache``.
+    split_symmetric : bool
+        Split symmetric expressions into ``<name>_L`` and ``<name>_R`` with a
+        smooth midline (ARKit-style paired names are always split).
     detector : LandmarkDetector, optional
         Landmark detector (default dlib's 68-point predictor).
 
@@ -128,7 +132,8 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
 
     opts = BuildOptions(neutral=neutral, resolution=int(resolution),
                         artist_mesh=Path(artist_mesh) if artist_mesh else None, vertices=int(vertices),
-                        texture_size=texture_size, jobs=max(1, int(jobs)), use_cache=use_cache)
+                        texture_size=texture_size, jobs=max(1, int(jobs)), use_cache=use_cache,
+                        split_symmetric=split_symmetric)
     report = progress or (lambda *_: None)
     t_start = time.perf_counter()
     scans_dir, out_dir = Path(scans_dir), Path(out_dir)
@@ -149,6 +154,8 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
             raise InputError(opts.artist_mesh, "artist mesh not found")
         artist_digest = digest_files([opts.artist_mesh])
     edits = {name: _load_edits(path) for name, path in paths.items() if name != opts.neutral}
+    overrides_path = scans_dir / "masks.json"
+    overrides = masks.load_overrides(overrides_path) if overrides_path.is_file() else None
     digests = {name: digest_files(scan_inputs(path)) for name, path in paths.items()}
     params = opts.key_params(artist_digest)
     cache = Cache(out_dir / ".cache", enabled=opts.use_cache)
@@ -203,24 +210,53 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
 
     # -- 4. outputs ----------------------------------------------------------
     report("writing the rig", done, total)
-    s = neutral_stage.mm_per_unit
     ordered = [results[n] for n in names]
-    rig = Rig(
-        names=names,
-        neutral=(neutral_stage.artist.vertices / s).astype(np.float32),
-        shapes=np.stack([r.vertices_mm / s for r in ordered]).astype(np.float32),
-        faces=neutral_stage.artist.faces.astype(np.int32),
-        uv=neutral_stage.artist.uv.astype(np.float32),
-        neutral_texture=neutral_stage.texture,
-        textures=np.stack([r.texture for r in ordered]),
-        unit=landmarks.unit_name(s),
-        mm_per_unit=float(s),
-    )
+    rig = _assemble(neutral_stage, ordered, opts, overrides)
     rig.metadata = _manifest(rig, neutral_stage, ordered, load_time, opts)
     write_outputs(out_dir, rig, neutral_stage, ordered)
     rig.metadata["timings"]["total_s"] = round(time.perf_counter() - t_start, 3)
     report("done", total, total)
     return rig
+
+
+def _assemble(neutral: NeutralStage, results: list[ExpressionResult], opts: BuildOptions,
+              overrides: dict | None) -> Rig:
+    """The rig in the neutral scan's frame and unit, with its region masks and
+    landmark vertices (and symmetric expressions split when asked)."""
+    s = neutral.mm_per_unit
+    art = neutral.artist
+    rig_neutral = (art.vertices / s).astype(np.float32)
+    names = [r.name for r in results]
+    shapes = np.stack([r.vertices_mm / s for r in results]).astype(np.float32)
+    textures = np.stack([r.texture for r in results])
+    lm_vertices = _landmark_vertices(art.map_xy, neutral.landmarks_xy, neutral.landmarks_valid)
+    known = lm_vertices >= 0
+    lm_points = np.full((68, 3), np.nan)
+    lm_points[known] = rig_neutral[lm_vertices[known]]
+    if opts.split_symmetric:
+        midline = masks.Midline.from_landmarks(lm_points, known)
+        names, shapes, textures, _ = masks.auto_split(names, rig_neutral, shapes, midline, textures=textures,
+                                                      neutral_texture=neutral.texture, faces=art.faces, uv=art.uv)
+    lm_uv = np.full((68, 2), np.nan)
+    lm_uv[known] = art.uv[lm_vertices[known]]
+    regions = masks.make_region_masks(lm_uv, known, size=min(512, opts.texture_size or opts.resolution))
+    maskset = masks.assign_masks(rig_neutral, shapes, art.uv, regions, names=names, overrides=overrides)
+    return Rig(names=names, neutral=rig_neutral, shapes=shapes, faces=art.faces.astype(np.int32),
+               uv=art.uv.astype(np.float32), neutral_texture=neutral.texture, textures=textures,
+               unit=landmarks.unit_name(s), mm_per_unit=float(s), masks=maskset, landmark_vertices=lm_vertices)
+
+
+def _landmark_vertices(map_xy: np.ndarray, landmarks_xy: np.ndarray, valid: np.ndarray,
+                       *, max_px: float = 12.0) -> np.ndarray:
+    """(68,) int64: the artist vertex nearest (in the neutral map) to each valid
+    landmark, -1 where the landmark is invalid or no vertex is within ``max_px``."""
+    from scipy.spatial import cKDTree
+
+    out = np.full(68, -1, np.int64)
+    dist, idx = cKDTree(map_xy).query(np.nan_to_num(landmarks_xy))
+    ok = valid & (dist <= max_px)
+    out[ok] = idx[ok]
+    return out
 
 
 def _check_out_dir(out_dir: Path, scans_dir: Path) -> None:
@@ -402,6 +438,7 @@ def _manifest(rig: Rig, neutral: NeutralStage, results: list[ExpressionResult], 
         "texture_size": opts.texture_size or opts.resolution,
         "artist_mesh": str(opts.artist_mesh) if opts.artist_mesh else f"decimated neutral ({opts.vertices})",
         "cylinder": neutral.cylinder.to_dict(),
+        "landmark_vertices": [int(i) if i >= 0 else None for i in rig.landmark_vertices],
         "quality": {r.name: {**r.quality, "cached": r.cached} for r in results},
         "timings": {
             "load_s": round(load_time, 3),
