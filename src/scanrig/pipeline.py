@@ -49,10 +49,11 @@ class BuildOptions:
     jobs: int = 1
     use_cache: bool = True
     split_symmetric: bool = False
+    correspondence: str = "both"  # "landmarks" or "flow": the benchmark's ablations
 
     def key_params(self, artist_digest: str | None) -> dict:
         return {"resolution": self.resolution, "vertices": self.vertices, "artist": artist_digest,
-                "texture_size": self.texture_size or self.resolution}
+                "texture_size": self.texture_size or self.resolution, "correspondence": self.correspondence}
 
 
 @dataclass
@@ -93,7 +94,7 @@ class ExpressionResult:
 
 def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral", resolution: int = 1024,
           artist_mesh: str | Path | None = None, vertices: int = 12000, texture_size: int | None = None,
-          jobs: int = 1, use_cache: bool = True, split_symmetric: bool = False,
+          jobs: int = 1, use_cache: bool = True, split_symmetric: bool = False, correspondence: str = "both",
           detector: landmarks.LandmarkDetector | None = None, progress: ProgressCallback | None = None) -> Rig:
     """Build a blendshape rig from a folder of expression scans.
 
@@ -120,6 +121,9 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
     split_symmetric : bool
         Split symmetric expressions into ``<name>_L`` and ``<name>_R`` with a
         smooth midline (ARKit-style paired names are always split).
+    correspondence : {"both", "landmarks", "flow"}
+        "both" is the method; the others are ablations (landmark pre-warp
+        only, optical flow only) used by the benchmark.
     detector : LandmarkDetector, optional
         Landmark detector (default dlib's 68-point predictor).
 
@@ -133,7 +137,7 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
     opts = BuildOptions(neutral=neutral, resolution=int(resolution),
                         artist_mesh=Path(artist_mesh) if artist_mesh else None, vertices=int(vertices),
                         texture_size=texture_size, jobs=max(1, int(jobs)), use_cache=use_cache,
-                        split_symmetric=split_symmetric)
+                        split_symmetric=split_symmetric, correspondence=correspondence)
     report = progress or (lambda *_: None)
     t_start = time.perf_counter()
     scans_dir, out_dir = Path(scans_dir), Path(out_dir)
@@ -341,7 +345,8 @@ def _process_expression(scan: Scan, neutral: NeutralStage, reference: align.Neut
 
     t = time.perf_counter()
     both = lm.valid & neutral.landmarks_valid
-    corr = correspond.correspond(maps, neutral.maps, lm_xy, neutral.landmarks_xy, both, edits=edits)
+    corr = correspond.correspond(maps, neutral.maps, lm_xy, neutral.landmarks_xy, both, edits=edits,
+                                 method=opts.correspondence)
     timings["correspond_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -371,8 +376,9 @@ def _process_expression(scan: Scan, neutral: NeutralStage, reference: align.Neut
     }
     return ExpressionResult(name=scan.name, vertices_mm=shape_mm, filled=filled, texture=texture,
                             warped=corr.warped, frontal=_frontal_image(lm), displacement=disp,
-                            quality=quality, timings={**timings, **{f"correspond_{k}": v for k, v in
-                                                                    corr.stats.items() if k.endswith("_s")}})
+                            quality=quality, timings={**timings, **{
+                                f"correspond_{k}_s": v / 1000.0
+                                for k, v in corr.stats.get("timings_ms", {}).items()}})
 
 
 def _complete_landmarks(image_points: np.ndarray, map_xy: np.ndarray, valid: np.ndarray) -> np.ndarray:
