@@ -20,14 +20,15 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from . import align, correspond, extract, landmarks, masks, unwrap
+from . import align, correspond, extract, landmarks, masks, results, unwrap
 from .cache import Cache, digest_files, make_key, scan_inputs
 from .errors import InputError
+from .results import ExpressionResult, NeutralStage
 from .rig import Rig
 from .scans import Scan, find_scans, load_scan
 
@@ -54,42 +55,6 @@ class BuildOptions:
     def key_params(self, artist_digest: str | None) -> dict:
         return {"resolution": self.resolution, "vertices": self.vertices, "artist": artist_digest,
                 "texture_size": self.texture_size or self.resolution, "correspondence": self.correspondence}
-
-
-@dataclass
-class NeutralStage:
-    """Everything derived from the neutral scan alone."""
-
-    scan_name: str
-    mm_per_unit: float
-    landmarks_source: str
-    cylinder: unwrap.Cylinder
-    maps: unwrap.FaceMaps
-    landmarks_mm: np.ndarray  # (68, 3) head frame (NaN where invalid)
-    landmarks_xy: np.ndarray  # (68, 2) neutral map pixels
-    landmarks_valid: np.ndarray  # (68,) bool
-    frontal: np.ndarray  # (h, w, 3) uint8 frontal render with landmarks drawn (report)
-    artist: extract.ArtistMesh
-    region: np.ndarray  # (H, W) bool face region of the neutral map
-    texture: np.ndarray  # (S, S, 3) float32 neutral texture in the artist layout
-    texture_region: np.ndarray  # (S, S) bool face region in the texture layout
-    timings: dict = field(default_factory=dict)
-
-
-@dataclass
-class ExpressionResult:
-    """One expression's shape, texture, maps and quality figures."""
-
-    name: str
-    vertices_mm: np.ndarray  # (V, 3) head frame
-    filled: np.ndarray  # (V,) bool: vertices filled from the surrounding displacement
-    texture: np.ndarray  # (S, S, 3) float32
-    warped: unwrap.FaceMaps | None  # None when served from the cache (its EXR is already on disk)
-    frontal: np.ndarray  # (h, w, 3) uint8 frontal render with landmarks drawn
-    displacement: np.ndarray  # (H, W) float32 mm, |warped - neutral| over the face region, NaN elsewhere
-    quality: dict
-    timings: dict
-    cached: bool = False
 
 
 def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral", resolution: int = 1024,
@@ -185,20 +150,20 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
     # -- 2. neutral ----------------------------------------------------------
     report("neutral: landmarks, unwrap, artist mesh", done, total)
     if cached_neutral is not None:
-        neutral_stage = _neutral_from_cache(cached_neutral, opts)
+        neutral_stage = results.neutral_from_cache(cached_neutral)
     else:
         neutral_stage = _process_neutral(scans[opts.neutral], opts, detector)
-        _neutral_to_cache(cache, opts.neutral, neutral_key, neutral_stage)
+        results.neutral_to_cache(cache, opts.neutral, neutral_key, neutral_stage)
     done += 1
 
     # -- 3. expressions, in parallel ----------------------------------------
     reference = align.prepare_neutral(neutral_stage.maps.position[neutral_stage.maps.valid], None,
                                       neutral_stage.landmarks_mm, neutral_stage.landmarks_valid,
                                       path=paths[opts.neutral])
-    results: dict[str, ExpressionResult] = {}
+    by_name: dict[str, ExpressionResult] = {}
     for n, entry in cached_expr.items():
-        results[n] = _expression_from_cache(n, entry)
-    todo = [n for n in names if n not in results]
+        by_name[n] = results.expression_from_cache(n, entry)
+    todo = [n for n in names if n not in by_name]
 
     def work(name: str) -> ExpressionResult:
         res = _process_expression(scans[name], neutral_stage, reference, edits[name], opts, detector)
@@ -207,14 +172,14 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
 
     with ThreadPoolExecutor(max_workers=opts.jobs) as pool:
         for res in pool.map(work, todo):
-            results[res.name] = res
-            _expression_to_cache(cache, res.name, keys[res.name], res)
+            by_name[res.name] = res
+            results.expression_to_cache(cache, res.name, keys[res.name], res)
             done += 1
             report(f"expression {res.name}", done, total)
 
     # -- 4. outputs ----------------------------------------------------------
     report("writing the rig", done, total)
-    ordered = [results[n] for n in names]
+    ordered = [by_name[n] for n in names]
     rig = _assemble(neutral_stage, ordered, opts, overrides)
     rig.metadata = _manifest(rig, neutral_stage, ordered, load_time, opts)
     write_outputs(out_dir, rig, neutral_stage, ordered)
@@ -453,54 +418,3 @@ def _manifest(rig: Rig, neutral: NeutralStage, results: list[ExpressionResult], 
             "median_per_expression_s": {k: round(v, 4) for k, v in medians.items()},
         },
     }
-
-
-# -- cache (de)serialisation ---------------------------------------------------
-
-def _maps_arrays(prefix: str, maps: unwrap.FaceMaps) -> dict:
-    return {f"{prefix}position": maps.position, f"{prefix}color": maps.color,
-            f"{prefix}normal": maps.normal, f"{prefix}valid": maps.valid}
-
-
-_OPTIONAL_ARTIST = ("surface", "neutral_valid", "source_index")
-
-
-def _neutral_to_cache(cache: Cache, name: str, key: str, st: NeutralStage) -> None:
-    a = st.artist
-    cache.store("neutral", name, key, {
-        **_maps_arrays("maps_", st.maps), "landmarks_xy": st.landmarks_xy, "landmarks_mm": st.landmarks_mm, "landmarks_valid": st.landmarks_valid,
-        "frontal": st.frontal, "region": st.region, "texture": st.texture, "texture_region": st.texture_region,
-        "artist_vertices": a.vertices, "artist_faces": a.faces, "artist_map_xy": a.map_xy, "artist_uv": a.uv,
-        **{f"artist_{k}": getattr(a, k) for k in _OPTIONAL_ARTIST if getattr(a, k) is not None},
-    }, meta={"scan_name": st.scan_name, "mm_per_unit": st.mm_per_unit, "landmarks_source": st.landmarks_source,
-             "cylinder": st.cylinder.to_dict(), "own_layout": bool(a.own_layout),
-             "map_shape": list(a.map_shape), "timings": st.timings})
-
-
-def _neutral_from_cache(d: dict, opts: BuildOptions) -> NeutralStage:
-    meta = d["meta"]
-    maps = unwrap.FaceMaps(position=d["maps_position"], color=d["maps_color"], normal=d["maps_normal"],
-                           valid=d["maps_valid"])
-    artist = extract.ArtistMesh(vertices=d["artist_vertices"], faces=d["artist_faces"], map_xy=d["artist_map_xy"],
-                                uv=d["artist_uv"], own_layout=meta["own_layout"], map_shape=tuple(meta["map_shape"]),
-                                **{k: d.get(f"artist_{k}") for k in _OPTIONAL_ARTIST})
-    return NeutralStage(scan_name=meta["scan_name"], mm_per_unit=meta["mm_per_unit"],
-                        landmarks_source=meta["landmarks_source"],
-                        cylinder=unwrap.Cylinder.from_dict(meta["cylinder"]), maps=maps,
-                        landmarks_mm=d["landmarks_mm"], landmarks_xy=d["landmarks_xy"],
-                        landmarks_valid=d["landmarks_valid"], frontal=d["frontal"], artist=artist,
-                        region=d["region"], texture=d["texture"], texture_region=d["texture_region"],
-                        timings=meta["timings"])
-
-
-def _expression_to_cache(cache: Cache, name: str, key: str, r: ExpressionResult) -> None:
-    cache.store("expression", name, key, {
-        "vertices_mm": r.vertices_mm, "filled": r.filled, "texture": r.texture, "frontal": r.frontal,
-        "displacement": r.displacement.astype(np.float16),
-    }, meta={"quality": r.quality, "timings": r.timings})
-
-
-def _expression_from_cache(name: str, d: dict) -> ExpressionResult:
-    return ExpressionResult(name=name, vertices_mm=d["vertices_mm"], filled=d["filled"], texture=d["texture"],
-                            warped=None, frontal=d["frontal"], displacement=d["displacement"].astype(np.float32),
-                            quality=d["meta"]["quality"], timings=d["meta"]["timings"], cached=True)
