@@ -64,3 +64,34 @@ def test_cli_prints_one_line_error_and_exits_2(tmp_path):
     assert result.exit_code == 2
     assert "nowhere: scans folder not found" in result.output
     assert "Traceback" not in result.output
+
+
+def test_scan_without_a_face_says_how_to_give_landmarks_and_writes_nothing(tmp_path):
+    import trimesh
+
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=90.0)
+    v = np.asarray(sphere.vertices)
+    uv = 0.5 + 0.5 * v[:, :2] / 90.0
+    checker = np.indices((64, 64)).sum(axis=0) % 2
+    tex = np.repeat(checker[..., None], 3, axis=2).astype(np.float32)
+    write_textured_obj(scans / "neutral.obj", v, np.asarray(sphere.faces), uv, tex)
+    _scan(scans, "smile")
+    from scanrig.errors import StageError
+
+    with pytest.raises(StageError, match=r"no face found.*neutral\.landmarks\.json") as info:
+        build(scans, tmp_path / "rig")
+    assert info.value.path == scans / "neutral.obj"
+    assert not (tmp_path / "rig").exists()
+
+
+def test_two_scans_with_one_name_are_refused(tmp_path):
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    _scan(scans, "neutral")
+    _scan(scans, "smile")
+    (scans / "smile.ply").write_bytes(b"ply\n")
+    with pytest.raises(InputError, match="two scans are named 'smile'"):
+        build(scans, tmp_path / "rig")
+    assert not (tmp_path / "rig").exists()
