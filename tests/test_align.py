@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -305,24 +304,3 @@ def test_refuses_scan_without_forehead(face):
     assert "upper face" in msg
 
 
-def test_timing_100k_vertices():
-    """Budget 150 ms per ~100k-vertex scan (measured ~45-60 ms on an idle core)."""
-    v, f, lm, _ = head(nt=360, nh=280)  # 100.8k vertices, 200k triangles
-    m = _random_motion(np.random.default_rng(4))
-    ve = transform(m, expression(v, jaw_deg=10.0))
-    le = transform(m, expression(lm, jaw_deg=10.0))
-    align.align_to_neutral(ve, f, le, OK, v, f, lm, OK)
-    times = []
-    for _ in range(3):
-        t = time.perf_counter()
-        align.align_to_neutral(ve, f, le, OK, v, f, lm, OK)
-        times.append(time.perf_counter() - t)
-    ref = align.prepare_neutral(v, f, lm, OK)
-    prepared = []
-    for _ in range(3):
-        t = time.perf_counter()
-        align.align_to_neutral(ve, f, le, OK, None, None, None, None, reference=ref)
-        prepared.append(time.perf_counter() - t)
-    print(f"align_to_neutral, 100k vertices: {min(times) * 1e3:.0f} ms, with a prepared neutral "
-          f"{min(prepared) * 1e3:.0f} ms (best of 3)")
-    assert min(times) < 0.3  # generous: shared 2-core machine

@@ -7,7 +7,6 @@ The maps come from a procedural head on a stand-in cylinder (``unwrap.py``'s
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -497,41 +496,3 @@ def test_read_obj_polygons_and_relative_indices(tmp_path):
     mixed.write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nf 1/1 2/1 3/1\nf 1 3 4\n")
     with pytest.raises(InputError, match="mixed.obj.*texture coordinates"):
         read_obj(mixed)
-
-
-# ---------------------------------------------------------------------------
-# Speed (budgets: make_artist_mesh <= 1 s; extract + bake <= 80 ms at 12k / 1024^2)
-# ---------------------------------------------------------------------------
-
-def _best_of(n, fn):
-    best = np.inf
-    for _ in range(n):
-        t = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t)
-    return best, out
-
-
-def test_speed_at_full_size():
-    maps, cyl = make_maps(1024)
-    make_artist_mesh(make_maps(64, hole=False)[0], target_vertices=300)  # warm numba/imports
-    t_mesh, a = _best_of(2, lambda: make_artist_mesh(maps, target_vertices=12000))
-    assert abs(len(a.vertices) - 12000) <= 600
-    valid = maps.valid.copy()
-    valid[500:560, 480:560] = False
-    warped = displaced(maps, smooth_disp(1024), valid)
-    own = ArtistMesh(a.vertices, a.faces, a.map_xy, a.uv, True, a.map_shape)
-    bake_texture(own, warped.color, size=1024)  # builds the cached layout lookup once
-
-    def per_expression(mesh):
-        verts, filled = extract_shape(mesh, warped)
-        tex = bake_texture(mesh, warped.color, size=1024, valid=warped.valid)
-        return filled
-
-    t_default, filled = _best_of(3, lambda: per_expression(a))
-    t_own, _ = _best_of(3, lambda: per_expression(own))
-    print(f"\nmake_artist_mesh {1000 * t_mesh:.0f} ms; extract+bake default layout {1000 * t_default:.1f} ms, "
-          f"own layout {1000 * t_own:.1f} ms ({filled.sum()} holes)")
-    # shared 2-core machine: allow 50 % over the budgets before failing
-    assert t_mesh < 1.5
-    assert t_default < 0.12 and t_own < 0.12

@@ -213,4 +213,3 @@ def test_retargeting_a_video_of_the_rig_itself(photo_dir, tmp_path):
     assert mae < 0.3
     corr = [np.corrcoef(res.weights[:, k], truth[:, k])[0, 1] for k in obs]
     assert np.median(corr) > 0.6
-    assert res.fps > 10  # real-time figure: benchmarks/bench_puppet.py (this core may be shared)

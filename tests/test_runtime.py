@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import time
 
 import numpy as np
 import pytest
@@ -110,7 +109,8 @@ def test_load_errors_name_the_file(rig_dir, tmp_path):
         lite.texture({})
 
 
-def test_evaluate_50_shapes_15k_vertices_is_fast():
+def test_evaluate_50_shapes_15k_vertices_matches_the_formula():
+    """Equation 1 on a real-sized rig (its speed is measured by benchmarks/bench_runtime.py)."""
     k, v = 50, 15000
     rng = np.random.default_rng(1)
     neutral = rng.normal(size=(v, 3)).astype(np.float32)
@@ -120,11 +120,6 @@ def test_evaluate_50_shapes_15k_vertices_is_fast():
               neutral_texture=np.zeros((1, 1, 3), np.float32), textures=np.zeros((k, 1, 1, 3), np.float32))
     w = rng.uniform(size=k).astype(np.float32)
     out = np.empty((v, 3), np.float32)
-    big.evaluate(w, out=out)
-    times = []
-    for _ in range(200):
-        t = time.perf_counter()
-        big.evaluate(w, out=out)
-        times.append(time.perf_counter() - t)
-    # the benchmark reports the real figure; here only a bound that a shared CI core keeps
-    assert np.percentile(times, 25) < 3e-3
+    got = big.evaluate(w, out=out)
+    expected = neutral + np.einsum("k,kvc->vc", w.astype(np.float64), (big.shapes - neutral).astype(np.float64))
+    assert np.abs(got - expected).max() < 1e-4

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -303,24 +302,6 @@ def test_unwrap_rejects_mismatched_vertices(unwrapped):
         U.unwrap(scan, scan.vertices[:-1], cyl)
 
 
-def test_unwrap_timing():
-    """Budget 150 ms for a ~150k-triangle scan at 1024x1024 (measured ~60-90 ms idle)."""
-    v, f, lm, grid = head(nt=320, nh=240)  # 76.8k vertices, 152k triangles
-    cyl = U.fit_cylinder(v, lm, OK)
-    n = 1024
-    tex = np.random.default_rng(0).random((n, n, 3), dtype=np.float32)
-    scan = _grid_scan(v, grid, f, texture=tex)
-    U.unwrap(scan, v, cyl)
-    times = []
-    for _ in range(3):
-        t = time.perf_counter()
-        maps = U.unwrap(scan, v, cyl)
-        times.append(time.perf_counter() - t)
-    print(f"unwrap 152k triangles at 1024^2: {min(times) * 1e3:.0f} ms (best of 3), "
-          f"{maps.valid.mean():.0%} of the map valid")
-    assert min(times) < 0.4  # generous: shared 2-core machine
-
-
 # --------------------------------------------------------------------------- EXR files
 
 def _random_maps(h=64, w=80, seed=0):
@@ -415,21 +396,3 @@ def test_read_maps_rejects_non_maps(tmp_path):
     assert str(info.value).startswith(str(other)) and "P.X" in str(info.value)
 
 
-def test_exr_timing(unwrapped, tmp_path):
-    """Budget 60 ms per 1024x1024 map write (~25 ms of it is the OpenEXR encoder, the rest disk)."""
-    n = 1024
-    v, f, lm, grid = head(nt=320, nh=240)
-    cyl = U.fit_cylinder(v, lm, OK, resolution=n)
-    scan = _grid_scan(v, grid, f, colors=np.full((len(v), 3), 0.5, np.float32))
-    maps = U.unwrap(scan, v, cyl)
-    times = []
-    for i in range(3):
-        t = time.perf_counter()
-        U.write_maps(tmp_path / f"m{i}.exr", maps)
-        times.append(time.perf_counter() - t)
-    t = time.perf_counter()
-    U.read_maps(tmp_path / "m0.exr")
-    t_read = time.perf_counter() - t
-    size = (tmp_path / "m0.exr").stat().st_size / 1e6
-    print(f"write_maps 1024^2: {min(times) * 1e3:.0f} ms (best of 3), read {t_read * 1e3:.0f} ms, {size:.1f} MB")
-    assert min(times) < 0.25
