@@ -30,3 +30,16 @@ def _require(path: Path, what: str) -> Path:
 def ict_dir() -> Path:
     """Folder of the ICT-FaceKit model (``ict_facekit.npz``)."""
     return _require(ICT_DIR / "ict_facekit.npz", "ICT-FaceKit data").parent
+
+
+def require_module(name: str):
+    """Import an optional test dependency; skip without it, but fail under CI=true."""
+    import importlib
+
+    try:
+        return importlib.import_module(name)
+    except ImportError:
+        message = f"{name} is not installed (pip install -e '.[test]')"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(f"CI=true but {message}", pytrace=False)
+        pytest.skip(message)

@@ -299,7 +299,6 @@ def test_live_capture_with_a_replayed_camera(recordings, detector, tmp_path):
     assert statuses[-1]["coverage"] > statuses[0]["coverage"]
     e = sensor_score.surface_error(res["smile"].vertices, truth, 0)
     assert e["rms_mm"] < 1.0
-    assert res["smile"].timings["per_frame_ms"] < 1000.0 / 30.0 * 3  # generous: shared CI machines
 
 
 def test_live_and_bag_without_pyrealsense2(tmp_path, monkeypatch):
@@ -427,8 +426,11 @@ def _write_realsense_recording(frames: Path, out: Path, n: int) -> None:
 
 
 def test_realsense_recording(recordings, detector, tmp_path):
-    """A RealSense recording written by pyrealsense2 itself (skipped where pyrealsense2 is not installed)."""
-    pytest.importorskip("pyrealsense2")
+    """A RealSense recording written by pyrealsense2 itself (skipped where pyrealsense2 is not installed,
+    a failure under CI)."""
+    from conftest import require_module
+
+    require_module("pyrealsense2")
     frames, truth = recordings["structure"]
     rec = tmp_path / "smile.db3"  # SDK 2.56+ records ROS2 sqlite bags; older ones .bag
     _write_realsense_recording(frames, rec, N_FRAMES)

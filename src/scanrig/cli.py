@@ -17,6 +17,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from .capture_cli import capture_command
 from .errors import ScanrigError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
@@ -89,18 +90,29 @@ def synth(
     unit: Annotated[str, typer.Option(help="Unit of the written scans: mm, cm or m.")] = "mm",
     lighting: Annotated[bool, typer.Option(help="Bake a fixed light into the textures (shading varies with pose).")] = False,
     ict_dir: Annotated[Path | None, typer.Option(help="ICT-FaceKit folder (default $SCANRIG_ICT_DIR or ../shared/data/ict-facekit).")] = None,
+    frames: Annotated[bool, typer.Option("--frames", help="Also write raw RGB-D frames per expression (OUT_DIR/frames/<name>/, the `scanrig capture` input).")] = False,
+    n_frames: Annotated[int, typer.Option(help="Frames per expression with --frames.")] = 300,
 ) -> None:
-    """Make a virtual subject's expression scans with exact ground truth."""
+    """Make a virtual subject's expression scans (and optionally raw RGB-D frames) with exact ground truth."""
     from .synth import synthesize
+    from .synth.sensor import write_session
 
     names = [e.strip() for e in expressions.split(",") if e.strip()] if expressions else None
+    raw_sensors = ("kinect1", "realsense", "structure")
+    if frames and sensor not in raw_sensors:
+        _fail(ScanrigError(f"--frames simulates an RGB-D sensor: choose --sensor from {', '.join(raw_sensors)}"))
     try:
         with _progress("synth") as progress:
             result = synthesize(out_dir, subject=subject, expressions=names, sensor=sensor, seed=seed, unit=unit,
                                 lighting=lighting, ict_dir=ict_dir, progress=progress)
+        if frames:
+            with _progress("frames") as progress:
+                write_session(out_dir / "frames", subject=subject, expressions=result.expressions, sensor=sensor,
+                              seed=seed, n_frames=n_frames, ict_dir=ict_dir, progress=progress)
     except ScanrigError as exc:
         _fail(exc)
-    console.print(f"synth: {len(result.expressions)} scans of the {subject} subject ({sensor}) in {out_dir}")
+    console.print(f"synth: {len(result.expressions)} scans of the {subject} subject ({sensor}) in {out_dir}"
+                  + (f", raw frames in {out_dir / 'frames'}" if frames else ""))
 
 
 @app.command()
@@ -120,6 +132,9 @@ def bench(
     print(json.dumps(summary.get("verdict", {}), indent=2))
     if not summary.get("passed", True):
         raise typer.Exit(1)
+
+
+app.command("capture")(capture_command)
 
 
 @app.command("view")

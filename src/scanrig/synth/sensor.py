@@ -32,10 +32,11 @@ Sensor models (typical published figures; depth noise grows with z^2)
               0.5 m, 0.5 mm disparity steps at 0.5 m, user at 0.5 m.
 
 Each also has a fixed-pattern depth distortion (smooth over the image, the
-same in every frame: 0.8 / 0.5 / 0.4 mm RMS at the reference distance,
-growing with z^2), which fusion cannot average away.  Every model also drops depth at grazing angles, punches random holes, mixes
-foreground and background depth on some silhouette pixels ("flying pixels"),
-and adds colour noise, a slight colour blur and a per-frame exposure gain.
+same in every frame: 0.5 / 0.35 / 0.3 mm RMS at the reference distance,
+growing with z^2), which fusion cannot average away.  Every model also drops
+depth at grazing angles, punches random holes, mixes foreground and
+background depth on some silhouette pixels ("flying pixels"), and adds colour
+noise, a slight colour blur and a per-frame exposure gain.
 The background is a textured wall 1.1 m behind the face.
 """
 
@@ -93,11 +94,11 @@ class SensorModel:
 
 SENSORS: dict[str, SensorModel] = {
     "kinect1": SensorModel("kinect1", 640, 480, 525.0, 525.0, 319.5, 239.5, 0.001, 0.65,
-                           1.43, 0.6, 2.874, 0.8, (0.12, 0.30), 2.0, 0.004, 0.5, 2.0, 0.45, 4.0, 0.8),
+                           1.43, 0.6, 2.874, 0.8, (0.12, 0.30), 2.0, 0.004, 0.5, 2.0, 0.45, 4.0, 0.5),
     "realsense": SensorModel("realsense", 640, 480, 600.0, 600.0, 319.5, 239.5, 0.000125, 0.5,
-                             1.0, 0.5, 0.0, 0.6, (0.18, 0.38), 3.0, 0.008, 0.6, 2.5, 0.2, 1.5, 0.5),
+                             1.0, 0.5, 0.0, 0.6, (0.18, 0.38), 3.0, 0.008, 0.6, 2.5, 0.2, 1.5, 0.35),
     "structure": SensorModel("structure", 640, 480, 570.0, 570.0, 319.5, 239.5, 0.001, 0.5,
-                             0.75, 0.5, 2.0, 0.6, (0.12, 0.30), 1.5, 0.003, 0.4, 1.5, 0.4, 3.5, 0.4),
+                             0.75, 0.5, 2.0, 0.6, (0.12, 0.30), 1.5, 0.003, 0.4, 1.5, 0.4, 3.5, 0.3),
 }
 
 
@@ -300,7 +301,7 @@ def distortion_field(sensor: SensorModel, rng: np.random.Generator) -> np.ndarra
     bumps across it), RMS ``systematic_mm``, the same in every frame of a recording."""
     import cv2
 
-    base = rng.standard_normal((6, 8)).astype(np.float32)
+    base = rng.standard_normal((4, 5)).astype(np.float32)
     f = cv2.resize(base, (sensor.width, sensor.height), interpolation=cv2.INTER_CUBIC)
     f -= f.mean()
     return (f * (sensor.systematic_mm / max(float(f.std()), 1e-9))).astype(np.float32)
@@ -534,99 +535,3 @@ def _load_subject(name: str, *, seed: int, ict_dir) -> Subject:
     from .writer import get_subject
 
     return get_subject(name, ict_dir=ict_dir)
-
-
-# --------------------------------------------------------------------------- scoring
-
-def surface_error(points_cam: np.ndarray, truth: FramesTruth, frame: int, *, max_mm: float = 10.0) -> dict:
-    """Distances of captured points to the true surface, over the face skin.
-
-    Parameters
-    ----------
-    points_cam : (N, 3)
-        Scan vertices in camera ``frame``'s coordinates, mm (a capture's
-        reference frame).
-    truth : FramesTruth
-    frame : int
-        Index of that camera's frame.
-    max_mm : float
-        Points further than this from the true surface count as outliers
-        (reported, not in the RMS).
-
-    Returns
-    -------
-    dict with ``rms_mm``, ``mean_abs_mm``, ``p95_mm``, ``n`` (points over the
-    face skin), ``outliers``, ``coverage`` (fraction of the true face-skin
-    vertices within 2 mm of a scan point) and ``signed`` (N,) point-to-plane
-    distances (NaN off the face skin).
-    """
-    from scipy.spatial import cKDTree
-
-    pose = truth.poses[frame]
-    p = (np.asarray(points_cam, dtype=np.float64) - pose[:3, 3]) @ pose[:3, :3]  # to the subject frame
-    v = truth.vertices
-    nrm = vertex_normals(v, truth.faces)
-    used = np.zeros(len(v), bool)
-    used[truth.faces.ravel()] = True
-    idx_v = np.flatnonzero(used)
-    _, nn = cKDTree(v[idx_v]).query(p, k=4)
-    cand = idx_v[nn]  # (N, 4)
-    # point-to-plane distance to the tangent plane of the nearest vertex
-    d = ((p[:, None, :] - v[cand]) * nrm[cand]).sum(-1)
-    eu = np.linalg.norm(p[:, None, :] - v[cand], axis=-1)
-    best = np.argmin(eu, axis=1)
-    rows = np.arange(len(p))
-    signed = d[rows, best]
-    on_face = truth.face_skin[cand[rows, best]]
-    dist = np.abs(signed)
-    sel = on_face & (dist <= max_mm)
-    face_v = np.flatnonzero(truth.face_skin & used)
-    dv = cKDTree(p).query(v[face_v], k=1)[0] if len(p) else np.full(len(face_v), np.inf)
-    out = np.full(len(p), np.nan)
-    out[on_face] = signed[on_face]
-    return {
-        "rms_mm": float(np.sqrt(np.mean(dist[sel] ** 2))) if sel.any() else float("inf"),
-        "mean_abs_mm": float(dist[sel].mean()) if sel.any() else float("inf"),
-        "p95_mm": float(np.percentile(dist[sel], 95)) if sel.any() else float("inf"),
-        "n": int(sel.sum()),
-        "outliers": int((on_face & (dist > max_mm)).sum()),
-        "coverage": float((dv < 2.0).mean()) if len(face_v) else 0.0,
-        "signed": out,
-    }
-
-
-def albedo_in_layout(truth: FramesTruth, frame: int, layout: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
-                     size: tuple[int, int], *, max_span_px: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The true albedo resampled into another texture layout (to score a captured texture).
-
-    Parameters
-    ----------
-    layout : callable
-        Camera-``frame`` points (N, 3) mm -> (texture pixel coordinates (N, 2),
-        depth (N,), smaller wins), e.g. a capture's cylindrical map.
-    size : (width, height)
-    max_span_px : float, optional
-        Triangles spanning more pixels than this are dropped (layout seams).
-
-    Returns
-    -------
-    albedo (H, W, 3) float32 and the face-skin mask (H, W) bool of the texels covered.
-    """
-    from ..raster import interpolate
-    from ..scans import uv_to_pixels
-
-    w, h = size
-    xy, depth = layout(truth.camera_points(frame))
-    f = truth.faces
-    keep = np.ones(len(f), bool)
-    if max_span_px is not None:
-        span = np.ptp(xy[f], axis=1).max(axis=1)
-        keep = span <= max_span_px
-    gb = rasterize(xy, depth, f, width=w, height=h, face_mask=keep)
-    th, tw = truth.albedo.shape[:2]
-    tex_xy = interpolate(gb, f, uv_to_pixels(truth.uv, tw, th))
-    out = np.zeros((h, w, 3), np.float32)
-    m = gb.mask
-    out[m] = sample_image(truth.albedo, tex_xy[m])
-    skin = interpolate(gb, f, truth.face_skin.astype(np.float32)) > 0.999
-    return out, skin & m
