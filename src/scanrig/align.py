@@ -21,6 +21,13 @@ regions of each face"):
    little upper face scanned (:data:`MIN_COVERAGE`), too little of it lying
    on the neutral's after ICP (inlier fraction), the residual too large, or
    the rigid landmarks disagreeing with the neutral's after ICP.
+4. **Correction after stage 5** (:func:`scanrig.align_refine.refine_with_correspondence`): the
+   forehead is nearly a sphere, so point-to-plane ICP cannot see rotations
+   about its centre, and a scan's slowly varying depth error drags it along
+   them (~1 deg, ~1 mm).  The texture correspondence pins every skin point
+   in all directions; a robust fit of the neutral/expression point pairs
+   over the upper face, nose and cheekbones gives the corrective motion,
+   applied to the warped maps (:func:`scanrig.align_refine.transform_maps`).
 
 Why not ``small_gicp.align``?  Its Python binding exposes no robust kernel and
 its PLANE_ICP stops early at the default rotation epsilon (see the toolchain

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import align, correspond, extract, landmarks, masks, results, unwrap
+from . import align, align_refine, correspond, extract, landmarks, masks, results, unwrap
 from .cache import Cache, digest_files, make_key, scan_inputs
 from .errors import InputError
 from .results import ExpressionResult, NeutralStage
@@ -160,13 +160,16 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
     reference = align.prepare_neutral(neutral_stage.maps.position[neutral_stage.maps.valid], None,
                                       neutral_stage.landmarks_mm, neutral_stage.landmarks_valid,
                                       path=paths[opts.neutral])
+    regions = align_refine.correspondence_regions(neutral_stage.maps, neutral_stage.landmarks_mm,
+                                           neutral_stage.landmarks_valid)
     by_name: dict[str, ExpressionResult] = {}
     for n, entry in cached_expr.items():
         by_name[n] = results.expression_from_cache(n, entry)
     todo = [n for n in names if n not in by_name]
 
     def work(name: str) -> ExpressionResult:
-        res = _process_expression(scans[name], neutral_stage, reference, edits[name], opts, detector)
+        res = _process_expression(scans[name], neutral_stage, reference, edits[name], opts, detector,
+                                  regions=regions)
         scans.pop(name, None)  # free the scan's memory early
         return res
 
@@ -286,7 +289,8 @@ def _process_neutral(scan: Scan, opts: BuildOptions, detector) -> NeutralStage:
 
 
 def _process_expression(scan: Scan, neutral: NeutralStage, reference: align.NeutralReference, edits,
-                        opts: BuildOptions, detector) -> ExpressionResult:
+                        opts: BuildOptions, detector,
+                        regions: tuple[np.ndarray, np.ndarray] | None = None) -> ExpressionResult:
     timings = {}
     t = time.perf_counter()
     lm = _detect(scan, detector)
@@ -314,6 +318,15 @@ def _process_expression(scan: Scan, neutral: NeutralStage, reference: align.Neut
                                  method=opts.correspondence)
     timings["correspond_s"] = time.perf_counter() - t
 
+    # rigid refinement from the texture correspondence (ICP on the forehead is blind to yaw, roll, slide)
+    t = time.perf_counter()
+    if regions is None:
+        regions = align_refine.correspondence_regions(neutral.maps, neutral.landmarks_mm, neutral.landmarks_valid)
+    delta, refine = align_refine.refine_with_correspondence(neutral.maps, corr.warped, regions[0], depth_region=regions[1],
+                                                     confidence=corr.confidence, cylinder=cyl)
+    corr.warped = align_refine.transform_maps(delta, corr.warped)  # the alignment is now delta @ alignment.matrix
+    timings["refine_s"] = time.perf_counter() - t
+
     t = time.perf_counter()
     shape_mm, filled = extract.extract_shape(neutral.artist, corr.warped)
     texture = extract.bake_texture(neutral.artist, corr.warped.color, size=opts.texture_size or opts.resolution,
@@ -331,6 +344,10 @@ def _process_expression(scan: Scan, neutral: NeutralStage, reference: align.Neut
         "landmarks_found": int(lm.valid.sum()),
         "alignment_residual_mm": float(alignment.residual_mm),
         "alignment_landmark_rms_mm": float(alignment.landmark_rms_mm),
+        "alignment_refined": bool(refine["applied"]),
+        "alignment_correction_mm": float(refine["correction_mm"]),
+        "alignment_correction_deg": float(refine["rotation_deg"]),
+        "alignment_static_fraction": float(refine["inlier_fraction"]),
         "landmark_residual_px": float(corr.landmark_residual_px),
         "landmark_residual_mm": float(corr.landmark_residual_px * mm_per_px),
         "flow_confidence": float(conf.mean()) if conf.size else 0.0,
