@@ -44,6 +44,8 @@ from .obj_io import read_obj
 __all__ = [
     "ArtistMesh",
     "bake_texture",
+    "fill_from_neutral",
+    "distrust_rims",
     "extract_shape",
     "face_region",
     "fill_invalid",
@@ -216,6 +218,74 @@ def fill_invalid(image: np.ndarray, valid: np.ndarray) -> np.ndarray:
     nearest = _fill_lookup(valid)
     flat = np.asarray(image, dtype=np.float32).reshape(h * w, -1)
     return flat[nearest].reshape(image.shape)
+
+
+def distrust_rims(valid: np.ndarray, *, min_area_px: float = 20000.0, rim_px: float = 16.0) -> np.ndarray:
+    """``valid`` without a band around its large holes.
+
+    Near the border of a large region the expression never showed the
+    neutral's skin in (outside the scan's coverage, the open mouth), the
+    optical flow is extrapolated, not measured, and the warped positions it
+    reads there slide by millimetres although the flow's confidence looks
+    fine.  Dropping a band of ``rim_px`` pixels around holes larger than
+    ``min_area_px`` lets :func:`extract_shape` fill those vertices from the
+    trusted displacement further in (measured on the virtual subject's jaw
+    open: p95 error 3.0 -> 1.1 mm).  Both sizes are for a 1024-pixel map and
+    scale with its width; small holes (scan noise, a lash) keep their rims.
+
+    Parameters
+    ----------
+    valid : (H, W) bool
+
+    Returns
+    -------
+    (H, W) bool
+    """
+    import cv2
+
+    scale = valid.shape[1] / 1024.0
+    invalid = (~valid).astype(np.uint8)
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(invalid, connectivity=8)
+    large = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= min_area_px * scale * scale)
+    big = np.isin(labels, large) & (invalid > 0)
+    r = max(1, int(round(rim_px * scale)))
+    rim = cv2.dilate(big.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+    return valid & ~rim.astype(bool)
+
+
+def fill_from_neutral(color: np.ndarray, valid: np.ndarray, neutral_color: np.ndarray,
+                      neutral_valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """An expression's warped colour map with its holes filled from the neutral.
+
+    Where the expression has no trusted data for a neutral pixel (a hole in
+    the scan, skin hidden by the expression, an untrusted correspondence), the
+    best estimate of that skin point's colour is the neutral's, corrected by
+    the smooth colour offset between the two scans around the hole (exposure
+    and white balance differ between captures), so the fill leaves no seam.
+
+    Parameters
+    ----------
+    color : (H, W, 3) float32
+        Warped expression colour, neutral UV.
+    valid : (H, W) bool
+        Where ``color`` is trusted.
+    neutral_color : (H, W, 3) float32
+    neutral_valid : (H, W) bool
+
+    Returns
+    -------
+    color : (H, W, 3) float32
+        ``color`` where valid, neutral + smooth offset elsewhere.
+    valid : (H, W) bool
+        ``valid | neutral_valid``: where the result holds data.
+    """
+    from .flow import push_pull
+
+    both = valid & neutral_valid
+    offset = np.where(both[..., None], color - neutral_color, 0.0).astype(np.float32)
+    offset = push_pull(offset, both.astype(np.float32))
+    filled = np.where(valid[..., None], color, neutral_color + offset)
+    return np.clip(filled, 0.0, 1.0).astype(np.float32), valid | neutral_valid
 
 
 def bake_texture(artist: ArtistMesh, color_map: np.ndarray, *, size: int = 1024,

@@ -6,7 +6,7 @@ texture and discards the shading of indoor captures; :func:`dense_flow` wraps
 OpenCV's DIS.  One refinement pass (``_flow_pass``) flows from the neutral to
 the pre-warped expression, rates every pixel (forward-backward consistency
 times photometric agreement), replaces untrusted flow by a smooth multi-scale
-fill from trusted neighbours (``_push_pull``) and composes the result with the
+fill from trusted neighbours (``push_pull``) and composes the result with the
 pre-warp.
 
 Convention
@@ -260,7 +260,7 @@ def flow_image(maps: FaceMaps, *, sigma: float | None = None, dark: float = 0.35
 # --------------------------------------------------------------------------- flow
 
 
-def _push_pull(values: np.ndarray, weight: np.ndarray) -> np.ndarray:
+def push_pull(values: np.ndarray, weight: np.ndarray) -> np.ndarray:
     """Fill ``values`` (H, W, C) where ``weight`` (H, W, in [0, 1]) is low, smoothly.
 
     Multi-scale normalised convolution ("push-pull"): weighted averages are
@@ -272,7 +272,7 @@ def _push_pull(values: np.ndarray, weight: np.ndarray) -> np.ndarray:
     k = _kernels()
     values = np.ascontiguousarray(values, dtype=np.float32)
     if values.ndim == 2:
-        return _push_pull(values[..., None], weight)[..., 0]
+        return push_pull(values[..., None], weight)[..., 0]
     wt = np.ascontiguousarray(weight, dtype=np.float32)
     p = np.empty_like(values)
     k.premultiply(values, wt, p)
@@ -334,7 +334,7 @@ def dense_flow(source_img, target_img, *, mask=None, finest_scale: int = 1, patc
     dis.setUseSpatialPropagation(True)
     flow = dis.calc(tgt, src, None)
     if mask is not None:
-        flow = _push_pull(flow, np.asarray(mask, dtype=np.float32))
+        flow = push_pull(flow, np.asarray(mask, dtype=np.float32))
     return flow
 
 
@@ -392,7 +392,7 @@ def _flow_pass(src_img, tgt_img, src_ok, tgt_ok, xy, xy_disp, *, finest_scale, p
     lap("confidence" + suffix)
 
     # replace untrusted flow by a smooth fill from trusted neighbours; pins keep zero flow
-    flow = _push_pull(fwd, blend)
+    flow = push_pull(fwd, blend)
     reach = int(math.ceil(4 * dot_radius))
     for tx, ty in pins:
         x0, x1 = max(int(tx) - reach, 0), min(int(tx) + reach + 1, w)

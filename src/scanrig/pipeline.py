@@ -16,6 +16,7 @@ when the neutral or a parameter changes).
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections.abc import Callable
@@ -328,9 +329,12 @@ def _process_expression(scan: Scan, neutral: NeutralStage, reference: align.Neut
     timings["refine_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    shape_mm, filled = extract.extract_shape(neutral.artist, corr.warped)
-    texture = extract.bake_texture(neutral.artist, corr.warped.color, size=opts.texture_size or opts.resolution,
-                                   valid=corr.warped.valid)
+    trusted = dataclasses.replace(corr.warped, valid=extract.distrust_rims(corr.warped.valid))
+    shape_mm, filled = extract.extract_shape(neutral.artist, trusted)
+    color, color_valid = extract.fill_from_neutral(corr.warped.color, corr.warped.valid, neutral.maps.color,
+                                                   neutral.maps.valid)
+    texture = extract.bake_texture(neutral.artist, color, size=opts.texture_size or opts.resolution,
+                                   valid=color_valid)
     timings["extract_s"] = time.perf_counter() - t
 
     region = neutral.region & corr.warped.valid & neutral.maps.valid
