@@ -496,3 +496,30 @@ def test_read_obj_polygons_and_relative_indices(tmp_path):
     mixed.write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nf 1/1 2/1 3/1\nf 1 3 4\n")
     with pytest.raises(InputError, match="mixed.obj.*texture coordinates"):
         read_obj(mixed)
+
+
+def test_distrust_rims_drops_a_band_around_large_holes_only():
+    from scanrig.extract import distrust_rims
+
+    valid = np.ones((1024, 1024), bool)
+    valid[:, :200] = False  # outside the scan's coverage: a large hole
+    valid[600:604, 600:604] = False  # a speck of noise
+    out = distrust_rims(valid)
+    assert not out[:, :216].any() and out[:, 217:].any()  # 16 px band beside the large hole
+    assert out[598, 598] and out[606, 606]  # the speck keeps its rim
+    assert not (out & ~valid).any()
+
+
+def test_fill_from_neutral_continues_the_colour_offset_smoothly():
+    from scanrig.extract import fill_from_neutral
+
+    rng = np.random.default_rng(0)
+    neutral = rng.uniform(0.2, 0.8, (128, 128, 3)).astype(np.float32)
+    expr = np.clip(neutral + 0.05, 0, 1)  # a brighter capture of the same skin
+    valid = np.ones((128, 128), bool)
+    valid[40:80, 40:80] = False
+    filled, ok = fill_from_neutral(expr, valid, neutral, np.ones_like(valid))
+    assert ok.all()
+    assert np.array_equal(filled[valid], expr[valid])
+    # inside the hole: the neutral's texture, shifted by the offset seen around it
+    assert np.abs(filled[~valid] - (neutral[~valid] + 0.05)).max() < 1e-3
