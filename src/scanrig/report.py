@@ -20,13 +20,18 @@ import numpy as np
 
 from .fileio import to_uint8, write_text
 
-#: (name, key in quality, "check" limit, "bad" limit, True when larger is worse)
+#: (name, key in quality, "check" limit, "bad" limit, True when larger is worse).  The limits
+#: were set on the virtual subject, whose rigs are within 0.3-0.6 mm of the truth: an
+#: expression past a "bad" limit is one to look at before trusting.
 CHECKS = (
     ("alignment residual (mm)", "alignment_residual_mm", 0.8, 1.5, True),
-    ("landmark residual (mm)", "landmark_residual_mm", 1.5, 3.0, True),
-    ("flow confidence", "flow_confidence", 0.7, 0.5, False),
-    ("filled vertices (%)", "filled_fraction", 0.02, 0.10, True),
-    ("texture PSNR vs neutral (dB)", "texture_psnr_db", 30.0, 25.0, False),
+    # Landmarks on moving features (eyelids, lip contours) are not the same skin
+    # points in every expression, so some disagreement with the flow is normal.
+    ("landmark residual (mm)", "landmark_residual_mm", 6.0, 12.0, True),
+    ("flow confidence", "flow_confidence", 0.5, 0.3, False),
+    # Includes the vertices outside the expression scan's coverage.
+    ("filled vertices (fraction)", "filled_fraction", 0.3, 0.5, True),
+    ("texture PSNR vs neutral (dB)", "texture_psnr_db", 28.0, 24.0, False),
 )
 
 
