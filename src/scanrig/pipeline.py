@@ -337,7 +337,7 @@ def _process_expression(scan: Scan, neutral: NeutralStage, reference: align.Neut
                                    valid=color_valid)
     timings["extract_s"] = time.perf_counter() - t
 
-    region = neutral.region & corr.warped.valid & neutral.maps.valid
+    region = neutral.region & trusted.valid & neutral.maps.valid
     disp = np.full(region.shape, np.nan, np.float32)
     disp[region] = np.linalg.norm(corr.warped.position[region] - neutral.maps.position[region], axis=1)
     mm_per_px = _mm_per_pixel(neutral)

@@ -124,7 +124,7 @@ section{{border-top:2px solid #ddd;margin-top:1em}} .st{{padding:0 6px;border-ra
 <h1>scanrig rig report</h1>
 <p>{len(rig.neutral)} vertices, {len(rig.faces)} triangles, {len(results)} expressions; unit {html.escape(rig.unit)}
 ({rig.mm_per_unit:g} mm per unit); maps {meta.get("resolution")}&times;{meta.get("resolution")};
-loading {timings.get("load_s", 0):.2f} s; median per expression (s): {html.escape(str(timings.get("median_per_expression_s", {})))}.</p>
+{_timing_text(timings)}</p>
 <table><tr><th>expression</th><th>status</th><th>alignment residual (mm)</th><th>landmark residual (mm)</th>
 <th>flow confidence</th><th>filled vertices</th><th>texture PSNR (dB)</th><th>max displacement (mm)</th><th>why</th></tr>
 {''.join(rows)}</table>
@@ -132,6 +132,14 @@ loading {timings.get("load_s", 0):.2f} s; median per expression (s): {html.escap
 </body></html>
 """
     write_text(path, page)
+
+
+def _timing_text(timings: dict) -> str:
+    medians = timings.get("median_per_expression_s") or {}
+    if not medians:
+        return "every expression was served from the cache (unchanged scans and parameters)."
+    stages = ", ".join(f"{html.escape(k.removesuffix('_s'))} {v:.3f}" for k, v in medians.items())
+    return f"loading {timings.get('load_s', 0):.2f} s; median seconds per expression: {stages}."
 
 
 def _fmt(v) -> str:
