@@ -386,3 +386,53 @@ def test_rigid_misalignment_is_separated(subject):
     assert e["error_mm"]["mean"] > 0.5
     assert e["error_after_rigid_mm"]["max"] < 1e-3
     assert rigid_part(np.zeros((10, 3)), np.zeros((10, 3)), np.zeros(10)) == {}  # too few static points
+
+
+# --------------------------------------------------------------------------- verdict and report
+
+def _fake_subject_result(score, peer_score, *, per_expr_s=0.5, wall=20.0, rss=900.0, n_cold=12):
+    run = {"build_s": 18.0, "process_s": wall, "peak_rss_mb": rss, "jobs": 1, "expressions": list(score["expressions"]),
+           "timings": {"load_s": 1.0, "total_s": 18.5, "neutral": {"landmarks_s": 1.0},
+                       "per_expression": {n: {"landmarks_s": per_expr_s / 5, "align_s": per_expr_s / 5,
+                                              "unwrap_s": per_expr_s / 5, "correspond_s": per_expr_s / 5,
+                                              "extract_s": per_expr_s / 5} for n in score["expressions"]}}}
+    from scanrig.bench.run import timing_summary
+
+    return {"resolution": 1024, "synth_s": 5.0, "score": score, "peer_score": peer_score,
+            "cold": {**run, "expressions": [f"e{i}" for i in range(n_cold)], "jobs": 2},
+            "timing": timing_summary([run, run]), "peer_timing": {"wall_s": 30.0, "workers": 2, "median_s": {}},
+            "ablations": {"flow": {"error": "not run"}}, "phase_s": {"synth": 5.0}}
+
+
+def test_verdict_and_markdown(subject):
+    from scanrig.bench.run import accuracy_check, machine_info, markdown, verdict
+
+    neutral, shapes, _ = gt_rig(subject, seed=5)
+    good = score_rig(neutral, shapes, subject["dir"])
+    flat = score_rig(neutral, {k: neutral for k in shapes}, subject["dir"])
+    acc = accuracy_check(good, mean_mm=1.0, p95_mm=3.0, min_expressions=2, required=("bulge", "slide"))
+    assert acc["pass"] and acc["within"] == ["bulge", "slide"]
+    acc = accuracy_check(flat, mean_mm=1.0, p95_mm=3.0, min_expressions=2, required=("bulge", "slide"))
+    assert not acc["pass"]
+    assert not accuracy_check(good, mean_mm=1.0, p95_mm=3.0, min_expressions=2, required=("jawOpen",))["pass"]
+
+    res = {"sub": _fake_subject_result(good, flat)}
+    v = verdict(res, quick=False)
+    by = {k.split(":")[1].split("(")[0].strip(): x for k, x in v.items()}
+    assert not by["accuracy"]["pass"]  # 2 expressions < 8, and jawOpen... are not in the set
+    assert by["better than template fitting"]["pass"]
+    assert by["peak memory of a build"]["pass"]
+    assert by["stages 2-7 per expression"]["pass"]
+    assert by["12-expression rig end to end"]["pass"]
+    slow = verdict({"sub": _fake_subject_result(good, flat, per_expr_s=1.5, wall=40.0, rss=3000.0)}, quick=False)
+    assert [x["pass"] for k, x in slow.items() if "memory" in k or "per expression" in k or "end to end" in k] == [
+        False, False, False]
+    worse = verdict({"sub": _fake_subject_result(flat, good)}, quick=True)
+    assert not [x for k, x in worse.items() if "template" in k][0]["pass"]
+    assert "end to end" not in " ".join(verdict(res, quick=True))  # speed is not asserted in --quick
+
+    report = {"quick": False, "machine": machine_info(), "subjects": res, "verdict": v, "passed": False,
+              "total_s": 1.0}
+    md = markdown(report)
+    assert "| bulge |" in md and "## Verdict" in md and "**FAILED**" in md
+    assert report["machine"]["cores"] >= 1
