@@ -142,25 +142,13 @@ class FramesTruth:
 
 
 def sample_image(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Bilinear lookup of an (H, W, C) float image at pixel coordinates ``xy`` (N, 2), border clamped.
-
-    Like :func:`scanrig.scans.sample_texture`, but for any number of points
-    (``cv2.remap`` maps must be shorter than 32767 rows, so the points are
-    laid out as a (k, 1024) grid).
-    """
-    import cv2
+    """Bilinear lookup of an (H, W, C) or (H, W) image at pixel coordinates ``xy`` (N, 2),
+    border clamped: :func:`scanrig.scans.sample_texture` for a flat list of points."""
+    from ..scans import sample_texture
 
     xy = np.asarray(xy, dtype=np.float32).reshape(-1, 2)
-    n = len(xy)
-    cols = 1024
-    rows = max(1, -(-n // cols))
-    grid = np.zeros((rows * cols, 2), np.float32)
-    grid[:n] = xy
-    grid = grid.reshape(rows, cols, 2)
-    img = np.ascontiguousarray(image, dtype=np.float32)
-    out = cv2.remap(img, grid[..., 0], grid[..., 1], interpolation=cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(rows * cols, -1)[:n]
+    image = np.asarray(image, dtype=np.float32)
+    return sample_texture(image if image.ndim == 3 else image[..., None], xy)
 
 
 def _rotate(r: np.ndarray, p: np.ndarray) -> np.ndarray:
