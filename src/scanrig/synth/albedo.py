@@ -19,9 +19,7 @@ subject's left = image right, y up) to its pixels with a scale and offset.
 from __future__ import annotations
 
 import functools
-import importlib.util
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -46,33 +44,13 @@ def astronaut() -> np.ndarray:
     return img
 
 
-def _predictor_path() -> Path:
-    """Path of dlib's 68-point shape predictor from face_recognition_models.
-
-    ``face_recognition_models.pose_predictor_model_location()`` imports
-    ``pkg_resources``, which setuptools >= 81 no longer ships; fall back to
-    locating the file in the installed package without importing it.
-    """
-    try:
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            import face_recognition_models
-
-        return Path(face_recognition_models.pose_predictor_model_location())
-    except Exception:  # ModuleNotFoundError: pkg_resources
-        spec = importlib.util.find_spec("face_recognition_models")
-        if spec is None or not spec.submodule_search_locations:
-            raise
-        return Path(list(spec.submodule_search_locations)[0]) / "models" / "shape_predictor_68_face_landmarks.dat"
-
-
 @functools.lru_cache(maxsize=1)
 def _dlib_models():
     import dlib
 
-    return dlib.get_frontal_face_detector(), dlib.shape_predictor(str(_predictor_path()))
+    from ..detectors import predictor_model_path
+
+    return dlib.get_frontal_face_detector(), dlib.shape_predictor(str(predictor_model_path()))
 
 
 def detect_landmarks(image: np.ndarray, *, upsample: int = 1) -> np.ndarray | None:
