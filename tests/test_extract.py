@@ -14,7 +14,6 @@ import pytest
 
 from scanrig.errors import InputError
 from scanrig.extract import (
-    ArtistMesh,
     bake_texture,
     extract_shape,
     face_region,

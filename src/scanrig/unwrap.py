@@ -343,9 +343,8 @@ def _exact_kernel():
                         tz = -vloc[i0, 2]
                         u = (tx * px + ty * py + tz * pz) * inv
                         qx = ty * e1z - tz * e1y
-                        qy = tz * e1x - tx * e1z
                         qz = tx * e1y - ty * e1x
-                        v = (dx * qx + dz * qz) * inv
+                        v = (dx * qx + dz * qz) * inv  # the ray is horizontal (dy = 0): no q_y term
                         w1, w2 = u, v
                         w0 = 1.0 - u - v
                     else:
