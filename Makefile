@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.scanrig-installed
 DEMO   := demo
 
-.PHONY: setup demo test bench bench-quick clean
+.PHONY: setup demo test bench bench-quick bench-capture bench-play clean
 
 setup: $(STAMP)
 
@@ -32,6 +32,14 @@ bench: setup
 
 bench-quick: setup
 	$(VENV)/bin/scanrig bench --quick --out bench-results
+
+# The capture stage (300 frames at 640x480, live frame rate) and playback (rig evaluation, puppeteering).
+bench-capture: setup
+	$(PY) benchmarks/bench_capture.py --sensor kinect1 --frames 300 --runs 3
+
+bench-play: setup
+	$(PY) benchmarks/bench_runtime.py
+	$(PY) benchmarks/bench_puppet.py
 
 clean:
 	rm -rf $(DEMO) bench-results .pytest_cache
