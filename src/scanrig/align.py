@@ -358,17 +358,7 @@ def upper_face_mask(vertices: np.ndarray, landmarks: np.ndarray, valid: np.ndarr
     ValueError
         When the landmarks needed (both eyes, some below the nose) are missing.
     """
-    lm = np.asarray(landmarks, dtype=np.float64).reshape(68, 3)
-    ok = _valid(lm, valid)
-    origin, rot, s = landmark_frame(lm, ok)
-    p = (np.asarray(vertices, dtype=np.float64) - origin) @ rot  # (u, v, w) in the face frame
-    q = (lm - origin) @ rot
-    corners = [i for i in (36, 39, 42, 45) if ok[i]] or [i for i in RIGHT_EYE + LEFT_EYE if ok[i]]
-    v_eye = q[corners, 1].mean()
-    outer = [i for i in (36, 45) if ok[i]] or corners
-    inner = [i for i in (39, 42) if ok[i]] or corners
-    w_outer = q[outer, 2].min()
-    w_inner = q[inner, 2].mean()
+    p, q, ok, s, v_eye, w_outer, w_inner = face_coordinates(vertices, landmarks, valid)
     if ok[30]:
         v_tip = q[30, 1] + 0.05 * s
     elif ok[29]:
@@ -383,6 +373,38 @@ def upper_face_mask(vertices: np.ndarray, landmarks: np.ndarray, valid: np.ndarr
     nose = ((np.abs(u) <= 0.15 * s + m) & (v >= v_tip - m) & (v <= v_band + m)
             & (w >= w_inner - 0.02 * s - m))
     return forehead | nose
+
+
+def face_coordinates(vertices: np.ndarray, landmarks: np.ndarray, valid: np.ndarray | None):
+    """Points in the landmarks' face frame, and the eye levels face masks are cut at.
+
+    Returns
+    -------
+    p : (N, 3) float64
+        ``vertices`` as ``(u, v, w)`` in :func:`landmark_frame` (``u`` to the
+        subject's left, ``v`` up, ``w`` out of the face), mm.
+    q : (68, 3) float64
+        The landmarks in the same frame.
+    ok : (68,) bool
+        Usable landmarks.
+    s : float
+        Face scale (outer eye-corner distance), mm.
+    v_eye : float
+        Height of the eye corners.
+    w_outer, w_inner : float
+        Depth of the outer (front-most of them) and inner (mean) eye corners.
+    """
+    lm = np.asarray(landmarks, dtype=np.float64).reshape(68, 3)
+    ok = _valid(lm, valid)
+    origin, rot, s = landmark_frame(lm, ok)
+    # einsum, not matmul: (N, 3) @ (3, 3) goes through a threaded BLAS, ~40x slower on a busy machine
+    p = np.einsum("ij,jk->ik", np.asarray(vertices, dtype=np.float64) - origin, rot)
+    q = (lm - origin) @ rot
+    corners = [i for i in (36, 39, 42, 45) if ok[i]] or [i for i in RIGHT_EYE + LEFT_EYE if ok[i]]
+    v_eye = q[corners, 1].mean()
+    outer = [i for i in (36, 45) if ok[i]] or corners
+    inner = [i for i in (39, 42) if ok[i]] or corners
+    return p, q, ok, s, v_eye, q[outer, 2].min(), q[inner, 2].mean()
 
 
 def _voxel_representatives(points: np.ndarray, voxel: float) -> np.ndarray:

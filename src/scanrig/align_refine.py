@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .align import LEFT_EYE, RIGHT_EYE, _rodrigues, _valid, landmark_frame, upper_face_mask
+from .align import _rodrigues, face_coordinates, upper_face_mask
 
 #: Pixels whose flow confidence is below this are not used by :func:`refine_with_correspondence`.
 REFINE_MIN_CONFIDENCE = 0.5
@@ -81,18 +81,7 @@ def mid_face_mask(vertices: np.ndarray, landmarks: np.ndarray, valid: np.ndarray
 
 def _nose_and_cheekbones(vertices: np.ndarray, landmarks: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
     """:func:`mid_face_mask` before removing :func:`upper_face_mask`."""
-    lm = np.asarray(landmarks, dtype=np.float64).reshape(68, 3)
-    ok = _valid(lm, valid)
-    origin, rot, s = landmark_frame(lm, ok)
-    # einsum, not matmul: (N, 3) @ (3, 3) goes through a threaded BLAS, ~40x slower on a busy machine
-    p = np.einsum("ij,jk->ik", np.asarray(vertices, dtype=np.float64) - origin, rot)
-    q = (lm - origin) @ rot
-    corners = [i for i in (36, 39, 42, 45) if ok[i]] or [i for i in RIGHT_EYE + LEFT_EYE if ok[i]]
-    v_eye = q[corners, 1].mean()
-    outer = [i for i in (36, 45) if ok[i]] or corners
-    inner = [i for i in (39, 42) if ok[i]] or corners
-    w_outer = q[outer, 2].min()
-    w_inner = q[inner, 2].mean()
+    p, q, ok, s, v_eye, w_outer, w_inner = face_coordinates(vertices, landmarks, valid)
     if ok[30]:
         v_tip = q[30, 1]
     elif ok[29]:

@@ -174,5 +174,7 @@ def interpolate(gbuffer: GBuffer, faces: np.ndarray, attributes: np.ndarray, *, 
     m = gbuffer.mask
     tri = np.asarray(faces)[gbuffer.face[m]]  # (P, 3)
     bary = gbuffer.bary[m]  # (P, 3)
-    out[m] = np.einsum("pk,pkc->pc", bary, attributes[tri])
+    # Three gathers and fused multiply-adds: several times faster than an einsum over (P, 3, C).
+    out[m] = (attributes[tri[:, 0]] * bary[:, 0:1] + attributes[tri[:, 1]] * bary[:, 1:2]
+              + attributes[tri[:, 2]] * bary[:, 2:3])
     return out[..., 0] if squeeze else out

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..raster import rasterize
+from ..raster import interpolate, rasterize
 
 #: Canonical height (mm) of the eye line, and interpupillary distance (mm) used
 #: to scale the photo (adult female mean is ~62 mm).
@@ -99,24 +99,7 @@ def piecewise_affine_map(src_pts: np.ndarray, dst_pts: np.ndarray, triangles: np
     Returns ``(map_xy (H, W, 2) float32, covered (H, W) bool)``.
     """
     gb = rasterize(np.asarray(dst_pts, float), np.zeros(len(dst_pts)), triangles, width=width, height=height)
-    return fast_interpolate(gb, triangles, np.asarray(src_pts, np.float32)), gb.mask
-
-
-def fast_interpolate(gbuffer, faces: np.ndarray, attributes: np.ndarray, *, fill: float = 0.0) -> np.ndarray:
-    """Same as :func:`scanrig.raster.interpolate` (per-vertex attributes over a
-    G-buffer), several times faster on large buffers (no einsum)."""
-    attributes = np.asarray(attributes, dtype=np.float32)
-    squeeze = attributes.ndim == 1
-    if squeeze:
-        attributes = attributes[:, None]
-    h, w = gbuffer.face.shape
-    out = np.full((h, w, attributes.shape[1]), fill, dtype=np.float32)
-    m = gbuffer.face >= 0
-    tri = np.asarray(faces)[gbuffer.face[m]]
-    b = gbuffer.bary[m]
-    out[m] = (attributes[tri[:, 0]] * b[:, 0:1] + attributes[tri[:, 1]] * b[:, 1:2]
-              + attributes[tri[:, 2]] * b[:, 2:3])
-    return out[..., 0] if squeeze else out
+    return interpolate(gb, triangles, np.asarray(src_pts, np.float32)), gb.mask
 
 
 def nearest_fill(image: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -513,7 +496,7 @@ def rasterize_uv(uv: np.ndarray, faces: np.ndarray, size: tuple[int, int], attri
     w, h = size
     xy = uv_to_pixels(uv, w, h)
     gb = rasterize(xy, np.zeros(len(uv)), faces, width=w, height=h, face_mask=face_mask)
-    return gb.mask, [fast_interpolate(gb, faces, a) for a in attributes]
+    return gb.mask, [interpolate(gb, faces, a) for a in attributes]
 
 
 # --------------------------------------------------------------------------- lighting
