@@ -233,14 +233,7 @@ def _ws_handler(listener: LiveListener):
                 self.end_headers()
                 self.wfile.write(body)
                 return
-            self.send_response(101)
-            self.send_header("Upgrade", "websocket")
-            self.send_header("Connection", "Upgrade")
-            self.send_header("Sec-WebSocket-Accept", websocket.accept_key(key))
-            self.end_headers()
-            self.wfile.flush()
-            self.close_connection = True
-            ws = websocket.WebSocket(self.connection, client=False, reader=self.rfile)
+            ws = websocket.accept_upgrade(self, key)
             try:
                 while True:
                     msg = ws.receive()

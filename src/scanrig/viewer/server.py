@@ -41,7 +41,6 @@ import re
 import struct
 import threading
 from collections.abc import Callable
-from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from urllib.parse import unquote, urlsplit
@@ -474,14 +473,7 @@ class _Handler(BaseHTTPRequestHandler):
         if origin is not None and urlsplit(origin).netloc.lower() not in viewer.allowed_hosts():
             self._send(403, b"forbidden origin\n", "text/plain; charset=utf-8")
             return
-        self.send_response(HTTPStatus.SWITCHING_PROTOCOLS)
-        self.send_header("Upgrade", "websocket")
-        self.send_header("Connection", "Upgrade")
-        self.send_header("Sec-WebSocket-Accept", websocket.accept_key(key))
-        self.end_headers()
-        self.wfile.flush()
-        self.close_connection = True
-        ws = websocket.WebSocket(self.connection, client=False, reader=self.rfile)
+        ws = websocket.accept_upgrade(self, key)
         viewer._add_client(ws)
         try:
             while True:

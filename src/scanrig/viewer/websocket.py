@@ -32,6 +32,22 @@ def accept_key(key: str) -> str:
     return base64.b64encode(hashlib.sha1((key.strip() + GUID).encode("ascii")).digest()).decode("ascii")
 
 
+def accept_upgrade(handler, key: str) -> "WebSocket":
+    """Answer a checked upgrade request on an ``http.server`` handler: 101, then a server-side socket.
+
+    ``handler`` is a :class:`http.server.BaseHTTPRequestHandler`; the caller has
+    validated the request's headers (and its Origin where that matters).
+    """
+    handler.send_response(101)
+    handler.send_header("Upgrade", "websocket")
+    handler.send_header("Connection", "Upgrade")
+    handler.send_header("Sec-WebSocket-Accept", accept_key(key))
+    handler.end_headers()
+    handler.wfile.flush()
+    handler.close_connection = True
+    return WebSocket(handler.connection, client=False, reader=handler.rfile)
+
+
 def _mask(data: bytes, key: bytes) -> bytes:
     if not data:
         return data
