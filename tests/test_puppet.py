@@ -4,6 +4,7 @@ CSV, played in the viewer), and retargeting a video of the rig itself."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import socket
 import threading
@@ -192,24 +193,76 @@ def _virtual_take(rig: Rig, n: int, fps: float, seed: int = 1):
     return w, frames
 
 
+def _write_video(path, frames, fps):
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (640, 480))
+    for f in frames:
+        out.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    out.release()
+    return path
+
+
 def test_retargeting_a_video_of_the_rig_itself(photo_dir, tmp_path):
     rig = Rig.load(photo_dir)
     fps = 30.0
     truth, frames = _virtual_take(rig, 60, fps)
-    video = tmp_path / "take.mp4"
-    out = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), fps, (640, 480))
-    for f in frames:
-        out.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-    out.release()
+    video = _write_video(tmp_path / "take.mp4", frames, fps)
     res = run_puppet(photo_dir, video=video)
     assert res.frames == 60 and res.frames_without_face == 0
     assert res.detections <= 3  # tracked, not detected, frame to frame
     assert "cheekPuff" not in res.observable  # moves the cheeks out of the face plane only
     obs = [rig.names.index(n) for n in res.observable]
-    mae = float(np.abs(res.weights[:, obs] - truth[:, obs]).mean())
-    print(f"retargeting MAE {mae:.3f} over {res.observable}, {res.fps:.0f} frames/s")
-    # The issue's target is MAE < 0.1; this synthetic subject is at ~0.19 (see the report), so the
-    # bound here guards against regressions and correlation checks that the weights follow the truth.
-    assert mae < 0.3
+    err = np.abs(res.weights[:, obs] - truth[:, obs])
+    print(f"retargeting MAE {err.mean():.3f} over {res.observable}, {res.fps:.0f} frames/s")
+    assert err.mean() < 0.1  # the issue's target (the 300-frame benchmark: 0.05)
+    assert err.mean(axis=0).max() < 0.2  # no expression left behind
     corr = [np.corrcoef(res.weights[:, k], truth[:, k])[0, 1] for k in obs]
-    assert np.median(corr) > 0.6
+    assert min(corr) > 0.8
+    # the flow refinement is what gets there: landmarks alone follow blinks and puckers part-way
+    alone = run_puppet(photo_dir, video=video, dense=False)
+    err_alone = np.abs(alone.weights[:, obs] - truth[:, obs]).mean()
+    assert err.mean() < 0.8 * err_alone
+
+
+def _landmarks_as_rendered(rig: Rig, weights, *, yaw, pitch, roll, face_width=0.35, size=(640, 480)):
+    """Pixel positions of the rig's landmark vertices in :func:`render_rig`'s orthographic image."""
+    from scanrig.render import _rodrigues, face_axes
+
+    centre, right, up, fwd = face_axes(rig)
+    rot = _rodrigues(np.radians([0, 0, roll])) @ _rodrigues(np.radians([pitch, 0, 0])) @ _rodrigues(np.radians([0, yaw, 0]))
+    lmv = rig.landmark_vertices
+    iod = float(np.linalg.norm(rig.neutral[lmv[42:48]].mean(0) - rig.neutral[lmv[36:42]].mean(0)))
+    cam = (rig.evaluate(weights)[lmv] - centre) @ (rot @ np.stack([right, -up, -fwd])).T
+    f = face_width * size[0] / (2.5 * iod)
+    return f * cam[:, :2] + [0.5 * size[0] - 0.5, 0.5 * size[1] - 0.5]
+
+
+def test_dense_refinement_recovers_a_known_pose_and_expression(photo_dir):
+    """Render the rig with known weights and head pose, start the solve away from them, and let
+    the flow refinement alone bring it back (the landmarks' weight is ~0)."""
+    from scanrig.retarget import PoseExpressionSolver
+    from scanrig.retarget_dense import DenseRefiner
+
+    rig = Rig.load(photo_dir)
+    truth = np.zeros(len(rig.names))
+    for name, w in (("jawOpen", 0.6), ("eyeBlink_L", 0.8), ("mouthSmile_R", 0.5), ("browInnerUp", 0.4)):
+        truth[rig.names.index(name)] = w
+    pose_deg = dict(yaw=6.0, pitch=-3.0, roll=2.0)
+    gray = cv2.cvtColor(render_rig(rig, truth, face_width=0.35, distance_iod=1e4, **pose_deg), cv2.COLOR_RGB2GRAY)
+    exact = _landmarks_as_rendered(rig, truth, **pose_deg)
+    reference = PoseExpressionSolver(rig, smoothing=0.0, damping=0.0, perspective=False)
+    for _ in range(3):
+        reference.solve(exact)  # exact landmarks of an uncalibrated rig: the true pose
+    solver = PoseExpressionSolver(rig, smoothing=0.0, damping=0.0, perspective=False,
+                                  landmark_weights=np.full(68, 1e-9))
+    obs = np.flatnonzero(solver.observable)
+    solver.pose = dataclasses.replace(reference.pose, translation=reference.pose.translation + [4.0, -3.0])
+    # 5 px off, no expression
+    start = np.abs(solver.w_obs - truth[obs]).max()
+    refiner = DenseRefiner(rig, solver)
+    for _ in range(6):
+        refiner.refine(gray, exact)
+        solver.w_prev = solver.w_obs.copy()
+    assert refiner.last_points > 500
+    assert start >= 0.8 and np.abs(solver.w_obs - truth[obs]).max() < 0.1
+    offset = solver.pose.project(reference.L0) - reference.pose.project(reference.L0)
+    assert np.sqrt((offset ** 2).sum(1).mean()) < 1.0  # px

@@ -170,6 +170,7 @@ def puppet_command(
     viewer: Annotated[str | None, typer.Option(help="URL of an open `scanrig view` to drive instead of starting one.")] = None,
     port: Annotated[int, typer.Option(help="Port of the viewer started here (0: any free port).")] = 0,
     fps: Annotated[float | None, typer.Option(help="Frame rate of a weights file without times.")] = None,
+    landmarks_only: Annotated[bool, typer.Option("--landmarks-only", help="Video/webcam: solve from the 68 landmarks only, without the optical-flow refinement (faster on a slow machine, follows blinks and puckers less).")] = False,
 ) -> None:
     """Drive a rig live from video, a webcam or streamed weights; optionally record it."""
     from .puppet import puppet
@@ -177,7 +178,7 @@ def puppet_command(
     try:
         puppet(rig_dir, video=video, camera=camera, weights=weights, listen=listen, listen_host=listen_host,
                mapping=mapping, record=record, no_masks=no_masks, view=not no_view,
-               open_browser=not no_browser, port=port, viewer_url=viewer, fps=fps)
+               open_browser=not no_browser, port=port, viewer_url=viewer, fps=fps, dense=not landmarks_only)
     except (ScanrigError, RuntimeError, ConnectionError) as exc:  # no camera, viewer unreachable
         _fail(exc)
 

@@ -122,6 +122,7 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
                mapping: str | Path | None = None, record: str | Path | None = None, masks: bool = True,
                viewer=None, realtime: bool | None = None, max_frames: int | None = None,
                duration: float | None = None, fps: float | None = None, calibrate: bool = True,
+               dense: bool = True,
                on_frame: Callable[[int, float, np.ndarray], None] | None = None,
                stop: Callable[[], bool] | None = None) -> PuppetResult:
     """Drive a rig from one source and stream/record the weights.
@@ -150,6 +151,13 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
         without Ctrl-C unless ``stop`` says so).
     fps : float, optional
         Frame rate of weights files without times.
+    calibrate : bool
+        Video sources: solve against the rig's landmarks as the detector sees
+        them (:func:`scanrig.calibration.calibrate_landmarks`).
+    dense : bool
+        Video sources: refine every frame by the optical flow between the
+        rig's render and the frame (:mod:`scanrig.retarget_dense`); False:
+        landmarks only (faster, follows blinks and puckers less).
     on_frame : callable, optional
         Called as ``on_frame(index, time, weights)`` per output frame.
     stop : callable, optional
@@ -161,7 +169,8 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
     if len(sources) != 1:
         raise InputError(None, "give exactly one of --video, --camera, --weights, --listen")
     rig_dir = Path(rig_dir)
-    rig = Rig.load(rig_dir, textures=record is not None or (calibrate and (video is not None or camera is not None)))
+    from_video = video is not None or camera is not None
+    rig = Rig.load(rig_dir, textures=record is not None or (from_video and (calibrate or dense)))
     names = list(rig.names)
     recorder = weights_io.Recorder(names) if record is not None else None
     map_table = weights_io.load_mapping(mapping) if mapping is not None else None
@@ -200,7 +209,7 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
                              "cannot be opened as a video" if video is not None else f"camera {camera} cannot be opened")
         vfps = cap.get(cv2.CAP_PROP_FPS) or 30.0
         vfps = vfps if 1.0 <= vfps <= 240.0 else 30.0
-        puppeteer = VideoPuppeteer(rig, masks=masks, calibrate=calibrate)
+        puppeteer = VideoPuppeteer(rig, masks=masks, calibrate=calibrate, dense=dense)
         result.observable = [n for n, o in zip(names, puppeteer.solver.observable) if o]
         wall0 = time.perf_counter()
         try:
@@ -298,7 +307,8 @@ def recording_glb(rig_dir: Path, rig: Rig, *, masks: bool = True) -> bytes:
 def puppet(rig_dir: Path, *, video: Path | None = None, camera: int | None = None, weights: Path | None = None,
            listen: int | None = None, listen_host: str = "127.0.0.1", mapping: Path | None = None,
            record: Path | None = None, no_masks: bool = False, view: bool = True, open_browser: bool = True,
-           port: int = 0, viewer_url: str | None = None, fps: float | None = None) -> PuppetResult:
+           port: int = 0, viewer_url: str | None = None, fps: float | None = None,
+           dense: bool = True) -> PuppetResult:
     """What ``scanrig puppet`` runs (see :func:`register`): a viewer (own, or ``viewer_url``), then
     :func:`run_puppet`, then a one-line summary."""
     import webbrowser
@@ -317,7 +327,7 @@ def puppet(rig_dir: Path, *, video: Path | None = None, camera: int | None = Non
     try:
         res = run_puppet(rig_dir, video=video, camera=camera, weights=weights, listen=listen,
                          listen_host=listen_host, mapping=mapping, record=record, masks=not no_masks,
-                         viewer=server or remote, fps=fps)
+                         viewer=server or remote, fps=fps, dense=dense)
     except KeyboardInterrupt:
         res = None
     finally:

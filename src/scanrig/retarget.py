@@ -5,8 +5,10 @@ the expressions, to a frame's 68 landmarks through a camera of unknown focal
 length (:class:`Pose`), alternating Gauss-Newton pose steps with an exact
 box-constrained quadratic program for the weights (:func:`box_qp`); the model
 is in :mod:`scanrig.puppet`, which re-exports these names.
-:func:`calibrate_landmarks` renders the rig and detects its landmarks first,
-so the solve runs against the rig as the landmark detector sees it.
+:func:`scanrig.calibration.calibrate_landmarks` renders the rig and detects
+its landmarks first, so the solve runs against the rig as the landmark
+detector sees it; :class:`scanrig.retarget_dense.DenseRefiner` then refines
+each frame by the optical flow between the rig's render and the frame.
 :class:`VideoPuppeteer` chains the landmark tracking of :mod:`scanrig.tracking`,
 its smoothing and the solve: video frames in, weights out.
 """
@@ -15,12 +17,15 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import InputError, StageError
-from .render import _rodrigues, face_axes, render_rig
+from .calibration import LandmarkCalibration, calibrate_landmarks
+from .errors import InputError
+from .retarget_dense import DenseRefiner
+from .render import _rodrigues, face_axes
 from .rig import Rig
 from .tracking import LandmarkTracker, OneEuroFilter
 
@@ -33,6 +38,7 @@ __all__ = [
     "VideoPuppeteer",
     "box_qp",
     "calibrate_landmarks",
+    "pose_jacobian",
 ]
 
 
@@ -104,85 +110,45 @@ class Pose:
         return yaw, pitch, roll
 
 
+def pose_jacobian(pose: Pose, points: np.ndarray, *, perspective: bool = True):
+    """Projections of rig points and their derivatives, for Gauss-Newton steps on a :class:`Pose`.
+
+    Returns
+    -------
+    proj : (n, 2) float64
+        ``pose.project(points)``, pixels.
+    j_pose : (n, 2, 6) or (n, 2, 7) float64
+        d proj / d (rotation increment (3, left-multiplied, radians), log
+        scale, translation x, y[, kappa]).
+    j_points : (n, 2, 3) float64
+        d proj / d point (rig units).
+    """
+    y = (np.asarray(points, np.float64) - pose.origin) @ pose.rotation.T
+    d = 1.0 + pose.kappa * y[:, 2]
+    s = pose.scale
+    proj = s * y[:, :2] / d[:, None] + pose.translation
+    dpdy = np.zeros((len(y), 2, 3))
+    dpdy[:, 0, 0] = dpdy[:, 1, 1] = s / d
+    dpdy[:, 0, 2] = -s * pose.kappa * y[:, 0] / d ** 2
+    dpdy[:, 1, 2] = -s * pose.kappa * y[:, 1] / d ** 2
+    dydw = np.zeros((len(y), 3, 3))
+    dydw[:, 0, 1], dydw[:, 0, 2] = y[:, 2], -y[:, 1]
+    dydw[:, 1, 0], dydw[:, 1, 2] = -y[:, 2], y[:, 0]
+    dydw[:, 2, 0], dydw[:, 2, 1] = y[:, 1], -y[:, 0]
+    j = np.zeros((len(y), 2, 7 if perspective else 6))
+    j[:, :, :3] = dpdy @ dydw
+    j[:, :, 3] = s * y[:, :2] / d[:, None]
+    j[:, 0, 4] = 1.0
+    j[:, 1, 5] = 1.0
+    if perspective:
+        j[:, :, 6] = -s * y[:, :2] * (y[:, 2] / d ** 2)[:, None]
+    return proj, j, dpdy @ pose.rotation
+
+
 #: Per-landmark confidence: the jaw contour (a silhouette, slides over the face) counts half.
 LANDMARK_WEIGHTS = np.ones(68)
-LANDMARK_WEIGHTS[0:17] = 0.5
-LANDMARK_WEIGHTS[6:11] = 1.0
-
-
-@dataclass
-class LandmarkCalibration:
-    """The rig's landmarks as the landmark detector sees them (see :func:`calibrate_landmarks`).
-
-    ``neutral`` (68, 3) and ``deltas`` (K, 68, 3) replace the landmark vertices'
-    positions and offsets in the solve; ``detected`` (K,) says which
-    expressions' renders were detected (the others keep their vertex offsets).
-    """
-
-    neutral: np.ndarray
-    deltas: np.ndarray
-    detected: np.ndarray
-
-
-def calibrate_landmarks(rig: Rig, *, masks: bool = True, face_width: float = 0.35,
-                        size: tuple[int, int] = (640, 480)) -> LandmarkCalibration:
-    """Render the rig frontally (neutral, then each expression at weight 1) and detect its landmarks.
-
-    A 2D landmark detector does not see a face's landmarks exactly where the
-    rig's landmark vertices are: the jaw contour is a silhouette, lips and lids
-    are found where the image edges are, and its shape prior shrinks unusual
-    motion.  Solving against the rig *as the detector sees it* removes those
-    biases: each detected landmark is moved back into 3D in the face's plane
-    (keeping its vertex's depth), giving calibrated neutral positions and
-    per-expression offsets.  Needs the rig's textures; costs one render and
-    one landmark detection per expression.
-    """
-    if rig.neutral_texture.size == 0:
-        raise ValueError("landmark calibration renders the rig: load it with textures")
-    centre, right, up, fwd = face_axes(rig)
-    base = np.stack([right, -up, -fwd])
-    lmv = np.asarray(rig.landmark_vertices)
-    ok = lmv >= 0
-    iod = float(np.linalg.norm(rig.neutral[lmv[42:48]].mean(0) - rig.neutral[lmv[36:42]].mean(0)))
-    w_img, h_img = size
-    f_eff = face_width * w_img / (2.5 * iod)
-    tracker = LandmarkTracker()
-
-    anchor: list = [None]
-
-    def seen(weights) -> np.ndarray | None:
-        img = render_rig(rig, weights, size=size, face_width=face_width, distance_iod=1e4, masks=masks)
-        pts, _ = tracker(img, anchor[0])
-        if anchor[0] is None:
-            anchor[0] = pts
-        if pts is None:
-            return None
-        verts = np.full((68, 3), np.nan)
-        verts[ok] = rig.evaluate(weights, masks=masks)[lmv[ok]]
-        cam = (verts - centre) @ base.T
-        proj = f_eff * cam[:, :2] + [0.5 * w_img - 0.5, 0.5 * h_img - 0.5]
-        off = (pts - proj) / f_eff
-        return verts + off[:, :1] * right - off[:, 1:2] * up
-
-    k = len(rig.names)
-    neutral = seen(np.zeros(k))
-    if neutral is None:
-        raise StageError(None, "landmark calibration: no face found in a frontal render of the rig's neutral")
-    deltas = np.zeros((k, 68, 3))
-    detected = np.zeros(k, bool)
-    vert_deltas = rig.deltas[:, lmv.clip(0)].astype(np.float64)
-    if masks and rig.masks is not None:
-        vert_deltas = vert_deltas * rig.vertex_masks()[:, lmv.clip(0)][..., None]
-    for i in range(k):
-        w = np.zeros(k)
-        w[i] = 1.0
-        pts = seen(w)  # tracked from the neutral's box, as in a video: no detector-box jitter
-        if pts is None:
-            deltas[i] = vert_deltas[i]
-        else:
-            deltas[i] = pts - neutral
-            detected[i] = True
-    return LandmarkCalibration(neutral=neutral, deltas=deltas, detected=detected)
+LANDMARK_WEIGHTS[0:17] = 0.02
+LANDMARK_WEIGHTS[6:11] = 0.02
 
 
 class PoseExpressionSolver:
@@ -250,6 +216,7 @@ class PoseExpressionSolver:
         self.perspective = bool(perspective)
         self.pose: Pose | None = None
         self.w_obs = np.zeros(int(self.observable.sum()))
+        self.w_prev = self.w_obs.copy()
         self.residual_px = float("nan")
 
     def reset(self) -> None:
@@ -271,36 +238,14 @@ class PoseExpressionSolver:
         s = 0.5 * (np.linalg.norm(p[0]) + np.linalg.norm(p[1]))
         return Pose(rotation=r, scale=float(s), translation=t.copy(), kappa=0.0, origin=self.origin)
 
-    def _jacobians(self, pose: Pose, X: np.ndarray):
-        """Projections (n, 2), d proj / d y (n, 2, 3) and y (n, 3)."""
-        y = (X - self.origin) @ pose.rotation.T
-        d = 1.0 + pose.kappa * y[:, 2]
-        s = pose.scale
-        proj = s * y[:, :2] / d[:, None] + pose.translation
-        dpdy = np.zeros((len(X), 2, 3))
-        dpdy[:, 0, 0] = dpdy[:, 1, 1] = s / d
-        dpdy[:, 0, 2] = -s * pose.kappa * y[:, 0] / d ** 2
-        dpdy[:, 1, 2] = -s * pose.kappa * y[:, 1] / d ** 2
-        return proj, dpdy, y, d
-
     def _refine_pose(self, pose: Pose, X: np.ndarray, x: np.ndarray, iters: int = 3,
                      kappa_prev: float | None = None) -> Pose:
         cw = np.repeat(self.c, 2)
         n = 7 if self.perspective else 6
         for _ in range(iters):
-            proj, dpdy, y, d = self._jacobians(pose, X)
+            proj, j, _ = pose_jacobian(pose, X, perspective=self.perspective)
+            y = (X - pose.origin) @ pose.rotation.T
             res = (x - proj).reshape(-1)
-            dydw = np.zeros((len(X), 3, 3))
-            dydw[:, 0, 1], dydw[:, 0, 2] = y[:, 2], -y[:, 1]
-            dydw[:, 1, 0], dydw[:, 1, 2] = -y[:, 2], y[:, 0]
-            dydw[:, 2, 0], dydw[:, 2, 1] = y[:, 1], -y[:, 0]
-            j = np.zeros((len(X), 2, n))
-            j[:, :, :3] = dpdy @ dydw
-            j[:, :, 3] = pose.scale * y[:, :2] / d[:, None]
-            j[:, 0, 4] = 1.0
-            j[:, 1, 5] = 1.0
-            if self.perspective:
-                j[:, :, 6] = -pose.scale * y[:, :2] * (y[:, 2] / d ** 2)[:, None]
             jj = j.reshape(-1, n)
             h = jj.T @ (jj * cw[:, None])
             reg = np.full(n, 1e-6) * np.diag(h).mean()
@@ -326,8 +271,7 @@ class PoseExpressionSolver:
         ko = len(w_prev)
         if ko == 0:
             return w_prev
-        proj, dpdy, _, _ = self._jacobians(pose, X)
-        jx = dpdy @ pose.rotation  # (n, 2, 3): d proj / d X
+        proj, _, jx = pose_jacobian(pose, X, perspective=False)
         a = np.einsum("nij,knj->nik", jx, self.dL).reshape(-1, ko) / (pose.scale * self.iod)
         b = (x - proj).reshape(-1) / (pose.scale * self.iod) + a @ w_cur
         cw = np.repeat(self.c, 2)
@@ -343,6 +287,7 @@ class PoseExpressionSolver:
         """Weights (K,) in rig order (unobservable ones 0) and the pose, for 68 landmarks (pixels)."""
         x = np.asarray(points, np.float64)[self.valid]
         w_prev = self.w_obs.copy()
+        self.w_prev = w_prev
         w = w_prev.copy()
         kappa_prev = None if self.pose is None else self.pose.kappa
         if self.pose is None:
@@ -381,10 +326,12 @@ class VideoPuppeteer:
     """
 
     def __init__(self, rig: Rig, *, masks: bool = True, smoothing: float = 0.05, min_cutoff: float = 2.0,
-                 beta: float = 1.0, refine_scale: int = 2, calibrate: bool = True):
+                 beta: float = 1.0, refine_scale: int = 2, calibrate: bool = True, dense: bool = True,
+                 progress: Callable[[int, int], None] | None = None):
         self.tracker = LandmarkTracker(refine_scale=refine_scale)
-        self.calibration = calibrate_landmarks(rig, masks=masks) if calibrate else None
+        self.calibration = calibrate_landmarks(rig, masks=masks, progress=progress) if calibrate else None
         self.solver = PoseExpressionSolver(rig, masks=masks, smoothing=smoothing, calibration=self.calibration)
+        self.dense = DenseRefiner(rig, self.solver, masks=masks) if dense else None
         self.filter = OneEuroFilter(min_cutoff=min_cutoff, beta=beta)
         self.last = np.zeros(len(rig.names), np.float32)
         self.lost = 0
@@ -407,5 +354,13 @@ class VideoPuppeteer:
         # smooth the face's shape (landmarks relative to the eyes), not the head's motion: no lag on head moves
         smooth = self.filter((pts - c) / iod, t) * iod + c
         w, pose = self.solver.solve(smooth)
+        if self.dense is not None:
+            import cv2
+
+            gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+            self.dense.refine(gray, smooth)
+            pose = self.solver.pose
+            w = np.zeros(len(w), np.float32)
+            w[self.solver.observable] = self.solver.w_obs
         self.last = w
         return FrameResult(index, t, w, smooth, pose, detected, time.perf_counter() - t0)
