@@ -122,7 +122,7 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
                mapping: str | Path | None = None, record: str | Path | None = None, masks: bool = True,
                viewer=None, realtime: bool | None = None, max_frames: int | None = None,
                duration: float | None = None, fps: float | None = None, calibrate: bool = True,
-               dense: bool = True,
+               dense: bool = True, calibration_progress: Callable[[int, int], None] | None = None,
                on_frame: Callable[[int, float, np.ndarray], None] | None = None,
                stop: Callable[[], bool] | None = None) -> PuppetResult:
     """Drive a rig from one source and stream/record the weights.
@@ -158,6 +158,8 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
         Video sources: refine every frame by the optical flow between the
         rig's render and the frame (:mod:`scanrig.retarget_dense`); False:
         landmarks only (faster, follows blinks and puckers less).
+    calibration_progress : callable, optional
+        ``(done, total)`` after each render of the landmark calibration.
     on_frame : callable, optional
         Called as ``on_frame(index, time, weights)`` per output frame.
     stop : callable, optional
@@ -209,7 +211,8 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
                              "cannot be opened as a video" if video is not None else f"camera {camera} cannot be opened")
         vfps = cap.get(cv2.CAP_PROP_FPS) or 30.0
         vfps = vfps if 1.0 <= vfps <= 240.0 else 30.0
-        puppeteer = VideoPuppeteer(rig, masks=masks, calibrate=calibrate, dense=dense)
+        puppeteer = VideoPuppeteer(rig, masks=masks, calibrate=calibrate, dense=dense,
+                                   progress=calibration_progress)
         result.observable = [n for n, o in zip(names, puppeteer.solver.observable) if o]
         wall0 = time.perf_counter()
         try:
@@ -324,10 +327,18 @@ def puppet(rig_dir: Path, *, video: Path | None = None, camera: int | None = Non
         print(f"scanrig viewer: {server.url}", flush=True)
         if open_browser:
             webbrowser.open(server.url)
+    started = time.perf_counter()
+
+    def calibrating(done: int, total: int) -> None:
+        if done == 1:
+            print(f"puppet: calibrating the landmark model on {total} renders of the rig", flush=True)
+        elif done == total:
+            print(f"puppet: calibrated in {time.perf_counter() - started:.1f} s", flush=True)
+
     try:
         res = run_puppet(rig_dir, video=video, camera=camera, weights=weights, listen=listen,
                          listen_host=listen_host, mapping=mapping, record=record, masks=not no_masks,
-                         viewer=server or remote, fps=fps, dense=dense)
+                         viewer=server or remote, fps=fps, dense=dense, calibration_progress=calibrating)
     except KeyboardInterrupt:
         res = None
     finally:
