@@ -147,7 +147,7 @@ def pose_jacobian(pose: Pose, points: np.ndarray, *, perspective: bool = True):
 
 #: Per-landmark confidence.  The jaw contour (0-16) is a silhouette that slides over the face as
 #: the head turns, which no fixed 3D landmark model follows: it counts 1/50 (in the retargeting
-#: benchmark, weight 0.5 gave a mean weight error of 0.145 with landmarks alone, 0.1 gave 0.113,
+#: benchmark, 0.5 (the chin 1) gave a mean weight error of 0.145 with landmarks alone, 0.1 gave 0.113,
 #: 0.02 gave 0.107); the jaw's opening is seen by the lips.
 LANDMARK_WEIGHTS = np.ones(68)
 LANDMARK_WEIGHTS[0:17] = 0.02
