@@ -169,6 +169,8 @@ class DenseRefiner:
         interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
         frame = cv2.warpAffine(frame_gray, m, (width, height), flags=interp, borderMode=cv2.BORDER_REPLICATE)
         inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        if inner.sum() < 200:  # the face (nearly) outside the frame: nothing to measure
+            return
         sigma = max(2.0, 0.03 * width)
         a = _normalised(img * 255.0, inner, sigma)
         b = _normalised(frame.astype(np.float32), np.ones_like(inner), sigma)
