@@ -69,6 +69,25 @@ def test_expression_vertices_land_on_the_true_skin_points(built):
     assert len(good) >= 8
 
 
+def test_blink_closes_the_lids(built):
+    """The lids stretch over the eyeballs (eye_closure_weight): the rig's upper-lid landmark
+    vertices come down towards the lower lid's in blink, and stay put where the eyes stay open."""
+    _, rig, _ = built
+    lmv = rig.landmark_vertices
+
+    def opening(vertices):
+        pairs = [(u, d) for u, d in ((37, 41), (38, 40), (43, 47), (44, 46)) if lmv[u] >= 0 and lmv[d] >= 0]
+        assert len(pairs) >= 2, "too few lid landmark vertices"
+        return np.mean([np.linalg.norm(vertices[lmv[u]] - vertices[lmv[d]]) for u, d in pairs])
+
+    neutral = opening(rig.neutral)
+    # dlib's landmarks on closed lids stay apart (0.4 of the neutral's opening in the map), and the
+    # closed lid bulges: 0.58 here, against 0.85 when the flow alone decided and the lids stayed open
+    for name in ("blink", "smileBlink"):
+        assert opening(rig.shapes[rig.names.index(name)]) < 0.7 * neutral, name
+    assert opening(rig.shapes[rig.names.index("jawOpen")]) > 0.9 * neutral
+
+
 def test_expression_textures_do_not_drift(built):
     _, _, score = built
     psnr = {n: s["texture"]["psnr_db"] for n, s in score["expressions"].items()}

@@ -525,3 +525,35 @@ def test_ablation_methods(pair):
     assert r.stats["landmarks"]["used"] == 0
     with pytest.raises(ValueError, match="method"):
         cs.correspond(source, target, s_lm, t_lm, valid, method="magic")
+
+
+def _face_landmarks(size: int = 512) -> np.ndarray:
+    """The procedural 68-point layout of tests/_synthrig.py, in pixels of a size x size map (y down)."""
+    from _synthrig import template_landmarks
+
+    mm = template_landmarks()
+    return np.stack([size / 2 + 3.0 * mm[:, 0], size / 2 - 3.0 * mm[:, 1]], 1)
+
+
+def test_eye_closure_weight_covers_a_closing_eye_and_its_lid_only():
+    from scanrig.prewarp import eye_closure_weight
+
+    tgt = _face_landmarks()
+    src = tgt.copy()
+    usable = np.ones(68, bool)
+    assert eye_closure_weight(src, tgt, usable, shape=(512, 512)) is None  # eyes open: nothing
+    src[[43, 44]] = src[[47, 46]] - [0.0, 1.0]  # the left eye's upper lid down onto the lower one
+    w = eye_closure_weight(src, tgt, usable, shape=(512, 512))
+    assert w is not None and w.dtype == np.float32
+    left, right = tgt[42:48].mean(0), tgt[36:42].mean(0)
+    lid = 0.5 * (tgt[43] + tgt[44]) + [0.0, -0.3 * (tgt[43, 1] - tgt[23, 1])]  # on the upper lid, below the brow
+    at = lambda p: float(w[int(round(p[1])), int(round(p[0]))])  # noqa: E731
+    assert at(left) == 1.0 and at(lid) == 1.0
+    assert at(right) == 0.0 and at(tgt[57]) == 0.0 and at(tgt[24]) < 0.5  # other eye, mouth, brow
+    # a lid landmark lost on a hole of the neutral is replaced by its partner, mirrored
+    usable[44] = usable[46] = False
+    w2 = eye_closure_weight(src, tgt, usable, shape=(512, 512))
+    assert w2 is not None and float(w2[int(tgt[44, 1]) + 2, int(tgt[44, 0])]) == 1.0
+    # an eye without its corners is left alone
+    usable[[42, 45]] = False
+    assert eye_closure_weight(src, tgt, usable, shape=(512, 512)) is None

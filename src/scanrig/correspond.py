@@ -69,7 +69,7 @@ from .edits import (
     load_edits,
 )
 from .flow import NEUTRAL_GREY, _flow_pass, dense_flow, flow_image
-from .prewarp import _prewarp, _vet_landmarks, prewarp_field
+from .prewarp import _prewarp, _vet_landmarks, eye_closure_weight, prewarp_field
 from .unwrap import FaceMaps
 from .warp import _kernels, _remap, _sample, warp_maps
 
@@ -243,6 +243,17 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
         xy, xy_disp, conf, fb_err, flow, tolerances = _flow_pass(
             src_img, tgt_img, src_ok, tgt_ok, xy, xy_disp, finest_scale=finest_scale,
             pins=pins_px[:, 1], dot_radius=dot_radius, lap=lap, suffix="" if p == 0 else f"_{p + 1}")
+    eyes = None
+    if method == "both":
+        # closing eyes: the lid stretches over the eyeball, which the flow cannot follow and the
+        # landmarks' pre-warp can (see eye_closure_weight)
+        usable = np.zeros(len(lm_ok), bool)
+        usable[lm_idx] = True
+        eyes = eye_closure_weight(src_lm, tgt_lm, usable, shape=(h, w))
+        if eyes is not None:
+            a = eyes[..., None]
+            xy = np.where(np.isfinite(pre), (1.0 - a) * xy + a * pre, xy).astype(xy.dtype)
+            conf = np.where(eyes >= 0.5, np.maximum(conf, np.float32(min_confidence)), conf)
     source_xy = np.empty_like(xy)
     k.mask_xy(xy, np.ascontiguousarray(target.valid, dtype=bool), source_xy)
 

@@ -25,7 +25,7 @@ import numpy as np
 from .flow import dense_flow
 from .warp import _sample
 
-__all__ = ["prewarp_field"]
+__all__ = ["eye_closure_weight", "prewarp_field"]
 
 #: Two map points closer than this (pixels) are one point for the triangulation.
 _MIN_POINT_SEPARATION = 1.0
@@ -292,3 +292,76 @@ def _vet_landmarks(src_img: np.ndarray, tgt_img: np.ndarray, src_pts: np.ndarray
         isolated = np.linalg.norm(disp[ring] - disp[i], axis=1).min() > 25.0 * scale
         out[i] = isolated and fb[i] < 3.0 * scale and disagree[i] > 25.0 * scale and disagree[i] > 3.0 * ref
     return out
+
+
+#: dlib 68 indices of each eye's contour (outer corner, two upper-lid points, inner corner, two
+#: lower-lid points) and of the brow above it, on the subject's right and left.
+_EYES = ((np.arange(36, 42), np.arange(17, 22)), (np.arange(42, 48), np.arange(22, 27)))
+
+
+def eye_closure_weight(source_pts: np.ndarray, target_pts: np.ndarray, usable: np.ndarray, *,
+                       shape: tuple[int, int], max_ratio: float = 0.6) -> np.ndarray | None:
+    """Where a closing eye's lids should follow the landmarks' pre-warp rather than the flow.
+
+    When an eye closes, the upper lid stretches down over the eyeball: the
+    neutral's thin band of lid skin becomes the whole closed lid, and the
+    eyeball disappears under it.  No optical flow follows a stretch of that
+    size (its confidence collapses there, and the rig would keep the neutral's
+    open eye), but the pre-warp does: the lid landmarks move with the lid.  For
+    every eye whose opening in the expression is under ``max_ratio`` of the
+    neutral's, this returns a weight that is 1 over the neutral's eye and its
+    upper lid (up to two thirds of the way to the brow) and fades out over
+    about a fifth of the eye's width, else None.
+
+    Parameters
+    ----------
+    source_pts, target_pts : (68, 2) float
+        Expression and neutral landmarks, map pixels ``(x, y)``.
+    usable : (68,) bool
+        Landmarks that the pre-warp used.  An eye needs both corners and one
+        upper/lower lid pair; a lid point missing (on a hole of the neutral,
+        as eyes often are) takes its partner's place mirrored across the eye.
+    shape : (H, W)
+
+    Returns
+    -------
+    (H, W) float32 in [0, 1], or None when no eye closes.
+    """
+    import cv2
+
+    src = np.asarray(source_pts, np.float64)
+    tgt = np.asarray(target_pts, np.float64)
+    usable = np.asarray(usable, bool)
+    weight = np.zeros(shape, np.float32)
+    closing = False
+    for eye, brow in _EYES:
+        corners, upper, lower = eye[[0, 3]], eye[[1, 2]], eye[[5, 4]]  # lower[i] is below upper[i]
+        pairs = [(u, d) for u, d in zip(upper, lower) if usable[u] and usable[d]]
+        if not usable[corners].all() or not pairs:
+            continue
+        open_src = np.mean([np.linalg.norm(src[u] - src[d]) for u, d in pairs])
+        open_tgt = np.mean([np.linalg.norm(tgt[u] - tgt[d]) for u, d in pairs])
+        if open_src >= max_ratio * max(open_tgt, 1e-6):
+            continue
+        closing = True
+        contour = tgt[eye].copy()
+        c0, c1 = contour[0], contour[3]
+        axis = (c1 - c0) / max(float(np.linalg.norm(c1 - c0)), 1e-6)
+        mid = 0.5 * (c0 + c1)
+        for lid in (upper, lower):  # a lid point on a hole of the neutral: its partner, mirrored
+            for i, j in ((0, 1), (1, 0)):
+                if not usable[lid[i]] and usable[lid[j]]:
+                    q = tgt[lid[j]]
+                    contour[eye.tolist().index(lid[i])] = q - 2.0 * ((q - mid) @ axis) * axis
+        if not (usable[upper].any() and usable[lower].any()):
+            continue
+        width = float(np.linalg.norm(c1 - c0))
+        if usable[brow].all():
+            contour[1:3] += (2.0 / 3.0) * (tgt[brow].mean(0) - contour[1:3]) * [0.0, 1.0]
+        else:
+            contour[1:3] -= [0.0, 0.4 * width]
+        mask = np.zeros(shape, np.uint8)
+        cv2.fillPoly(mask, [np.rint(contour * 16).astype(np.int32)], 255, cv2.LINE_AA, shift=4)
+        soft = cv2.GaussianBlur(mask.astype(np.float32) / 255.0, (0, 0), max(1.0, width / 9.0))
+        weight = np.maximum(weight, np.clip(2.0 * soft, 0.0, 1.0))  # 1 inside, fading outside
+    return weight if closing else None
