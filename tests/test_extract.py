@@ -522,3 +522,40 @@ def test_fill_from_neutral_continues_the_colour_offset_smoothly():
     assert np.array_equal(filled[valid], expr[valid])
     # inside the hole: the neutral's texture, shifted by the offset seen around it
     assert np.abs(filled[~valid] - (neutral[~valid] + 0.05)).max() < 1e-3
+
+
+def test_fill_neutral_holes_spans_small_enclosed_holes_only():
+    """Eyes and slivers get a smooth membrane; the mouth, big holes and the outside do not."""
+    import cv2
+
+    from _synthrig import template_landmarks
+    from scanrig.extract import fill_neutral_holes
+    from scanrig.unwrap import FaceMaps
+
+    size = 512
+    mm = template_landmarks()
+    lm = np.stack([size / 2 + 3.0 * mm[:, 0], size / 2 - 3.0 * mm[:, 1]], 1)
+    ys, xs = np.mgrid[0:size, 0:size].astype(np.float32)
+    position = np.stack([xs * 0.3, -ys * 0.3, 40.0 - 0.001 * ((xs - 256) ** 2 + (ys - 256) ** 2)], -1)
+    color = np.stack([0.8 + 0 * xs, 0.6 + 0.1 * np.sin(xs / 9), 0.5 + 0 * xs], -1).astype(np.float32)
+    normal = np.zeros_like(position)
+    normal[..., 2] = 1.0
+    valid = np.ones((size, size), bool)
+    valid[:, :20] = False  # outside the face: never filled
+    eye = np.zeros((size, size), np.uint8)
+    cv2.fillPoly(eye, [np.rint(lm[42:48]).astype(np.int32)], 1)
+    valid[eye.astype(bool)] = False  # the left eyeball: lost by the scanner
+    valid[180:200, 330:333] = False  # a sliver
+    mouth = np.zeros((size, size), np.uint8)
+    cv2.fillPoly(mouth, [np.rint(lm[60:68]).astype(np.int32)], 1)
+    valid[mouth.astype(bool)] = False  # parted lips: must stay open
+    valid[300:400, 60:160] = False  # a big hole in the cheek: no membrane that large
+    maps = FaceMaps(position=position.astype(np.float32), color=color, normal=normal.astype(np.float32), valid=valid)
+    filled, holes = fill_neutral_holes(maps, lm)
+    assert holes[eye.astype(bool)].all() and holes[180:200, 330:333].all()
+    assert not holes[mouth.astype(bool)].any() and not holes[300:400, 60:160].any() and not holes[:, :20].any()
+    assert (filled.valid == (valid | holes)).all() and maps.valid is valid  # the input is untouched
+    # the membrane interpolates its rim: the plane's position, within a fraction of a pixel's size
+    err = np.linalg.norm(filled.position[holes] - position[holes], axis=1)
+    assert err.max() < 0.5
+    assert np.allclose(np.linalg.norm(filled.normal[holes], axis=1), 1.0, atol=1e-4)

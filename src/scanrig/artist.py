@@ -194,7 +194,8 @@ def face_region(neutral_maps, landmarks_xy: np.ndarray, valid: np.ndarray | None
 
 
 def make_artist_mesh(neutral_maps, *, region: np.ndarray | None = None, target_vertices: int = 12000,
-                     max_edge_ratio: float = 4.0, oversample: float = 6.0) -> ArtistMesh:
+                     max_edge_ratio: float = 4.0, oversample: float = 6.0,
+                     bridge: np.ndarray | None = None) -> ArtistMesh:
     """Triangulate and decimate the neutral map's face region into the artist mesh.
 
     The region's pixels are triangulated on a regular grid (stride chosen so
@@ -212,6 +213,10 @@ def make_artist_mesh(neutral_maps, *, region: np.ndarray | None = None, target_v
         Pixels to mesh (see :func:`face_region`); default every valid pixel
         (largest component).  Always intersected with ``neutral_maps.valid``.
     target_vertices : int
+    bridge : (H, W) bool, optional
+        Pixels of filled holes (:func:`scanrig.extract.fill_neutral_holes`):
+        triangles touching them are kept however long their edges, since a
+        membrane over a hole (lid to eyeball) is steep by nature.
 
     Raises
     ------
@@ -229,7 +234,15 @@ def make_artist_mesh(neutral_maps, *, region: np.ndarray | None = None, target_v
     while stride > 1 and n_px / stride ** 2 < 0.6 * oversample * target_vertices:
         stride -= 1
     verts, pix, faces = _grid_mesh(position, region, stride)
-    faces = _drop_long_triangles(verts, faces, max_edge_ratio)
+    exempt = None
+    if bridge is not None and np.any(bridge):
+        import cv2
+
+        # a grid triangle may span a sliver without a vertex in it: grow the bridge by a grid step
+        k = 2 * stride + 1
+        near = cv2.dilate(np.asarray(bridge, np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+        exempt = near[pix[faces][..., 1], pix[faces][..., 0]].any(axis=1)
+    faces = _drop_long_triangles(verts, faces, max_edge_ratio, exempt)
     faces = _largest_mesh_component(len(verts), faces)
     kept, faces = _compact(len(verts), faces)
     verts, pix = verts[kept], pix[kept]

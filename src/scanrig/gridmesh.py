@@ -68,7 +68,8 @@ def _grid_mesh(position: np.ndarray, region: np.ndarray, stride: int):
     return verts, pix, faces
 
 
-def _drop_long_triangles(verts: np.ndarray, faces: np.ndarray, k: float) -> np.ndarray:
+def _drop_long_triangles(verts: np.ndarray, faces: np.ndarray, k: float,
+                         exempt: np.ndarray | None = None) -> np.ndarray:
     e = np.stack([
         np.linalg.norm(verts[faces[:, 0]] - verts[faces[:, 1]], axis=1),
         np.linalg.norm(verts[faces[:, 1]] - verts[faces[:, 2]], axis=1),
@@ -76,6 +77,8 @@ def _drop_long_triangles(verts: np.ndarray, faces: np.ndarray, k: float) -> np.n
     ], axis=1)
     med = float(np.median(e)) if e.size else 0.0
     keep = e.max(axis=1) <= k * med if med > 0 else np.ones(len(faces), bool)
+    if exempt is not None:
+        keep |= exempt
     return faces[keep]
 
 

@@ -273,13 +273,18 @@ def _process_neutral(scan: Scan, opts: BuildOptions, detector) -> NeutralStage:
     timings["unwrap_s"] = time.perf_counter() - t
     lm_xy, _ = cyl.to_map(np.where(lm.valid[:, None], points_mm, 0.0))
     t = time.perf_counter()
-    region = extract.face_region(maps, _complete_landmarks(lm.image_points, lm_xy, lm.valid))
+    all_xy = _complete_landmarks(lm.image_points, lm_xy, lm.valid)
+    region = extract.face_region(maps, all_xy)
     if opts.artist_mesh is not None:
+        mesh_maps = maps
         artist = extract.load_artist_mesh(opts.artist_mesh, cylinder=cyl, neutral_maps=maps, mm_per_unit=s)
     else:
-        artist = extract.make_artist_mesh(maps, region=region, target_vertices=opts.vertices)
+        # the generated mesh spans the scan's small holes (eyeballs, slivers); see fill_neutral_holes
+        mesh_maps, holes = extract.fill_neutral_holes(maps, all_xy)
+        artist = extract.make_artist_mesh(mesh_maps, region=extract.face_region(mesh_maps, all_xy),
+                                          target_vertices=opts.vertices, bridge=holes)
     size = opts.texture_size or opts.resolution
-    texture = extract.bake_texture(artist, maps.color, size=size, valid=maps.valid)
+    texture = extract.bake_texture(artist, mesh_maps.color, size=size, valid=mesh_maps.valid)
     texture_region = extract.bake_texture(artist, np.repeat(region[..., None], 3, 2).astype(np.float32),
                                           size=size)[..., 0] > 0.5
     timings["artist_mesh_s"] = time.perf_counter() - t
