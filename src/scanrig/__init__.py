@@ -7,7 +7,7 @@
 
 from __future__ import annotations
 
-__version__ = "0.1.2"
+__version__ = "0.1.3"
 
 from .errors import InputError, ScanrigError, StageError  # noqa: E402
 from .rig import Rig  # noqa: E402
