@@ -507,6 +507,12 @@ def test_distrust_rims_drops_a_band_around_large_holes_only():
     assert not out[:, :216].any() and out[:, 217:].any()  # 16 px band beside the large hole
     assert out[598, 598] and out[606, 606]  # the speck keeps its rim
     assert not (out & ~valid).any()
+    # an island of flow inside the distrusted sea is dropped whole; one big enough to be skin is kept
+    valid[:, :200] = False
+    valid[100:140, 50:100] = True  # 40 x 50 px: a mis-match island
+    valid[400:600, 20:190] = True  # 200 x 170 px: skin seen on its own
+    out = distrust_rims(valid)
+    assert not out[100:140, 50:100].any() and out[450:550, 60:150].all()
 
 
 def test_fill_from_neutral_continues_the_colour_offset_smoothly():

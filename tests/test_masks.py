@@ -75,6 +75,23 @@ def test_assignment_follows_the_motion_and_overrides(tmp_path):
     np.testing.assert_allclose(full.vertex[rig.names.index("jawOpen")], 1.0, atol=1e-5)
 
 
+def test_a_small_region_that_moves_as_much_as_the_rest_is_kept(tmp_path):
+    """A smile with one eye closing: the eye holds a few % of the displacement energy (it is
+    small) but moves as far as the mouth corners, so it is part of the expression's mask."""
+    rig = make_grid_rig(tmp_path / "rig", n=41, size=64, mask_size=64)
+    region = masks.make_region_masks(_uv(template_landmarks()), size=64)
+    k_eye, k_jaw = rig.names.index("eyeBlink_L"), rig.names.index("jawOpen")
+    eye = rig.shapes[k_eye] - rig.neutral
+    combo = rig.neutral + (rig.shapes[k_jaw] - rig.neutral) + 2.0 * eye  # the eye moves ~ as far as the jaw
+    out = masks.assign_masks(rig.neutral, combo[None], rig.uv, region)
+    i_eye = masks.REGIONS.index("eye_L")
+    assert out.shares[0, i_eye] < masks.MIN_SHARE  # by energy alone it would be left out
+    assert out.assignment[0, i_eye] == 1.0 and out.assignment[0, masks.REGIONS.index("lower")] == 1.0
+    assert out.assignment[0, masks.REGIONS.index("eye_R")] == 0.0
+    tiny = rig.neutral + (rig.shapes[k_jaw] - rig.neutral) + 0.1 * eye  # an eye that hardly moves: no
+    assert masks.assign_masks(rig.neutral, tiny[None], rig.uv, region).assignment[0, i_eye] == 0.0
+
+
 def test_masks_round_trip_through_the_rig_folder(tmp_path):
     rig = make_grid_rig(tmp_path / "rig", n=41, size=64, mask_size=64)
     loaded = Rig.load(tmp_path / "rig")

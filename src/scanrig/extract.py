@@ -221,7 +221,8 @@ def fill_invalid(image: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return flat[nearest].reshape(image.shape)
 
 
-def distrust_rims(valid: np.ndarray, *, min_area_px: float = 20000.0, rim_px: float = 16.0) -> np.ndarray:
+def distrust_rims(valid: np.ndarray, *, min_area_px: float = 20000.0, rim_px: float = 16.0,
+                  min_island_px: float = 4000.0) -> np.ndarray:
     """``valid`` without a band around its large holes.
 
     Near the border of a large region the expression never showed the
@@ -231,8 +232,12 @@ def distrust_rims(valid: np.ndarray, *, min_area_px: float = 20000.0, rim_px: fl
     fine.  Dropping a band of ``rim_px`` pixels around holes larger than
     ``min_area_px`` lets :func:`extract_shape` fill those vertices from the
     trusted displacement further in (measured on the virtual subject's jaw
-    open: p95 error 3.0 -> 1.1 mm).  Both sizes are for a 1024-pixel map and
-    scale with its width; small holes (scan noise, a lash) keep their rims.
+    open: p95 error 3.0 -> 1.1 mm).  Small holes (scan noise, a lash) keep
+    their rims.  What is left of a valid island smaller than ``min_island_px``
+    is dropped too: an island of flow in a sea of distrust (the virtual
+    subject's temple in blink, 10 mm off) is a mis-match, and the harmonic
+    fill of the sea around it would spread its error.  All sizes are for a
+    1024-pixel map and scale with its width.
 
     Parameters
     ----------
@@ -251,7 +256,11 @@ def distrust_rims(valid: np.ndarray, *, min_area_px: float = 20000.0, rim_px: fl
     big = np.isin(labels, large) & (invalid > 0)
     r = max(1, int(round(rim_px * scale)))
     rim = cv2.dilate(big.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
-    return valid & ~rim.astype(bool)
+    kept = valid & ~rim.astype(bool)
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(kept.astype(np.uint8), connectivity=8)
+    small = stats[:, cv2.CC_STAT_AREA] < min_island_px * scale * scale
+    small[0] = False  # label 0: the distrusted pixels themselves
+    return kept & ~small[labels]
 
 
 def fill_from_neutral(color: np.ndarray, valid: np.ndarray, neutral_color: np.ndarray,

@@ -97,6 +97,9 @@ __all__ = [
 
 #: Share of an expression's displacement energy a region needs to be part of its mask.
 MIN_SHARE = 0.08
+#: ...or this fraction of the expression's peak motion inside the region: a small region (an eye)
+#: that moves as much as the rest holds little of the energy (a smile-and-blink's closing eye: 4 %).
+MIN_PEAK = 0.5
 
 
 def sample_image(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -181,7 +184,7 @@ def vertex_masks(assignment: np.ndarray, images: np.ndarray, uv: np.ndarray) -> 
 
 def assign_masks(neutral: np.ndarray, shapes: np.ndarray, uv: np.ndarray, region_masks, *,
                  names: list[str] | None = None, overrides: dict[str, list[str]] | None = None,
-                 min_share: float = MIN_SHARE) -> MaskSet:
+                 min_share: float = MIN_SHARE, min_peak: float = MIN_PEAK) -> MaskSet:
     """Give each expression the mask of the regions where its motion lies.
 
     Parameters
@@ -202,6 +205,10 @@ def assign_masks(neutral: np.ndarray, shapes: np.ndarray, uv: np.ndarray, region
         A region is used when it carries at least this share of the
         expression's displacement energy; the region with the largest share is
         always used.
+    min_peak : float
+        ...or when the motion inside it (99th percentile over the vertices
+        that are mostly in it) reaches this fraction of the motion over the
+        whole face (same percentile).
 
     Returns
     -------
@@ -221,7 +228,11 @@ def assign_masks(neutral: np.ndarray, shapes: np.ndarray, uv: np.ndarray, region
     by_region = energy @ per_region.T  # (K, R)
     total = by_region.sum(axis=1, keepdims=True)
     shares = np.where(total > 0, by_region / np.maximum(total, 1e-300), 1.0 / len(regions))
-    assignment = (shares >= min_share).astype(np.float32)
+    motion = np.sqrt(energy)
+    peak_all = np.percentile(motion, 99, axis=1)  # (K,)
+    peak = np.stack([np.percentile(motion[:, per_region[r] >= 0.5], 99, axis=1) if (per_region[r] >= 0.5).any()
+                     else np.zeros(k) for r in range(len(regions))], axis=1)  # (K, R)
+    assignment = ((shares >= min_share) | (peak >= min_peak * np.maximum(peak_all, 1e-12)[:, None])).astype(np.float32)
     assignment[np.arange(k), np.argmax(shares, axis=1)] = 1.0
     overridden = [False] * k
     if overrides:
