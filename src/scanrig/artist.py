@@ -214,7 +214,7 @@ def make_artist_mesh(neutral_maps, *, region: np.ndarray | None = None, target_v
         (largest component).  Always intersected with ``neutral_maps.valid``.
     target_vertices : int
     bridge : (H, W) bool, optional
-        Pixels of filled holes (:func:`scanrig.extract.fill_neutral_holes`):
+        Pixels of filled holes (:func:`scanrig.holes.fill_neutral_holes`):
         triangles touching them are kept however long their edges, since a
         membrane over a hole (lid to eyeball) is steep by nature.
 
