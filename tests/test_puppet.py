@@ -225,10 +225,10 @@ def test_retargeting_a_video_of_the_rig_itself(photo_dir, tmp_path):
 
 def _landmarks_as_rendered(rig: Rig, weights, *, yaw, pitch, roll, face_width=0.35, size=(640, 480)):
     """Pixel positions of the rig's landmark vertices in :func:`render_rig`'s orthographic image."""
-    from scanrig.render import _rodrigues, face_axes
+    from scanrig.render import face_axes, head_rotation
 
     centre, right, up, fwd = face_axes(rig)
-    rot = _rodrigues(np.radians([0, 0, roll])) @ _rodrigues(np.radians([pitch, 0, 0])) @ _rodrigues(np.radians([0, yaw, 0]))
+    rot = head_rotation(yaw, pitch, roll)
     lmv = rig.landmark_vertices
     iod = float(np.linalg.norm(rig.neutral[lmv[42:48]].mean(0) - rig.neutral[lmv[36:42]].mean(0)))
     cam = (rig.evaluate(weights)[lmv] - centre) @ (rot @ np.stack([right, -up, -fwd])).T

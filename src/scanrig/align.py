@@ -194,7 +194,8 @@ def rigid_from_points(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | No
     return m
 
 
-def _rodrigues(w: np.ndarray) -> np.ndarray:
+def rotation_from_vector(w: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation of the axis-angle vector ``w`` (3,) (radians; Rodrigues' formula)."""
     a = float(np.linalg.norm(w))
     if a < 1e-15:
         return np.eye(3)
@@ -467,7 +468,7 @@ def _robust_plane_icp(src, src_n, tgt, tgt_n, tree, init, *, d_start, d_end, max
         b = -jw.T @ res
         a[np.diag_indices(6)] += 1e-9 * np.trace(a)
         x = np.linalg.solve(a, b)
-        dr = _rodrigues(x[:3])
+        dr = rotation_from_vector(x[:3])
         # p' = dR (p - c) + c + tau
         r_mat = dr @ r_mat
         t_vec = dr @ (t_vec - centre) + centre + x[3:]

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .align import _rodrigues, face_coordinates, upper_face_mask
+from .align import face_coordinates, rotation_from_vector, upper_face_mask
 
 #: Pixels whose flow confidence is below this are not used by :func:`refine_with_correspondence`.
 REFINE_MIN_CONFIDENCE = 0.5
@@ -286,7 +286,7 @@ def _pair_irls(q, g, p, wt_prior, wd_prior, r_mat, t_vec, *, tangent_weight, tau
             step = np.linalg.solve(mat, rhs)
         except np.linalg.LinAlgError:
             break
-        dr = _rodrigues(step[:3])
+        dr = rotation_from_vector(step[:3])
         # p' = dR (p - c) + c + tau
         r_mat = dr @ r_mat
         t_vec = dr @ (t_vec - centre) + centre + step[3:]

@@ -26,7 +26,7 @@ Convention: landmark positions are in rig coordinates (rig units); images are
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -52,17 +52,11 @@ class LandmarkCalibration:
     detected : (K,) bool
         Expressions whose offsets were measured (the others keep their vertex
         offsets: every render of them lost the face).
-    weights : (N, K) float64
-        The weights of the calibration renders whose face was found.
-    points : (N, 68, 2) float64
-        Their detected landmarks, pixels of the renders.
     """
 
     neutral: np.ndarray
     deltas: np.ndarray
     detected: np.ndarray
-    weights: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
-    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 68, 2)))
 
 
 def calibration_weights(k: int, *, random_samples: int | None = None, seed: int = 0) -> np.ndarray:
@@ -117,7 +111,7 @@ def calibrate_landmarks(rig: Rig, *, masks: bool = True, face_width: float = 0.3
     tracker = LandmarkTracker()
 
     anchor: np.ndarray | None = None
-    lifted, points, kept = [], [], []
+    lifted, kept = [], []
     for i, w in enumerate(table):
         img = render_rig(rig, w, size=size, face_width=face_width, distance_iod=1e4, masks=masks)
         pts, _ = tracker(img, anchor)
@@ -132,7 +126,6 @@ def calibrate_landmarks(rig: Rig, *, masks: bool = True, face_width: float = 0.3
             proj = f_eff * cam[:, :2] + [0.5 * w_img - 0.5, 0.5 * h_img - 0.5]
             off = (pts - proj) / f_eff
             lifted.append(verts + off[:, :1] * right - off[:, 1:2] * up)
-            points.append(pts)
             kept.append(i)
         if progress is not None:
             progress(i + 1, len(table))
@@ -143,8 +136,7 @@ def calibrate_landmarks(rig: Rig, *, masks: bool = True, face_width: float = 0.3
         vert_deltas = vert_deltas * rig.vertex_masks()[:, lmv.clip(0)][..., None]
     detected = (weights > 0).sum(axis=0) >= 2
     neutral, deltas = _fit_linear_model(weights, np.stack(lifted), prior=vert_deltas, detected=detected)
-    return LandmarkCalibration(neutral=neutral, deltas=deltas, detected=detected, weights=weights,
-                               points=np.stack(points))
+    return LandmarkCalibration(neutral=neutral, deltas=deltas, detected=detected)
 
 
 def _fit_linear_model(weights: np.ndarray, lifted: np.ndarray, *, prior: np.ndarray, detected: np.ndarray,

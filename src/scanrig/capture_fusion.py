@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .align import rotation_from_vector
 from .capture_io import Intrinsics
 
 #: Map extent: angle either side of the front (degrees), height above / below eye level (mm).
@@ -199,15 +200,6 @@ def rotation_deg(r: np.ndarray) -> float:
     return float(np.rad2deg(np.arccos(np.clip((np.trace(r) - 1) / 2, -1.0, 1.0))))
 
 
-def _so3_exp(w: np.ndarray) -> np.ndarray:
-    t = float(np.linalg.norm(w))
-    if t < 1e-12:
-        return np.eye(3)
-    k = w / t
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(t) * kx + (1 - np.cos(t)) * kx @ kx
-
-
 def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """(4, 4) rigid transform minimising |T src - dst| (rows paired)."""
     ms, md = src.mean(0), dst.mean(0)
@@ -324,7 +316,7 @@ class HeadMap:
             if n_in < 30:
                 break
             x = -np.linalg.solve(hm + np.eye(6) * 1e-6, g)
-            dr = _so3_exp(x[:3])
+            dr = rotation_from_vector(x[:3])
             rot = np.ascontiguousarray(dr @ rot)
             t = dr @ t + x[3:]
             if np.linalg.norm(x[:3]) < 1e-4 and np.linalg.norm(x[3:]) < 1e-2 and thr <= inlier_mm:

@@ -30,7 +30,7 @@ from .unwrap import FaceMaps
 from .warp import _kernels as _warp_kernels
 from .warp import _remap
 
-__all__ = ["NEUTRAL_GREY", "dense_flow", "flow_image"]
+__all__ = ["NEUTRAL_GREY", "dense_flow", "flow_image", "normalised_grey"]
 
 #: Grey level of "no information" in flow images (the mean of a normalised image).
 NEUTRAL_GREY = 128
@@ -251,9 +251,23 @@ def flow_image(maps: FaceMaps, *, sigma: float | None = None, dark: float = 0.35
                 + geometry_weight * _local_normalise(shade, weight, sigma))
         grey = np.where(valid, NEUTRAL_GREY + _GREY_PER_SIGMA * norm, NEUTRAL_GREY)
         return np.clip(grey + 0.5, 0, 255).astype(np.uint8)
-    out = np.empty((h, w), dtype=np.uint8)
-    k.lcn_grey(lum, _local_moments(lum, weight, sigma), valid, _LCN_EPS**2, _GREY_PER_SIGMA,
-               float(NEUTRAL_GREY), out)
+    return normalised_grey(lum, weight, valid, sigma)
+
+
+def normalised_grey(luminance: np.ndarray, weight: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
+    """Locally normalised ``luminance`` (H, W) float32 in [0, 1] as a uint8 flow image.
+
+    The local mean and standard deviation are Gaussian (``sigma`` pixels)
+    averages over ``weight``; the mean maps to ``NEUTRAL_GREY``, one standard
+    deviation to 32 grey levels, and pixels not ``valid`` are ``NEUTRAL_GREY``.
+    The last step of :func:`flow_image`, shared with the puppet's dense
+    refinement (render against video frame).
+    """
+    lum = np.ascontiguousarray(luminance, dtype=np.float32)
+    weight = np.ascontiguousarray(weight, dtype=np.float32)
+    out = np.empty(lum.shape, dtype=np.uint8)
+    _kernels().lcn_grey(lum, _local_moments(lum, weight, sigma), np.ascontiguousarray(valid, dtype=bool),
+                        _LCN_EPS**2, _GREY_PER_SIGMA, float(NEUTRAL_GREY), out)
     return out
 
 

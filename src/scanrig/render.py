@@ -1,30 +1,30 @@
 """Rendering a rig to images: virtual subject videos for the retargeting benchmark and tests.
 
 :func:`render_rig` draws the rig with given weights and its blended texture
-through a perspective camera placed in the face's own frame, :func:`face_axes`;
-:mod:`scanrig.retarget` uses both (landmark calibration renders the rig) and
-shares the rotation helper ``_rodrigues``.  :mod:`scanrig.puppet` re-exports
-the public names.
+through a perspective camera placed in the face's own frame, :func:`face_axes`,
+with the head turned by :func:`head_rotation`.  :mod:`scanrig.calibration`
+renders the rig, :mod:`scanrig.retarget` uses its face frame;
+:mod:`scanrig.puppet` re-exports the public names.
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
+from .align import rotation_from_vector
 from .rig import Rig
 
-__all__ = ["face_axes", "render_rig"]
+__all__ = ["face_axes", "head_rotation", "render_rig"]
 
 
-def _rodrigues(w: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(w))
-    if th < 1e-12:
-        return np.eye(3)
-    k = w / th
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(th) * kx + (1 - math.cos(th)) * kx @ kx
+def head_rotation(yaw: float = 0.0, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
+    """(3, 3) rotation of the head from facing the camera, in camera axes (x right, y down, z away).
+
+    ``yaw`` about the vertical axis, then ``pitch`` about the horizontal one,
+    then ``roll`` about the viewing axis, degrees.
+    """
+    return rotation_from_vector(np.radians([0.0, 0.0, roll])) @ rotation_from_vector(np.radians([pitch, 0.0, 0.0])) \
+        @ rotation_from_vector(np.radians([0.0, yaw, 0.0]))
 
 
 def face_axes(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -55,8 +55,7 @@ def render_rig(rig: Rig, weights, *, size: tuple[int, int] = (640, 480), yaw: fl
     verts = rig.evaluate(weights, masks=masks).astype(np.float64)
     centre, right, up, fwd = face_axes(rig)
     base = np.stack([right, -up, -fwd])  # rig -> camera axes (x right, y down, z into the scene)
-    rot = _rodrigues(np.radians([0.0, 0.0, roll])) @ _rodrigues(np.radians([pitch, 0.0, 0.0])) \
-        @ _rodrigues(np.radians([0.0, yaw, 0.0]))
+    rot = head_rotation(yaw, pitch, roll)
     lmv = rig.landmark_vertices
     iod = float(np.linalg.norm(rig.neutral[lmv[42:48]].mean(0) - rig.neutral[lmv[36:42]].mean(0))) \
         if lmv is not None else float(np.linalg.norm(verts.max(0) - verts.min(0)) / 3)

@@ -25,7 +25,8 @@ import numpy as np
 from .calibration import LandmarkCalibration, calibrate_landmarks
 from .errors import InputError
 from .retarget_dense import DenseRefiner
-from .render import _rodrigues, face_axes
+from .align import rotation_from_vector
+from .render import face_axes
 from .rig import Rig
 from .tracking import LandmarkTracker, OneEuroFilter
 
@@ -258,7 +259,7 @@ class PoseExpressionSolver:
                 reg[6] = 1e-3 * h[6, 6] + 1e-12
                 g[6] -= reg[6] * (pose.kappa - kp)
             dlt = np.linalg.solve(h + np.diag(reg), g)
-            rot = _rodrigues(dlt[:3]) @ pose.rotation
+            rot = rotation_from_vector(dlt[:3]) @ pose.rotation
             u, _, vt = np.linalg.svd(rot)
             kappa = pose.kappa
             if self.perspective:
@@ -346,7 +347,10 @@ class VideoPuppeteer:
             anchor[self.solver.valid] = self.solver.pose.project(self.solver.L0)
             if not np.isfinite(anchor[36:48]).all():
                 anchor = None
-        pts, detected = self.tracker(image, anchor)
+        import cv2
+
+        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        pts, detected = self.tracker(gray, anchor)
         if pts is None:
             self.lost += 1
             self.filter.reset()
@@ -357,9 +361,6 @@ class VideoPuppeteer:
         smooth = self.filter((pts - c) / iod, t) * iod + c
         w, pose = self.solver.solve(smooth)
         if self.dense is not None:
-            import cv2
-
-            gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
             self.dense.refine(gray, smooth)
             pose = self.solver.pose
             w = np.zeros(len(w), np.float32)

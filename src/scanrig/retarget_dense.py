@@ -28,31 +28,13 @@ import math
 import cv2
 import numpy as np
 
-from .flow import dense_flow
+from .flow import dense_flow, normalised_grey
 from .raster import rasterize
-from .render import _rodrigues
+from .align import rotation_from_vector
 from .rig import Rig
 from .scans import sample_texture, uv_to_pixels
 
 __all__ = ["DenseRefiner"]
-
-
-def _normalised(gray: np.ndarray, weight: np.ndarray, sigma: float) -> np.ndarray:
-    """Locally contrast-normalised uint8 image (mean 128, one local std = 32 levels) over ``weight``.
-
-    Render and frame differ in exposure and shading; normalising both the same
-    way lets the flow compare their texture only.
-    """
-    w = weight.astype(np.float32)
-    i = gray.astype(np.float32)
-    k = 2 * int(round(sigma)) + 1  # a box of about the Gaussian's width: one pass, any sigma
-    mom = cv2.boxFilter(cv2.merge([i * w, i * i * w, w]), -1, (k, k), borderType=cv2.BORDER_REFLECT)
-    n = np.maximum(mom[..., 2], 1e-4)
-    mean = mom[..., 0] / n
-    var = np.maximum(mom[..., 1] / n - mean * mean, 0.0)
-    out = 128.0 + 32.0 * (i - mean) / np.sqrt(var + 4.0)
-    out[w <= 0] = 128.0
-    return np.clip(out, 0, 255).astype(np.uint8)
 
 
 class DenseRefiner:
@@ -172,8 +154,9 @@ class DenseRefiner:
         if inner.sum() < 200:  # the face (nearly) outside the frame: nothing to measure
             return
         sigma = max(2.0, 0.03 * width)
-        a = _normalised(img * 255.0, inner, sigma)
-        b = _normalised(frame.astype(np.float32), np.ones_like(inner), sigma)
+        # render and frame differ in exposure and shading: the flow compares their local texture only
+        a = normalised_grey(img, inner, inner, sigma)
+        b = normalised_grey(frame.astype(np.float32) / 255.0, np.ones(inner.shape, np.float32), np.ones_like(inner), sigma)
         flow = dense_flow(b, a, finest_scale=self.finest_scale, patch_size=8, patch_stride=4, refine_iterations=5)
         # textured points of the render (flow is defined by texture), spread over the face
         gx = cv2.Sobel(a, cv2.CV_32F, 1, 0, ksize=3)
@@ -220,7 +203,7 @@ class DenseRefiner:
         g = b_red + a_red @ w_cur + lam_t * w_prev
         w_new = box_qp(h, g, w_cur)
         dp = hpp_inv @ (gp - hpw @ (w_new - w_cur))
-        rot = _rodrigues(dp[:3]) @ pose.rotation
+        rot = rotation_from_vector(dp[:3]) @ pose.rotation
         u, _, vt = np.linalg.svd(rot)
         pose = type(pose)(rotation=u @ vt, scale=float(pose.scale * math.exp(float(np.clip(dp[3], -0.2, 0.2)))),
                           translation=pose.translation + dp[4:6], kappa=pose.kappa, origin=pose.origin)
