@@ -38,11 +38,13 @@ def main() -> None:
 
     import numpy as np
 
-    from scanrig.capture import CaptureOptions, capture, capture_frames
-    from scanrig.capture_io import open_frames
-    from scanrig.capture_live import LiveFusion
-    from scanrig.landmarks import DlibDetector
-    from scanrig.synth import builtin, sensor, sensor_score
+    from scanrig.capture.session import CaptureOptions, capture, capture_frames
+    from scanrig.capture.frames import open_frames
+    from scanrig.capture.live import LiveFusion
+    from scanrig.landmarks.detect import DlibDetector
+    from scanrig.synth import builtin
+    from scanrig.synth import sensor
+    from scanrig.synth import sensor_score
 
     # the cache is keyed by the virtual sensor's source, so a changed noise model re-records
     key = hashlib.sha1(Path(sensor.__file__).read_bytes()).hexdigest()[:8]

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from scanrig import export, masks
+from scanrig.export import exporters as export
+from scanrig.masks import maskset as masks
 from scanrig.rig import Rig
 
 
@@ -150,7 +151,7 @@ def photo_landmarks():
     if "photo" not in _PHOTO_CACHE:
         from skimage import data
 
-        from scanrig.landmarks import DlibDetector
+        from scanrig.landmarks.detect import DlibDetector
 
         img = data.astronaut()
         pts = DlibDetector().detect(img)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from _facesurf import expression, head, rigid, rotation, rotation_angle_deg, transform
-from scanrig import align
-from scanrig.errors import StageError
+from scanrig.align import rigid as align
+from scanrig.core.errors import StageError
 
 OK = np.ones(68, dtype=bool)
 

@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from _facesurf import head, rigid, rotation, surface_points, transform
-from scanrig import align, align_refine
+from scanrig.align import rigid as align
+from scanrig.align import refine as align_refine
 from scanrig.unwrap import Cylinder, FaceMaps
 
 RES = 256

@@ -293,7 +293,7 @@ def test_closest_point_texture_reproduces_the_target_texture():
                                        target_texture=target_tex.astype(np.float32), size=size)
     assert mask.mean() > 0.9
     # expected: the target texture at the same surface point, i.e. at uv = (x + 58) / 116
-    from scanrig.raster import interpolate, rasterize
+    from scanrig.core.raster import interpolate, rasterize
     from scanrig.scans import sample_texture, uv_to_pixels
 
     gb = rasterize(uv_to_pixels(uv_t, size, size), np.zeros(len(uv_t)), f_t, width=size, height=size)

@@ -13,9 +13,9 @@ import shutil
 import numpy as np
 import pytest
 
-from scanrig import export
+from scanrig.export import exporters as export
 from scanrig.bench.score import score_rig_object
-from scanrig.pipeline import build
+from scanrig.pipeline.build import build
 from scanrig.synth import synthesize
 
 pytestmark = pytest.mark.slow

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from scanrig.cli import app
-from scanrig.errors import InputError
-from scanrig.pipeline import build
+from scanrig.cli.main import app
+from scanrig.core.errors import InputError
+from scanrig.pipeline.build import build
 from scanrig.scans import write_textured_obj
 
 
@@ -78,7 +78,7 @@ def test_scan_without_a_face_says_how_to_give_landmarks_and_writes_nothing(tmp_p
     tex = np.repeat(checker[..., None], 3, axis=2).astype(np.float32)
     write_textured_obj(scans / "neutral.obj", v, np.asarray(sphere.faces), uv, tex)
     _scan(scans, "smile")
-    from scanrig.errors import StageError
+    from scanrig.core.errors import StageError
 
     with pytest.raises(StageError, match=r"no face found.*neutral\.landmarks\.json") as info:
         build(scans, tmp_path / "rig")

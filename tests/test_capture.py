@@ -16,11 +16,13 @@ import cv2
 import numpy as np
 import pytest
 
-from scanrig import capture as C
-from scanrig.capture_fusion import transform
-from scanrig.capture_io import TUM_DEPTH_SCALE, open_frames
-from scanrig.errors import InputError, ScanrigError
-from scanrig.synth import builtin, sensor, sensor_score
+from scanrig.capture import session as C
+from scanrig.capture.fusion import transform
+from scanrig.capture.frames import TUM_DEPTH_SCALE, open_frames
+from scanrig.core.errors import InputError, ScanrigError
+from scanrig.synth import builtin
+from scanrig.synth import sensor
+from scanrig.synth import sensor_score
 
 N_FRAMES = 30
 WRONG = (10, 20)
@@ -34,7 +36,7 @@ def subject():
 
 @pytest.fixture(scope="module")
 def detector():
-    from scanrig.landmarks import DlibDetector
+    from scanrig.landmarks.detect import DlibDetector
 
     return DlibDetector()
 
@@ -113,7 +115,7 @@ def _texture_scores(res, truth, frame):
                                        max_span_px=60)
     covered = np.zeros(res.texture.shape[:2], bool)
     # texels of the face skin that the scan covers
-    from scanrig.raster import rasterize
+    from scanrig.core.raster import rasterize
     from scanrig.scans import uv_to_pixels
 
     gb = rasterize(uv_to_pixels(res.uv, res.texture.shape[1], res.texture.shape[0]), np.zeros(len(res.uv)),
@@ -336,7 +338,7 @@ def test_virtual_sensor_noise_follows_its_model():
 @pytest.mark.slow
 def test_session_of_12_expressions_then_build(subject, detector, tmp_path):
     """12 expressions recorded, captured as a session, then built into a rig."""
-    from scanrig.pipeline import build
+    from scanrig.pipeline.build import build
 
     ex = dict(subject.expressions)
     others = [n for n in ex if n != "neutral"]
@@ -361,7 +363,7 @@ def test_cli_command(recordings, tmp_path):
     import typer
     from typer.testing import CliRunner
 
-    from scanrig.capture_cli import capture_command
+    from scanrig.cli.capture import capture_command
 
     app = typer.Typer()
     app.command("capture")(capture_command)

@@ -14,8 +14,8 @@ import cv2
 import numpy as np
 import pytest
 
-from scanrig import correspond as cs
-from scanrig.errors import InputError
+from scanrig.correspond import correspondence as cs
+from scanrig.core.errors import InputError
 from scanrig.unwrap import FaceMaps
 
 N = 1024
@@ -536,7 +536,7 @@ def _face_landmarks(size: int = 512) -> np.ndarray:
 
 
 def test_eye_closure_weight_covers_a_closing_eye_and_its_lid_only():
-    from scanrig.prewarp import eye_closure_weight
+    from scanrig.correspond.prewarp import eye_closure_weight
 
     tgt = _face_landmarks()
     src = tgt.copy()

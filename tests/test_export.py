@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scanrig.export import (
+from scanrig.export.exporters import (
     glb_bytes,
     validate_glb,
     vertex_normals,
@@ -21,7 +21,7 @@ from scanrig.export import (
     write_shapes,
     write_usd,
 )
-from scanrig.fileio import read_image, to_uint8
+from scanrig.core.fileio import read_image, to_uint8
 from scanrig.rig import Rig
 
 NAMES = ["jawOpen", "eyeBlink_L", "mouthSmileLeft"]
@@ -253,7 +253,7 @@ def test_validator_reports_errors_on_a_broken_file(tmp_path, rig):
 def test_validator_missing_tools_say_make_setup(tmp_path, rig, monkeypatch):
     path = tmp_path / "rig.glb"
     write_glb(path, rig)
-    import scanrig.export as export
+    import scanrig.export.exporters as export
 
     monkeypatch.setenv("SCANRIG_NODE_MODULES", str(tmp_path / "empty"))
     with pytest.raises(RuntimeError, match="make setup"):
@@ -371,7 +371,7 @@ def test_usd_prim_names_are_sanitised(tmp_path):
 # ---------------------------------------------------------------------------
 
 def test_failed_writes_leave_no_partial_files(tmp_path, rig, monkeypatch):
-    import scanrig.export as export
+    import scanrig.export.exporters as export
 
     # a previous good rig.glb stays untouched when a new export fails mid-way
     glb = tmp_path / "rig.glb"

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from scanrig.errors import InputError
+from scanrig.core.errors import InputError
 from scanrig.extract import (
     bake_texture,
     extract_shape,
@@ -413,7 +413,7 @@ def test_bake_own_layout_reproduces_a_known_texture(tmp_path, head, artist):
     tex = bake_texture(user, known, size=size, dilate=4)
     assert tex.shape == (size, size, 3) and tex.dtype == np.float32
     # rasterise the islands to know which texels they cover
-    from scanrig.raster import rasterize
+    from scanrig.core.raster import rasterize
     from scanrig.scans import uv_to_pixels
 
     gb = rasterize(uv_to_pixels(user.uv, size, size), np.zeros(len(user.uv)), user.faces, width=size, height=size)

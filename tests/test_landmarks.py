@@ -16,8 +16,8 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from scanrig import landmarks as L
-from scanrig.errors import InputError, StageError
+from scanrig.landmarks import detect as L
+from scanrig.core.errors import InputError, StageError
 from scanrig.scans import Scan, sample_texture, uv_to_pixels
 
 # The photo's outer eye corners are 60 px apart: 95 mm, an adult's.
@@ -397,7 +397,7 @@ def test_unit_name():
 # --------------------------------------------------------------------------------------
 
 def test_draw_landmarks(base_landmarks, tmp_path):
-    from scanrig.fileio import write_png
+    from scanrig.core.fileio import write_png
 
     image = base_landmarks.view.image
     before = image.copy()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from _synthrig import make_grid_rig, template_landmarks
-from scanrig import masks
+from scanrig.masks import maskset as masks
 from scanrig.rig import Rig
 
 

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from _synthrig import make_grid_rig, make_photo_rig
-from scanrig import weights_io
-from scanrig.export import validate_glb
-from scanrig.puppet import box_qp, render_rig, run_puppet
+from scanrig.puppet import weights as weights_io
+from scanrig.export.exporters import validate_glb
+from scanrig.puppet.run import box_qp, render_rig, run_puppet
 from scanrig.rig import Rig
 
 
@@ -225,7 +225,7 @@ def test_retargeting_a_video_of_the_rig_itself(photo_dir, tmp_path):
 
 def _landmarks_as_rendered(rig: Rig, weights, *, yaw, pitch, roll, face_width=0.35, size=(640, 480)):
     """Pixel positions of the rig's landmark vertices in :func:`render_rig`'s orthographic image."""
-    from scanrig.render import face_axes, head_rotation
+    from scanrig.puppet.render import face_axes, head_rotation
 
     centre, right, up, fwd = face_axes(rig)
     rot = head_rotation(yaw, pitch, roll)
@@ -239,8 +239,8 @@ def _landmarks_as_rendered(rig: Rig, weights, *, yaw, pitch, roll, face_width=0.
 def test_dense_refinement_recovers_a_known_pose_and_expression(photo_dir):
     """Render the rig with known weights and head pose, start the solve away from them, and let
     the flow refinement alone bring it back (the landmarks' weight is ~0)."""
-    from scanrig.retarget import PoseExpressionSolver
-    from scanrig.retarget_dense import DenseRefiner
+    from scanrig.puppet.solver import PoseExpressionSolver
+    from scanrig.puppet.dense import DenseRefiner
 
     rig = Rig.load(photo_dir)
     truth = np.zeros(len(rig.names))

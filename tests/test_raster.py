@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from scanrig.raster import interpolate, rasterize
+from scanrig.core.raster import interpolate, rasterize
 
 
 def _grid(n, size):

@@ -1,6 +1,6 @@
 """The report's verdict per expression."""
 
-from scanrig.report import status
+from scanrig.pipeline.report import status
 
 GOOD = {"alignment_residual_mm": 0.3, "landmark_residual_mm": 3.0, "flow_confidence": 0.7,
         "filled_fraction": 0.1, "texture_psnr_db": 35.0}

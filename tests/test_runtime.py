@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from _synthrig import make_grid_rig
-from scanrig.errors import InputError
+from scanrig.core.errors import InputError
 from scanrig.rig import Rig, canonical_name
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from scanrig.errors import InputError
+from scanrig.core.errors import InputError
 from scanrig.scans import find_scans, load_scan, write_textured_obj
 
 

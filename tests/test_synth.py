@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from scanrig.errors import InputError
-from scanrig.raster import rasterize
+from scanrig.core.errors import InputError
+from scanrig.core.raster import rasterize
 from scanrig.scans import load_scan, shade
 from scanrig.synth import (CORE_EXPRESSIONS, SENSORS, get_subject, resolve_expression_name, scan_expression,
                            scan_subject, synthesize)

@@ -11,7 +11,7 @@ import pytest
 
 from _facesurf import grid_faces, head, rigid, rotation, transform
 from scanrig import unwrap as U
-from scanrig.errors import InputError, StageError
+from scanrig.core.errors import InputError, StageError
 from scanrig.scans import Scan
 
 OK = np.ones(68, dtype=bool)

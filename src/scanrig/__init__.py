@@ -9,13 +9,13 @@ from __future__ import annotations
 
 __version__ = "0.1.3"
 
-from .errors import InputError, ScanrigError, StageError  # noqa: E402
-from .rig import Rig  # noqa: E402
+from scanrig.core.errors import InputError, ScanrigError, StageError  # noqa: E402
+from scanrig.rig import Rig  # noqa: E402
 
 
 def build(scans_dir, out_dir, **options) -> Rig:
     """Build a rig from a scans folder into ``out_dir``; see :func:`scanrig.pipeline.build`."""
-    from .pipeline import build as _build
+    from scanrig.pipeline.build import build as _build
 
     return _build(scans_dir, out_dir, **options)
 

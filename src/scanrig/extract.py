@@ -37,10 +37,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .artist import ArtistMesh, face_region, load_artist_mesh, make_artist_mesh, map_uv
-from .holes import fill_neutral_holes
-from .mapsample import sample_map, sample_map_valid
-from .obj_io import read_obj
+from scanrig.mesh.artist import ArtistMesh, face_region, load_artist_mesh, make_artist_mesh, map_uv
+from scanrig.mesh.holes import fill_neutral_holes
+from scanrig.core.mapsample import sample_map, sample_map_valid
+from scanrig.core.obj_io import read_obj
 
 __all__ = [
     "ArtistMesh",
@@ -191,8 +191,8 @@ def _layout_lookup(artist: ArtistMesh, size: int, dilate: int):
         return cached
     import cv2
 
-    from .raster import interpolate, rasterize
-    from .scans import uv_to_pixels
+    from scanrig.core.raster import interpolate, rasterize
+    from scanrig.scans import uv_to_pixels
 
     tex_xy = uv_to_pixels(artist.uv, size, size)
     gb = rasterize(tex_xy, np.zeros(len(tex_xy)), artist.faces, width=size, height=size)
@@ -290,7 +290,7 @@ def fill_from_neutral(color: np.ndarray, valid: np.ndarray, neutral_color: np.nd
     valid : (H, W) bool
         ``valid | neutral_valid``: where the result holds data.
     """
-    from .flow import push_pull
+    from scanrig.correspond.flow import push_pull
 
     both = valid & neutral_valid
     offset = np.where(both[..., None], color - neutral_color, 0.0).astype(np.float32)

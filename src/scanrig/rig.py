@@ -103,10 +103,10 @@ class Rig:
         scanrig.errors.InputError
             Naming the missing or malformed file.
         """
-        from .errors import InputError
-        from .extract import read_obj
-        from .fileio import read_image
-        from .masks import load_masks
+        from scanrig.core.errors import InputError
+        from scanrig.extract import read_obj
+        from scanrig.core.fileio import read_image
+        from scanrig.masks.maskset import load_masks
 
         rig_dir = Path(rig_dir)
         manifest_path = rig_dir / "rig.json"
@@ -356,7 +356,7 @@ def canonical_name(name: str) -> str:
 
 def _read_obj_vertices(path: Path, n_expected: int) -> np.ndarray:
     """The ``v`` lines of an OBJ as (N, 3) float32 (fast path for the rig's shapes)."""
-    from .errors import InputError
+    from scanrig.core.errors import InputError
 
     if not path.is_file():
         raise InputError(path, "shape file missing (every expression in rig.json needs shapes/<name>.obj)")

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .fileio import atomic_path, read_image, write_png
+from scanrig.core.errors import InputError
+from scanrig.core.fileio import atomic_path, read_image, write_png
 
 #: File suffixes recognised as scans in a scans folder.
 SCAN_SUFFIXES = (".obj", ".ply", ".glb", ".gltf")
@@ -202,7 +202,7 @@ def shade(scan: Scan, gbuffer) -> np.ndarray:
     Texture lookup through interpolated UVs for textured scans, interpolated
     vertex colours otherwise; zeros where the G-buffer is empty.
     """
-    from .raster import interpolate
+    from scanrig.core.raster import interpolate
 
     if scan.has_texture:
         h, w = scan.texture.shape[:2]

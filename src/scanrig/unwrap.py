@@ -43,11 +43,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .align import BROWS, LEFT_EYE, MOUTH_AND_CHIN, RIGHT_EYE, landmark_frame
-from .errors import InputError, StageError
-from .fileio import atomic_path
-from .raster import GBuffer, rasterize
-from .scans import Scan, uv_to_pixels
+from scanrig.align.rigid import BROWS, LEFT_EYE, MOUTH_AND_CHIN, RIGHT_EYE, landmark_frame
+from scanrig.core.errors import InputError, StageError
+from scanrig.core.fileio import atomic_path
+from scanrig.core.raster import GBuffer, rasterize
+from scanrig.scans import Scan, uv_to_pixels
 
 #: Channel names of a map file, in :class:`FaceMaps` order.
 POSITION_CHANNELS = ("P.X", "P.Y", "P.Z")

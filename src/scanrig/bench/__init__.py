@@ -16,15 +16,15 @@ __all__ = ["run_bench", "score_rig", "score_rig_dir", "template_fit", "texture_d
 
 def __getattr__(name):  # lazy: importing the package must not pull in trimesh/numba
     if name in ("score_rig", "score_rig_dir", "texture_drift"):
-        from . import score
+        from scanrig.bench import score
 
         return getattr(score, name)
     if name == "template_fit":
-        from .template_fit import template_fit
+        from scanrig.bench.template_fit import template_fit
 
         return template_fit
     if name == "run_bench":
-        from .run import run_bench
+        from scanrig.bench.run import run_bench
 
         return run_bench
     raise AttributeError(name)

@@ -2,6 +2,6 @@
 
 import sys
 
-from .run import main
+from scanrig.bench.run import main
 
 sys.exit(main())

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError, ScanrigError
+from scanrig.core.errors import InputError, ScanrigError
 
 #: Stages 2-7 recorded per expression in rig.json ``timings.per_expression`` (``refine_s``: the rigid
 #: alignment's refinement from the correspondence, stage 3's second half; absent keys count 0).
@@ -116,7 +116,7 @@ def machine_info() -> dict:
             versions[mod] = __import__(mod).__version__
         except Exception:  # noqa: BLE001 - only informative
             pass
-    from .. import __version__
+    from scanrig import __version__
 
     return {"platform": platform.platform(), "python": platform.python_version(), "cpu": cpu, "cores": cores,
             "memory_gb": mem_gb, "scanrig": __version__, "versions": versions}
@@ -139,7 +139,7 @@ def _peak_rss_mb() -> float:
 
 def supports_correspondence() -> bool:
     """Whether ``pipeline.build`` takes the ``correspondence`` ablation switch."""
-    from ..pipeline import build
+    from scanrig.pipeline.build import build
 
     return "correspondence" in inspect.signature(build).parameters
 
@@ -156,7 +156,7 @@ def _runner_main(argv: list[str]) -> int:
     p.add_argument("--correspondence", default=None)
     a = p.parse_args(argv)
     t0 = time.perf_counter()
-    from ..pipeline import build
+    from scanrig.pipeline.build import build
 
     import_s = time.perf_counter() - t0
     kwargs = {}
@@ -252,7 +252,7 @@ def timing_summary(runs: list[dict]) -> dict:
 
 def _expression_scale(estimate: float, neutral_scale: float) -> float:
     try:  # the pipeline's own rule when it has one (an unknown unit snaps to the neutral's)
-        from ..pipeline import _expression_scale as rule
+        from scanrig.pipeline.build import _expression_scale as rule
 
         return float(rule(estimate, neutral_scale))
     except ImportError:
@@ -263,10 +263,10 @@ def _peer_prepare(scans_dir: Path, rig_dir: Path, neutral_name: str) -> dict:
     """What every expression's fit shares: the template (rig neutral, head mm), the neutral scan and landmarks."""
     from scipy.spatial import cKDTree
 
-    from .. import landmarks
-    from ..scans import find_scans, load_scan
-    from .score import read_rig_dir
-    from .template_fit import sample_closest_texture
+    from scanrig.landmarks import detect as landmarks
+    from scanrig.scans import find_scans, load_scan
+    from scanrig.bench.score import read_rig_dir
+    from scanrig.bench.template_fit import sample_closest_texture
 
     rig = read_rig_dir(rig_dir)
     paths = find_scans(scans_dir)
@@ -283,7 +283,7 @@ def _peer_prepare(scans_dir: Path, rig_dir: Path, neutral_name: str) -> dict:
     neutral_texture, _ = sample_closest_texture(template_mm, rig["faces"], rig["uv"], n_mm, neutral.faces,
                                                 target_uv=neutral.uv, target_texture=neutral.texture,
                                                 target_vertex_colors=neutral.vertex_colors, size=size)
-    from .. import align
+    from scanrig.align import rigid as align
 
     reference = None
     if hasattr(align, "prepare_neutral"):  # the neutral's side of the alignment, once (as the pipeline does)
@@ -299,9 +299,10 @@ def _peer_prepare(scans_dir: Path, rig_dir: Path, neutral_name: str) -> dict:
 
 def _peer_expression(sh: dict, name: str) -> dict:
     """Template-fit one expression scan with the pipeline's own loading, landmarks, unit and alignment."""
-    from .. import align, landmarks
-    from ..scans import load_scan
-    from .template_fit import template_fit
+    from scanrig.align import rigid as align
+    from scanrig.landmarks import detect as landmarks
+    from scanrig.scans import load_scan
+    from scanrig.bench.template_fit import template_fit
 
     t0 = time.perf_counter()
     scan = load_scan(sh["paths"][name], name=name)
@@ -385,7 +386,7 @@ def run_peer(scans_dir: Path, rig_dir: Path, *, neutral_name: str = "neutral", w
     Returns ``neutral`` (V, 3), ``shapes`` (name -> (V, 3), rig frame), ``faces``, ``uv``,
     ``neutral_texture``, ``textures``, ``errors`` and ``timings`` (per expression and medians).
     """
-    from .score import read_rig_dir
+    from scanrig.bench.score import read_rig_dir
 
     log = log or (lambda *_: None)
     t0 = time.perf_counter()
@@ -494,7 +495,7 @@ def alignment_errors(alignments: dict, gt, neutral_name: str, neutral_scale: flo
 def _resolve(name: str, available) -> str | None:
     """``name`` among ``available`` by scanrig.synth's spelling rules (exact match without synth)."""
     try:
-        from ..synth.subject import resolve_expression_name
+        from scanrig.synth.subject import resolve_expression_name
 
         return resolve_expression_name(name, available)
     except Exception:  # noqa: BLE001 - unknown name, or no synth
@@ -710,7 +711,7 @@ def _jsonable(x):
 
 def _synthesize(subject: str, out: Path, expressions, *, unit: str) -> tuple[float, list[str]]:
     """Synthesise the scans; (seconds, scan names in the synth's order)."""
-    from ..synth import synthesize
+    from scanrig.synth import synthesize
 
     t = time.perf_counter()
     result = synthesize(out, subject=subject, expressions=expressions, seed=0, unit=unit)
@@ -742,7 +743,7 @@ def _subset(scans: Path, names: list[str], out: Path) -> Path:
 
 def bench_subject(subject: str, work: Path, *, quick: bool, runs: int, log, peer_workers: int = 2) -> dict:
     """Everything measured for one subject (see the module docstring)."""
-    from .score import load_groundtruth, score_rig, score_rig_dir
+    from scanrig.bench.score import load_groundtruth, score_rig, score_rig_dir
 
     mode = "quick" if quick else "full"
     resolution = 512 if quick else 1024
@@ -898,7 +899,7 @@ def run_bench(out: str | Path, *, quick: bool = False, subject: str = "all", run
     report = {"quick": quick, "machine": machine_info(), "subjects": results, "verdict": v,
               "passed": bool(v) and all(x["pass"] for x in v.values()), "total_s": time.perf_counter() - t0,
               "targets": QUICK_FLOOR if quick else TARGETS}
-    from ..fileio import write_text
+    from scanrig.core.fileio import write_text
 
     write_text(out / "bench.json", json.dumps(_jsonable(report), indent=1))
     write_text(out / "bench.md", markdown(report))

@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from scanrig.core.errors import InputError
 
 __all__ = [
     "GroundTruth",
@@ -368,8 +368,8 @@ def face_texture_mask(uv: np.ndarray, faces: np.ndarray, vertex_mask: np.ndarray
     """
     import cv2
 
-    from ..raster import rasterize
-    from ..scans import uv_to_pixels
+    from scanrig.core.raster import rasterize
+    from scanrig.scans import uv_to_pixels
 
     h, w = (size, size) if np.isscalar(size) else size
     faces = np.asarray(faces, dtype=np.int64)
@@ -568,8 +568,8 @@ def read_rig_dir(rig_dir: str | Path) -> dict:
     ``shapes`` (name -> (V, 3)), ``faces``, ``uv`` (V, 2), ``neutral_texture``
     and ``textures`` (name -> (S, S, 3); absent files are skipped), ``metadata``.
     """
-    from ..obj_io import read_obj
-    from ..fileio import read_image
+    from scanrig.core.obj_io import read_obj
+    from scanrig.core.fileio import read_image
 
     rig_dir = Path(rig_dir)
     manifest = rig_dir / "rig.json"

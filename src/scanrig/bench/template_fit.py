@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .score import MeshQuery
+from scanrig.bench.score import MeshQuery
 
 __all__ = ["DEFAULT_STEPS", "TemplateFit", "decimate", "nricp_amberg_fast", "sample_closest_texture",
            "template_fit"]
@@ -286,8 +286,8 @@ def sample_closest_texture(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarr
     texture : (S, S, 3) float32 (zeros outside the layout)
     mask : (S, S) bool, covered texels
     """
-    from ..raster import interpolate, rasterize
-    from ..scans import sample_texture, uv_to_pixels
+    from scanrig.core.raster import interpolate, rasterize
+    from scanrig.scans import sample_texture, uv_to_pixels
 
     gb = rasterize(uv_to_pixels(uv, size, size), np.zeros(len(uv)), faces, width=size, height=size)
     mask = gb.mask

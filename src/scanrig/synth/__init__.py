@@ -11,10 +11,10 @@ A raw-frame sensor (``synth/sensor.py``) can build on :func:`pose_subject`,
 :func:`surface_color` and :func:`random_pose`.
 """
 
-from .scanner import (MM_PER_UNIT, SENSORS, SensorModel, SynthScan, get_sensor, pose_subject, random_pose,
+from scanrig.synth.scanner import (MM_PER_UNIT, SENSORS, SensorModel, SynthScan, get_sensor, pose_subject, random_pose,
                       rotation_matrix, scan_expression, scan_subject, surface_color)
-from .subject import CORE_EXPRESSIONS, Subject, resolve_expression_name, vertex_normals
-from .writer import SynthResult, get_subject, synthesize, write_scan, write_subject
+from scanrig.synth.subject import CORE_EXPRESSIONS, Subject, resolve_expression_name, vertex_normals
+from scanrig.synth.writer import SynthResult, get_subject, synthesize, write_scan, write_subject
 
 __all__ = [
     "CORE_EXPRESSIONS", "MM_PER_UNIT", "SENSORS", "SensorModel", "Subject", "SynthResult", "SynthScan",

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..raster import interpolate, rasterize
+from scanrig.core.raster import interpolate, rasterize
 
 #: Canonical height (mm) of the eye line, and interpupillary distance (mm) used
 #: to scale the photo (adult female mean is ~62 mm).
@@ -48,7 +48,7 @@ def astronaut() -> np.ndarray:
 def _dlib_models():
     import dlib
 
-    from ..detectors import predictor_model_path
+    from scanrig.landmarks.detectors import predictor_model_path
 
     return dlib.get_frontal_face_detector(), dlib.shape_predictor(str(predictor_model_path()))
 
@@ -429,7 +429,7 @@ def bake_albedo(texel_pos: np.ndarray, texel_nrm: np.ndarray, texel_valid: np.nd
     (H, W, 3) float32 in [0, 1]; invalid texels are filled by push-pull so
     bilinear lookups near chart borders do not bleed.
     """
-    from ..scans import sample_texture
+    from scanrig.scans import sample_texture
     import cv2
 
     h, w = texel_valid.shape
@@ -491,7 +491,7 @@ def rasterize_uv(uv: np.ndarray, faces: np.ndarray, size: tuple[int, int], attri
                  face_mask: np.ndarray | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
     """Rasterise a mesh in its UV layout (OBJ convention) at ``size`` = (W, H);
     returns the covered mask and each per-vertex attribute interpolated per texel."""
-    from ..scans import uv_to_pixels
+    from scanrig.scans import uv_to_pixels
 
     w, h = size
     xy = uv_to_pixels(uv, w, h)

@@ -43,8 +43,8 @@ import time
 import numpy as np
 from scipy.interpolate import PchipInterpolator
 
-from . import albedo as alb
-from .subject import Subject, freeze, vertex_normals
+from scanrig.synth import albedo as alb
+from scanrig.synth.subject import Subject, freeze, vertex_normals
 
 EYE = alb.EYE_LEVEL_MM
 
@@ -636,7 +636,7 @@ def _is_eyeball(faces, ctx):
 
 def _paint_patches(tex: np.ndarray, photo, eye_box) -> None:
     """Eye patch (photo eyes), mouth interior and socket gradients in the bottom strip."""
-    from ..scans import sample_texture
+    from scanrig.scans import sample_texture
 
     S = tex.shape[0]
     h = S // 8

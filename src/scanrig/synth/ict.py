@@ -31,9 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
-from . import albedo as alb
-from .subject import Subject, freeze, vertex_normals
+from scanrig.core.errors import InputError
+from scanrig.synth import albedo as alb
+from scanrig.synth.subject import Subject, freeze, vertex_normals
 
 NPZ_NAME = "ict_facekit.npz"
 _DROP_MATERIALS = {"M_LacrimalFluid", "M_EyeBlend", "M_EyeOcclusion", "M_EyeLashes"}

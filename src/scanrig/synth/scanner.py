@@ -36,9 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..raster import rasterize
-from . import albedo as alb
-from .subject import Subject, vertex_normals
+from scanrig.core.raster import rasterize
+from scanrig.synth import albedo as alb
+from scanrig.synth.subject import Subject, vertex_normals
 
 #: Millimetres per scan unit.
 MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
@@ -149,7 +149,7 @@ def surface_color(subject: Subject, triangle: np.ndarray, bary: np.ndarray, *, n
     a Lambert shading of the (posed, world-frame) unit ``normals`` when
     ``lighting``.  The colour function shared by the fused scanner and a
     frame-based sensor."""
-    from ..scans import sample_texture, uv_to_pixels
+    from scanrig.scans import sample_texture, uv_to_pixels
 
     tri = np.asarray(subject.faces)[np.asarray(triangle)]
     b = np.asarray(bary, dtype=np.float64)
@@ -194,7 +194,7 @@ class SynthScan:
 
     def to_scan(self, path: str | Path | None = None):
         """As a :class:`scanrig.scans.Scan` (what ``load_scan`` would return for its OBJ)."""
-        from ..scans import Scan
+        from scanrig.scans import Scan
 
         return Scan(name=self.name, path=Path(path) if path else Path(f"{self.name}.obj"),
                     vertices=np.asarray(self.vertices, np.float64), faces=np.asarray(self.faces, np.int64),

@@ -49,9 +49,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..fileio import write_bytes, write_png, write_text
-from ..raster import rasterize
-from .subject import Subject, vertex_normals
+from scanrig.core.fileio import write_bytes, write_png, write_text
+from scanrig.core.raster import rasterize
+from scanrig.synth.subject import Subject, vertex_normals
 
 #: Frames per second of the virtual recording.
 FPS = 30.0
@@ -144,7 +144,7 @@ class FramesTruth:
 def sample_image(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Bilinear lookup of an (H, W, C) or (H, W) image at pixel coordinates ``xy`` (N, 2),
     border clamped: :func:`scanrig.scans.sample_texture` for a flat list of points."""
-    from ..scans import sample_texture
+    from scanrig.scans import sample_texture
 
     xy = np.asarray(xy, dtype=np.float32).reshape(-1, 2)
     image = np.asarray(image, dtype=np.float32)
@@ -392,7 +392,7 @@ def render_mesh_frames(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, 
     wall = wall_view(sensor, sensor.distance_m * 1000.0 + 1100.0, _wall_texture(rng))
     distortion = distortion_field(sensor, rng) if sensor.systematic_mm > 0 else None
     normals = vertex_normals(vertices, faces)
-    from ..scans import uv_to_pixels
+    from scanrig.scans import uv_to_pixels
 
     uv_px = uv_to_pixels(uv, albedo.shape[1], albedo.shape[0])
     names = [f"{i:06d}.png" for i in range(n_frames)]
@@ -471,7 +471,7 @@ def _write_truth(out: Path, truth: FramesTruth, info: dict) -> None:
 
 def load_truth(frames_dir: str | Path) -> FramesTruth:
     """Read the ground truth written beside a virtual recording."""
-    from ..fileio import read_image
+    from scanrig.core.fileio import read_image
 
     frames_dir = Path(frames_dir)
     doc = json.loads((frames_dir / "groundtruth.json").read_text())
@@ -520,6 +520,6 @@ def write_session(out_dir: str | Path, subject: Subject | str = "builtin", expre
 
 
 def _load_subject(name: str, *, seed: int, ict_dir) -> Subject:
-    from .writer import get_subject
+    from scanrig.synth.writer import get_subject
 
     return get_subject(name, ict_dir=ict_dir)

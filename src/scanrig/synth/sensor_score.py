@@ -11,9 +11,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ..raster import rasterize
-from .sensor import FramesTruth, sample_image
-from .subject import vertex_normals
+from scanrig.core.raster import rasterize
+from scanrig.synth.sensor import FramesTruth, sample_image
+from scanrig.synth.subject import vertex_normals
 
 
 def surface_error(points_cam: np.ndarray, truth: FramesTruth, frame: int, *, max_mm: float = 10.0) -> dict:
@@ -126,8 +126,8 @@ def albedo_in_layout(truth: FramesTruth, frame: int, layout: Callable[[np.ndarra
     -------
     albedo (H, W, 3) float32 and the face-skin mask (H, W) bool of the texels covered.
     """
-    from ..raster import interpolate
-    from ..scans import uv_to_pixels
+    from scanrig.core.raster import interpolate
+    from scanrig.scans import uv_to_pixels
 
     w, h = size
     xy, depth = layout(truth.camera_points(frame))

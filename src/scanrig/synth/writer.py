@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..fileio import atomic_path, write_png, write_text
-from ..scans import write_textured_obj
-from .scanner import SynthScan, get_sensor, mm_per_unit, scan_expression
-from .subject import Subject
+from scanrig.core.fileio import atomic_path, write_png, write_text
+from scanrig.scans import write_textured_obj
+from scanrig.synth.scanner import SynthScan, get_sensor, mm_per_unit, scan_expression
+from scanrig.synth.subject import Subject
 
 
 @dataclass
@@ -46,11 +46,11 @@ def get_subject(subject: str | Subject = "builtin", *, ict_dir=None) -> Subject:
     if isinstance(subject, Subject):
         return subject
     if subject == "builtin":
-        from .builtin import builtin_subject
+        from scanrig.synth.builtin import builtin_subject
 
         return builtin_subject()
     if subject == "ict":
-        from .ict import ict_npz_path, ict_subject
+        from scanrig.synth.ict import ict_npz_path, ict_subject
 
         return ict_subject(str(ict_npz_path(ict_dir).parent))
     raise ValueError(f"unknown subject {subject!r}; choose 'builtin' or 'ict'")

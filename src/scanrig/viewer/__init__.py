@@ -7,7 +7,7 @@ on the GPU, sliders, live weights, WebXR).
 
 from __future__ import annotations
 
-from .server import RigSource, ViewerServer, find_three
+from scanrig.viewer.server import RigSource, ViewerServer, find_three
 
 __all__ = ["RigSource", "ViewerServer", "find_three", "view"]
 

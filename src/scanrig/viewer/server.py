@@ -47,8 +47,8 @@ from urllib.parse import unquote, urlsplit
 
 import numpy as np
 
-from ..errors import InputError
-from . import websocket
+from scanrig.core.errors import InputError
+from scanrig.viewer import websocket
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 _THREE_FILES = re.compile(r"build/three\.(module|core)(\.min)?\.js|examples/jsm/(?:[A-Za-z0-9_\-]+/)*[A-Za-z0-9_\-.]+\.js")
@@ -96,7 +96,7 @@ class RigSource:
             self.glb = path / "rig.glb"
             if not self.glb.is_file():
                 raise InputError(self.glb, "not found: the rig folder has no rig.glb (rebuild it with `scanrig build`)")
-            from ..rig import Rig
+            from scanrig.rig import Rig
 
             self.rig = Rig.load(path, textures=False)
             self.title = path.resolve().name
@@ -107,7 +107,7 @@ class RigSource:
             raise InputError(path, "not a rig folder nor a .glb file")
         self.scans: dict[str, Path] = {}
         if scans_dir is not None:
-            from ..scans import find_scans
+            from scanrig.scans import find_scans
 
             self.scans = find_scans(scans_dir)
         self._scan_cache: dict[str, tuple[bytes, bytes | None]] = {}
@@ -159,8 +159,8 @@ class RigSource:
             return self._scan_cache[name]
 
     def _make_scan(self, name: str) -> tuple[bytes, bytes | None]:
-        from ..export import png_bytes
-        from ..scans import load_scan
+        from scanrig.export.exporters import png_bytes
+        from scanrig.scans import load_scan
 
         scan = load_scan(self.scans[name], name=name)
         verts = np.asarray(scan.vertices, np.float64)

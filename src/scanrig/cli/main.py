@@ -1,0 +1,191 @@
+"""Command-line interface: ``scanrig build | synth | bench``.
+
+User errors (:class:`scanrig.errors.ScanrigError`) print one clear line naming
+the file and exit with status 2; anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from scanrig.cli.capture import capture_command
+from scanrig.core.errors import ScanrigError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Turn 3D scans of facial expressions into a photoreal blendshape rig.")
+console = Console(stderr=True)
+
+
+@contextmanager
+def _progress(label: str):
+    """A rich progress bar; yields a ``(description, done, total)`` callback."""
+    bar = Progress(TextColumn(f"[bold]{label}[/]"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("{task.description}"), TimeElapsedColumn(), console=console,
+                   disable=not console.is_terminal)
+    with bar:
+        task = bar.add_task("", total=None)
+
+        def callback(description: str, done: int, total: int) -> None:
+            bar.update(task, description=description, completed=done, total=total)
+            if bar.disable:
+                console.print(f"{label}: [{done}/{total}] {description}", highlight=False)
+
+        yield callback
+
+
+def _fail(exc: Exception) -> None:
+    console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
+    raise typer.Exit(2)
+
+
+@app.command()
+def build(
+    scans_dir: Annotated[Path, typer.Argument(help="Folder with one scan per expression (neutral.obj, jawOpen.obj, ...).")],
+    out: Annotated[Path, typer.Option("-o", "--out", help="Rig folder to write.")],
+    neutral: Annotated[str, typer.Option(help="Name of the neutral scan (file stem).")] = "neutral",
+    resolution: Annotated[int, typer.Option(help="Side of the cylindrical maps, pixels.")] = 1024,
+    artist_mesh: Annotated[Path | None, typer.Option(help="OBJ in the neutral scan's frame to use as the rig mesh.")] = None,
+    vertices: Annotated[int, typer.Option(help="Vertex count of the decimated artist mesh (without --artist-mesh).")] = 12000,
+    texture_size: Annotated[int | None, typer.Option(help="Side of the output textures (default: resolution).")] = None,
+    jobs: Annotated[int, typer.Option("--jobs", "-j", help="Expressions processed in parallel.")] = 1,
+    no_cache: Annotated[bool, typer.Option("--no-cache", help="Recompute everything, ignoring RIG_DIR/.cache.")] = False,
+    split_symmetric: Annotated[bool, typer.Option("--split-symmetric", help="Split symmetric expressions into <name>_L and <name>_R.")] = False,
+) -> None:
+    """Build a rig: scans folder in, RIG_DIR with rig.glb, shapes/, textures/, maps/, rig.json, report.html out."""
+    from scanrig.pipeline.build import build as run_build
+
+    if artist_mesh is not None and vertices != 12000:
+        _fail(ScanrigError("--artist-mesh and --vertices exclude each other"))
+    try:
+        with _progress("build") as progress:
+            rig = run_build(scans_dir, out, neutral=neutral, resolution=resolution, artist_mesh=artist_mesh,
+                            vertices=vertices, texture_size=texture_size, jobs=jobs, use_cache=not no_cache,
+                            split_symmetric=split_symmetric, progress=progress)
+    except ScanrigError as exc:
+        _fail(exc)
+    t = rig.metadata["timings"]
+    cached = sum(q.get("cached", False) for q in rig.metadata["quality"].values())
+    console.print(f"rig: {len(rig.names)} expressions, {len(rig.neutral)} vertices, unit {rig.unit}; "
+                  f"{t['total_s']:.1f} s ({cached} expressions from the cache)")
+    print(f"rig:    {out / 'rig.glb'}")
+    print(f"report: {out / 'report.html'}")
+
+
+@app.command()
+def synth(
+    out_dir: Annotated[Path, typer.Argument(help="Folder to write the scans (and ground truth) into.")],
+    subject: Annotated[str, typer.Option(help="builtin (made by scanrig's own code) or ict (ICT-FaceKit).")] = "builtin",
+    expressions: Annotated[str | None, typer.Option(help="Comma-separated expression names (default: the standard set).")] = None,
+    sensor: Annotated[str, typer.Option(help="kinect1, realsense, structure or photogrammetry.")] = "structure",
+    seed: Annotated[int, typer.Option(help="Random seed (head poses, noise, identity).")] = 0,
+    unit: Annotated[str, typer.Option(help="Unit of the written scans: mm, cm or m.")] = "mm",
+    lighting: Annotated[bool, typer.Option(help="Bake a fixed light into the textures (shading varies with pose).")] = False,
+    ict_dir: Annotated[Path | None, typer.Option(help="ICT-FaceKit folder (default $SCANRIG_ICT_DIR or ../shared/data/ict-facekit).")] = None,
+    frames: Annotated[bool, typer.Option("--frames", help="Also write raw RGB-D frames per expression (OUT_DIR/frames/<name>/, the `scanrig capture` input).")] = False,
+    n_frames: Annotated[int, typer.Option(help="Frames per expression with --frames.")] = 300,
+) -> None:
+    """Make a virtual subject's expression scans (and optionally raw RGB-D frames) with exact ground truth."""
+    from scanrig.synth import synthesize
+    from scanrig.synth.sensor import write_session
+
+    names = [e.strip() for e in expressions.split(",") if e.strip()] if expressions else None
+    raw_sensors = ("kinect1", "realsense", "structure")
+    if frames and sensor not in raw_sensors:
+        _fail(ScanrigError(f"--frames simulates an RGB-D sensor: choose --sensor from {', '.join(raw_sensors)}"))
+    try:
+        with _progress("synth") as progress:
+            result = synthesize(out_dir, subject=subject, expressions=names, sensor=sensor, seed=seed, unit=unit,
+                                lighting=lighting, ict_dir=ict_dir, progress=progress)
+        if frames:
+            with _progress("frames") as progress:
+                write_session(out_dir / "frames", subject=subject, expressions=result.expressions, sensor=sensor,
+                              seed=seed, n_frames=n_frames, ict_dir=ict_dir, progress=progress)
+    except ScanrigError as exc:
+        _fail(exc)
+    console.print(f"synth: {len(result.expressions)} scans of the {subject} subject ({sensor}) in {out_dir}"
+                  + (f", raw frames in {out_dir / 'frames'}" if frames else ""))
+
+
+@app.command()
+def bench(
+    out: Annotated[Path, typer.Option(help="Folder for bench.json and bench.md.")] = Path("bench-results"),
+    quick: Annotated[bool, typer.Option(help="Small and fast (CI): fewer expressions, lower resolution.")] = False,
+    subject: Annotated[str, typer.Option(help="builtin, ict or all.")] = "all",
+    runs: Annotated[int, typer.Option(help="Timed repetitions of the build (median reported).")] = 3,
+) -> None:
+    """Benchmark accuracy and speed against ground truth and the template-fitting peer."""
+    from scanrig.bench.run import run_bench
+
+    try:
+        summary = run_bench(out, quick=quick, subject=subject, runs=runs, console=console)
+    except ScanrigError as exc:
+        _fail(exc)
+    print(json.dumps(summary.get("verdict", {}), indent=2))
+    if not summary.get("passed", True):
+        raise typer.Exit(1)
+
+
+app.command("capture")(capture_command)
+
+
+@app.command("view")
+def view_command(
+    rig_dir: Annotated[Path, typer.Argument(help="Rig folder (or a .glb, e.g. a puppet --record output).")],
+    port: Annotated[int, typer.Option(help="Port (0: any free port).")] = 0,
+    host: Annotated[str, typer.Option(help="Address to bind; keep the default to stay local.")] = "127.0.0.1",
+    scans: Annotated[Path | None, typer.Option(help="Scans folder, for the side-by-side with the input scans.")] = None,
+    no_browser: Annotated[bool, typer.Option("--no-browser", help="Do not open a web browser.")] = False,
+) -> None:
+    """Show a rig in the web browser: sliders, masks, live weights, side by side, Enter VR."""
+    from scanrig.viewer import view
+
+    try:
+        view(rig_dir, host=host, port=port, scans=scans, open_browser=not no_browser)
+    except (ScanrigError, RuntimeError) as exc:  # RuntimeError: three.js not installed
+        _fail(exc)
+
+
+@app.command("puppet")
+def puppet_command(
+    rig_dir: Annotated[Path, typer.Argument(help="Rig folder to drive.")],
+    video: Annotated[Path | None, typer.Option(help="Video file of a face.")] = None,
+    camera: Annotated[int | None, typer.Option(help="Webcam index (0 = the default camera).")] = None,
+    weights: Annotated[Path | None, typer.Option(help="CSV/JSON of per-frame weights (e.g. Live Link Face CSV).")] = None,
+    listen: Annotated[int | None, typer.Option(help="Local port to receive weights on (UDP and WebSocket; Live Link Face uses 11111).")] = None,
+    listen_host: Annotated[str, typer.Option(help="Address for --listen (0.0.0.0 to accept a phone on the LAN).")] = "127.0.0.1",
+    mapping: Annotated[Path | None, typer.Option(help="JSON/CSV mapping of source names to rig expressions.")] = None,
+    record: Annotated[Path | None, typer.Option(help="Write OUT.glb (rig + weights animation) and OUT.csv.")] = None,
+    no_masks: Annotated[bool, typer.Option("--no-masks", help="Use the unmasked expressions (equation 1).")] = False,
+    no_view: Annotated[bool, typer.Option("--no-view", help="Do not start a viewer.")] = False,
+    no_browser: Annotated[bool, typer.Option("--no-browser", help="Start the viewer but open no browser.")] = False,
+    viewer: Annotated[str | None, typer.Option(help="URL of an open `scanrig view` to drive instead of starting one.")] = None,
+    port: Annotated[int, typer.Option(help="Port of the viewer started here (0: any free port).")] = 0,
+    fps: Annotated[float | None, typer.Option(help="Frame rate of a weights file without times.")] = None,
+    landmarks_only: Annotated[bool, typer.Option("--landmarks-only", help="Video/webcam: solve from the 68 landmarks only, without the optical-flow refinement (faster on a slow machine, follows blinks and puckers less).")] = False,
+) -> None:
+    """Drive a rig live from video, a webcam or streamed weights; optionally record it."""
+    from scanrig.puppet.run import puppet
+
+    try:
+        puppet(rig_dir, video=video, camera=camera, weights=weights, listen=listen, listen_host=listen_host,
+               mapping=mapping, record=record, no_masks=no_masks, view=not no_view,
+               open_browser=not no_browser, port=port, viewer_url=viewer, fps=fps, dense=not landmarks_only)
+    except (ScanrigError, RuntimeError, ConnectionError) as exc:  # no camera, viewer unreachable
+        _fail(exc)
+
+
+def main() -> None:  # pragma: no cover - console entry point
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(app())

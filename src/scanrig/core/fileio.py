@@ -1,0 +1,101 @@
+"""Atomic file output and small image helpers.
+
+Outputs are written to a temporary file in the destination folder and renamed
+into place, so an interrupted or failed run never leaves a half-written file,
+and a reader never sees one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
+
+    The temporary file keeps ``path``'s suffix so libraries that pick a format
+    from the extension (OpenCV, trimesh, OpenEXR) still work.  On error the
+    temporary file is removed and ``path`` is left untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.replace(tmp_path, path)
+    except BaseException:
+        tmp_path.unlink(missing_ok=True)
+        raise
+
+
+def write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+
+
+def write_text(path: str | Path, text: str) -> None:
+    """Write UTF-8 ``text`` to ``path`` atomically."""
+    write_bytes(path, text.encode("utf-8"))
+
+
+def to_uint8(image: np.ndarray) -> np.ndarray:
+    """Float image in [0, 1] (any shape) to uint8, rounding and clipping."""
+    return np.clip(np.rint(np.asarray(image, dtype=np.float32) * 255.0), 0, 255).astype(np.uint8)
+
+
+def write_png(path: str | Path, image: np.ndarray) -> None:
+    """Write an RGB(A) or grey image atomically as PNG.
+
+    ``image`` is (H, W), (H, W, 3) or (H, W, 4), uint8 or uint16, or float in
+    [0, 1] (converted to uint8).  Channels are RGB order.
+    """
+    import cv2
+
+    image = np.asarray(image)
+    if image.dtype.kind == "f":
+        image = to_uint8(image)
+    if image.ndim == 3 and image.shape[2] == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+    elif image.ndim == 3 and image.shape[2] == 4:
+        image = cv2.cvtColor(image, cv2.COLOR_RGBA2BGRA)
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:
+        raise OSError(f"{path}: PNG encoding failed")
+    write_bytes(path, buf.tobytes())
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Read an image file as RGB float32 in [0, 1], shape (H, W, 3).
+
+    Raises
+    ------
+    scanrig.errors.InputError
+        If the file is missing or cannot be decoded.
+    """
+    import cv2
+
+    from scanrig.core.errors import InputError
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "image file not found")
+    data = np.fromfile(path, dtype=np.uint8)
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if image is None:
+        raise InputError(path, "not a readable image (corrupt or unsupported format)")
+    scale = 65535.0 if image.dtype == np.uint16 else 255.0
+    if image.ndim == 2:
+        image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    elif image.shape[2] == 4:
+        image = image[:, :, :3]
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB).astype(np.float32) / scale

@@ -1,0 +1,304 @@
+"""Stage 5, correspond: dense correspondence from an expression's maps to the neutral's.
+
+For every pixel of the neutral (*target*) map we find the pixel of the
+expression (*source*) map that shows the same skin, in three steps (paper,
+section 4.3):
+
+1. **pre-warp**: a Delaunay triangulation of the neutral's landmarks (those
+   found in both scans, plus pinned points and fixed anchors on the map border)
+   maps each neutral triangle affinely onto the expression's triangle, removing
+   the large motion (:func:`prewarp_field`).  Landmarks that would fold the map
+   over itself, and isolated blunders that a coarse independent flow
+   contradicts, are left out first;
+2. **dense flow**: OpenCV DIS optical flow from the neutral to the pre-warped
+   expression, computed on a local-contrast-normalised luminance image that
+   keeps skin texture and discards the shading of indoor captures
+   (:func:`flow_image`, :func:`dense_flow`).  A forward-backward check and a
+   photometric residual give a per-pixel confidence; low-confidence flow (a
+   mouth interior the neutral never showed, skin the expression hides, painted
+   occlusions) and its immediate neighbourhood are replaced by a smooth
+   multi-scale fill from confident neighbours, so the correspondence degrades
+   gracefully (stretches) instead of tearing or spiking;
+3. **compose and resample**: ``source_xy = prewarp(target_xy + flow)``; the
+   expression's position, colour and normal maps are resampled there
+   (:func:`warp_maps`), giving the expression in the neutral's UV.  Only
+   trusted correspondences are marked valid, so the rig never reads a mouth
+   interior as lip.
+
+At 1024x1024 :func:`correspond` takes ~250 ms on 2 cores (see
+``Correspondence.stats["timings_ms"]``); the numba loops it uses compile once
+and are cached on disk.
+
+Two user aids for hard cases come from an optional ``SCANS_DIR/<name>.edits.json``
+(:func:`load_edits`): painted occlusion polygons, blanked out of the flow
+images, and pinned point pairs, drawn as small black dots in both flow images
+and honoured exactly by the pre-warp.
+
+The steps live in topic modules, whose public names are re-exported here:
+:mod:`scanrig.prewarp` (step 1), :mod:`scanrig.flow` (step 2),
+:mod:`scanrig.warp` (step 3, resampling) and :mod:`scanrig.edits` (the edits file).
+This module is the stage itself: :func:`correspond` and its result,
+:class:`Correspondence`.
+
+Convention
+----------
+Map pixels are ``(x, y) = (column, row)`` with pixel centres at integers; a map
+of width ``W`` spans ``[-0.5, W - 0.5]`` (OpenCV ``remap`` convention, see
+ARCHITECTURE.md).  Every field returned here is indexed by **target (neutral)**
+pixel ``[row, col]`` and holds **source (expression)** map coordinates
+``(x, y)`` (or displacements in pixels).  Edits use normalised image coordinates
+``u = (x + 0.5) / W``, ``v = (y + 0.5) / H``: fractions of the map's width and
+height from its top-left corner (``v`` down), as an image editor reports them.  Sizes that depend on
+resolution (blur widths, dot radii, thresholds) are given for a 1024-pixel-wide
+map and scale with ``W / 1024``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from scanrig.correspond.edits import (
+    EDITS_SUFFIX,
+    Edits,
+    _draw_dots,
+    _polygon_mask,
+    find_edits,
+    load_edits,
+)
+from scanrig.correspond.flow import NEUTRAL_GREY, _flow_pass, dense_flow, flow_image
+from scanrig.correspond.prewarp import _prewarp, _vet_landmarks, eye_closure_weight, prewarp_field
+from scanrig.unwrap import FaceMaps
+from scanrig.correspond.warp import _kernels, _remap, _sample, warp_maps
+
+__all__ = [
+    "EDITS_SUFFIX",
+    "NEUTRAL_GREY",
+    "Correspondence",
+    "Edits",
+    "correspond",
+    "dense_flow",
+    "find_edits",
+    "flow_image",
+    "load_edits",
+    "prewarp_field",
+    "warp_maps",
+]
+
+
+@dataclass
+class Correspondence:
+    """Dense correspondence of one expression to the neutral.
+
+    Attributes
+    ----------
+    source_xy : (H, W, 2) float32
+        For each target (neutral) pixel ``[row, col]``, the source (expression)
+        map coordinates ``(x, y)`` of the same skin: the composed warp
+        ``prewarp(target_xy + flow)``.  NaN where there is no correspondence
+        (the neutral has no data there, or the warp leaves the source map).
+    warped : FaceMaps
+        The source maps resampled at ``source_xy``: the expression in the
+        neutral's UV.  ``warped.valid`` is where the source had data at the
+        correspondence and ``confidence >= min_confidence``; elsewhere the maps
+        hold zeros.
+    confidence : (H, W) float32
+        Trust in the correspondence, in [0, 1]: forward-backward flow
+        consistency times photometric agreement, zero outside the neutral's
+        data, where the source has none and inside painted occlusions.
+    landmark_residual_px : float
+        RMS over the valid landmarks of ``|source_xy(target landmark) - source
+        landmark|`` (pixels).  Landmarks are only an initialisation: a few
+        pixels here is detector noise the flow corrected, not an error.
+    stats : dict
+        ``timings_ms`` per step (and ``total``); ``confidence`` summary over
+        the neutral's data (mean, p10, fraction under ``min_confidence``,
+        fraction valid); ``fb_error_px`` (median, p95); ``tolerances`` (the
+        pair-adaptive photometric and forward-backward tolerances);
+        ``flow_px`` (magnitude of the last pass's flow: what the pre-warp left);
+        ``pins`` (count, residual max/RMS px, dropped); ``landmarks`` (valid,
+        used, ``rejected`` as isolated blunders, ``dropped`` to avoid
+        fold-overs, residual RMS over all valid and over used ones);
+        ``triangles`` of the pre-warp.
+
+    Convention
+    ----------
+    See the module docstring: indexed by target pixel, holding source pixel
+    coordinates, pixel centres at integers.
+    """
+
+    source_xy: np.ndarray
+    warped: FaceMaps
+    confidence: np.ndarray
+    landmark_residual_px: float
+    stats: dict
+
+
+def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_landmarks, valid, *,
+               edits: Edits | None = None, method: str = "both", anchors=8, finest_scale: int | None = None,
+               passes: int = 1, min_confidence: float = 0.2, sigma: float | None = None) -> Correspondence:
+    """Dense correspondence of an expression (source) to the neutral (target).
+
+    Parameters
+    ----------
+    source, target : FaceMaps
+        Expression and neutral maps, rigidly aligned, same (H, W).
+    source_landmarks, target_landmarks : (68, 2) float
+        Landmarks in map pixels ``(x, y)``.
+    valid : (68,) bool
+        Landmarks found in both maps; only these are used.
+    edits : Edits, optional
+        Occlusion polygons and pins (:func:`load_edits`).
+    method : {"both", "landmarks", "flow"}
+        ``"both"`` is the method; the others are ablations for the benchmark:
+        ``"landmarks"`` the pre-warp alone (pins included; confidence is then
+        only "the source has data there"), ``"flow"`` the flow alone (no
+        landmarks; pins and border anchors still pre-warp).
+    anchors : int or (A, 2) float
+        Border anchors of the pre-warp (:func:`prewarp_field`).
+    finest_scale : int, optional
+        Finest DIS level of the forward flow (:func:`dense_flow`); default 1
+        for maps wider than 640 px (half resolution: ~60 ms at 1024), else 0.
+    passes : int
+        Flow passes; a second one, starting from the first's correspondence,
+        helps large non-rigid stretch (a wide-open jaw) for ~100 ms more.
+    min_confidence : float
+        ``warped.valid`` needs at least this confidence.
+    sigma : float, optional
+        Local-normalisation width of the flow images (:func:`flow_image`).
+
+    Returns
+    -------
+    Correspondence
+
+    Convention
+    ----------
+    Landmarks, pins and ``source_xy`` in map pixels ``(x, y) = (col, row)``,
+    pixel centres at integers; edits in normalised ``(u, v) = (x / W, y / H)``.
+    """
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    clock = [t_start]
+
+    def lap(name: str) -> None:
+        now = time.perf_counter()
+        timings[name] = round((now - clock[0]) * 1e3, 2)
+        clock[0] = now
+
+    if method not in ("both", "landmarks", "flow"):
+        raise ValueError(f"method must be 'both', 'landmarks' or 'flow', got {method!r}")
+    h, w = target.valid.shape
+    if source.valid.shape != (h, w):
+        raise ValueError(f"source maps {source.valid.shape} and target maps {(h, w)} differ in size")
+    scale = w / 1024.0
+    if finest_scale is None:
+        finest_scale = 1 if w > 640 else 0
+    src_lm = np.asarray(source_landmarks, dtype=np.float64).reshape(-1, 2)
+    tgt_lm = np.asarray(target_landmarks, dtype=np.float64).reshape(-1, 2)
+    lm_ok = np.asarray(valid, dtype=bool).reshape(-1)
+    if not (src_lm.shape == tgt_lm.shape and lm_ok.shape == (len(src_lm),)):
+        raise ValueError(f"landmark shapes disagree: source {src_lm.shape}, target {tgt_lm.shape}, valid {lm_ok.shape}")
+    lm_ok = lm_ok & np.isfinite(src_lm).all(1) & np.isfinite(tgt_lm).all(1)
+    edits = edits if edits is not None else Edits()
+    pins_px = np.asarray(edits.pins, dtype=np.float64).reshape(-1, 2, 2) * np.array([w, h], dtype=np.float64) - 0.5
+    n_pins = len(pins_px)
+
+    # 1. flow images, with painted occlusions blanked out (as no data) and pins drawn as black dots
+    occ_src = _polygon_mask(edits.occlusion_source, (h, w)) if edits.occlusion_source else None
+    occ_tgt = _polygon_mask(edits.occlusion_target, (h, w)) if edits.occlusion_target else None
+    src_img = flow_image(source, sigma=sigma, exclude=occ_src)
+    tgt_img = flow_image(target, sigma=sigma, exclude=occ_tgt)
+    src_ok = np.ascontiguousarray(source.valid if occ_src is None else source.valid & ~occ_src, dtype=bool)
+    tgt_ok = np.ascontiguousarray(target.valid if occ_tgt is None else target.valid & ~occ_tgt, dtype=bool)
+    dot_radius = max(2.0, 2.5 * scale)
+    if n_pins:
+        _draw_dots(src_img, pins_px[:, 0], dot_radius)
+        _draw_dots(tgt_img, pins_px[:, 1], dot_radius)
+    lap("flow_images")
+
+    # 2. vet the landmarks against a coarse independent flow, then the pre-warp field from
+    #    pins (protected) + landmarks + border anchors
+    lm_idx = np.flatnonzero(lm_ok) if method != "flow" else np.zeros(0, dtype=np.int64)
+    rejected = _vet_landmarks(src_img, tgt_img, src_lm[lm_idx], tgt_lm[lm_idx])
+    rejected_idx = lm_idx[rejected]
+    lm_idx = lm_idx[~rejected]
+    lap("vet_landmarks")
+    pts_src = np.concatenate([pins_px[:, 0], src_lm[lm_idx]])
+    pts_tgt = np.concatenate([pins_px[:, 1], tgt_lm[lm_idx]])
+    pre, info = _prewarp(pts_src, pts_tgt, shape=(h, w), anchors=anchors, n_protected=n_pins)
+    lap("prewarp_field")
+
+    # 3.-8. flow passes: pre-warp, forward/backward flow, confidence, fill, compose
+    k = _kernels()
+    xy, xy_disp = pre, info["displacement"]
+    if method == "landmarks":  # ablation: no flow; trust = the source has data there
+        data = _remap(src_ok.astype(np.float32), pre)
+        conf = np.where(tgt_ok & (data >= 0.5), np.float32(1.0), np.float32(0.0))
+        fb_err = np.zeros((h, w), np.float32)
+        flow = np.zeros((h, w, 2), np.float32)
+        tolerances = {"photometric": float("nan"), "fb_px": float("nan")}
+    for p in range(max(1, int(passes)) if method != "landmarks" else 0):
+        xy, xy_disp, conf, fb_err, flow, tolerances = _flow_pass(
+            src_img, tgt_img, src_ok, tgt_ok, xy, xy_disp, finest_scale=finest_scale,
+            pins=pins_px[:, 1], dot_radius=dot_radius, lap=lap, suffix="" if p == 0 else f"_{p + 1}")
+    eyes = None
+    if method == "both":
+        # closing eyes: the lid stretches over the eyeball, which the flow cannot follow and the
+        # landmarks' pre-warp can (see eye_closure_weight)
+        usable = np.zeros(len(lm_ok), bool)
+        usable[lm_idx] = True
+        eyes = eye_closure_weight(src_lm, tgt_lm, usable, shape=(h, w))
+        if eyes is not None:
+            a = eyes[..., None]
+            xy = np.where(np.isfinite(pre), (1.0 - a) * xy + a * pre, xy).astype(xy.dtype)
+            conf = np.where(eyes >= 0.5, np.maximum(conf, np.float32(min_confidence)), conf)
+    source_xy = np.empty_like(xy)
+    k.mask_xy(xy, np.ascontiguousarray(target.valid, dtype=bool), source_xy)
+
+    # 9. resample the expression into the neutral's UV, keeping trusted correspondences only
+    warped = warp_maps(source, source_xy, keep=conf >= min_confidence)
+    lap("warp_maps")
+
+    # 10. diagnostics
+    all_idx = np.flatnonzero(lm_ok)
+    lm_res = np.linalg.norm(_sample(source_xy, tgt_lm[all_idx]) - src_lm[all_idx], axis=1)
+    fin = np.isfinite(lm_res)
+    landmark_rms = float(np.sqrt(np.mean(lm_res[fin] ** 2))) if fin.any() else float("nan")
+    used = fin & ~np.isin(all_idx, rejected_idx)
+    used_rms = float(np.sqrt(np.mean(lm_res[used] ** 2))) if used.any() else float("nan")
+    pin_res = (np.linalg.norm(_sample(source_xy, pins_px[:, 1]) - pins_px[:, 0], axis=1)
+               if n_pins else np.zeros(0))
+    sub = (slice(None, None, 4), slice(None, None, 4))  # summaries on a 1/16 subsample
+    tv = np.asarray(target.valid, dtype=bool)[sub]
+    cv = conf[sub][tv]
+    fe = fb_err[sub][tv]
+    fm = np.linalg.norm(flow[sub], axis=2)[tv]
+    dropped = lm_idx[info["dropped"][info["dropped"] >= n_pins] - n_pins].tolist()
+    lap("diagnostics")
+    timings["total"] = round((time.perf_counter() - t_start) * 1e3, 2)
+    stats = {
+        "timings_ms": timings,
+        "confidence": {
+            "mean": float(cv.mean()) if cv.size else 0.0,
+            "p10": float(np.percentile(cv, 10)) if cv.size else 0.0,
+            "low_fraction": float((cv < min_confidence).mean()) if cv.size else 1.0,
+            "valid_fraction": float(warped.valid[sub][tv].mean()) if cv.size else 0.0,
+        },
+        "tolerances": tolerances,
+        "fb_error_px": {"median": float(np.median(fe)) if fe.size else 0.0,
+                        "p95": float(np.percentile(fe, 95)) if fe.size else 0.0},
+        "flow_px": {"mean": float(fm.mean()) if fm.size else 0.0,
+                    "p95": float(np.percentile(fm, 95)) if fm.size else 0.0},
+        "pins": {"count": n_pins,
+                 "residual_max_px": float(np.nanmax(pin_res)) if n_pins else 0.0,
+                 "residual_rms_px": float(np.sqrt(np.nanmean(pin_res**2))) if n_pins else 0.0,
+                 "dropped": int(n_pins - np.count_nonzero(info["kept"] < n_pins))},
+        "landmarks": {"valid": int(lm_ok.sum()), "used": int(np.count_nonzero(info["kept"] >= n_pins)),
+                      "rejected": rejected_idx.tolist(), "dropped": dropped,
+                      "residual_rms_px": landmark_rms, "residual_rms_used_px": used_rms},
+        "triangles": int(len(info["triangles"])),
+    }
+    return Correspondence(source_xy=source_xy, warped=warped, confidence=conf,
+                          landmark_residual_px=landmark_rms, stats=stats)

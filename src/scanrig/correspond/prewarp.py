@@ -1,0 +1,367 @@
+"""Landmark pre-warp of stage 5 (correspond): a piecewise-affine field from point pairs.
+
+Step 1 of :func:`scanrig.correspond.correspond`.  A Delaunay triangulation of
+the neutral's (target) points, plus fixed anchors on the map border, is mapped
+triangle by triangle, affinely, onto the expression's (source) points
+(:func:`prewarp_field`), removing the large motion before the dense flow.
+Landmarks that would fold the map over itself are dropped (``_triangulate``),
+and isolated detector blunders that a coarse independent flow contradicts are
+rejected before that (``_vet_landmarks``).
+
+Convention
+----------
+Map pixels ``(x, y) = (column, row)``, pixel centres at integers; the field is
+indexed by target pixel ``[row, col]`` and holds source map coordinates ``(x, y)``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import types
+
+import numpy as np
+
+from scanrig.correspond.flow import dense_flow
+from scanrig.correspond.warp import _sample
+
+__all__ = ["eye_closure_weight", "prewarp_field"]
+
+#: Two map points closer than this (pixels) are one point for the triangulation.
+_MIN_POINT_SEPARATION = 1.0
+
+
+def _border_anchors(shape: tuple[int, int], anchors) -> np.ndarray:
+    """(A, 2) fixed points: the four map corners first, then the rest."""
+    h, w = shape
+    corners = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]], dtype=np.float64)
+    if isinstance(anchors, (int, np.integer)):
+        n = int(anchors)
+        if n < 1:
+            raise ValueError(f"anchors must be >= 1 segments per border edge, got {n}")
+        xs = np.linspace(0, w - 1, n + 1)[1:-1]
+        ys = np.linspace(0, h - 1, n + 1)[1:-1]
+        edge = np.concatenate([
+            np.stack([xs, np.zeros_like(xs)], 1), np.stack([xs, np.full_like(xs, h - 1)], 1),
+            np.stack([np.zeros_like(ys), ys], 1), np.stack([np.full_like(ys, w - 1), ys], 1),
+        ])
+    else:
+        edge = np.asarray(anchors, dtype=np.float64).reshape(-1, 2)
+    return np.concatenate([corners, edge])
+
+
+def _signed_area2(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    a, b, c = p[tri[:, 0]], p[tri[:, 1]], p[tri[:, 2]]
+    return (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+
+
+def _triangulate(src: np.ndarray, tgt: np.ndarray, removable: np.ndarray):
+    """Delaunay of ``tgt``; drop removable points until no source triangle is flipped.
+
+    A flipped (or collapsed to negative area) source triangle folds the
+    pre-warp over itself; the landmark whose displacement disagrees most with
+    its neighbours' is the likely detector error, and is dropped.
+
+    Returns ``(keep, triangles)``: a bool mask over the points and (T, 3) int
+    indices into the kept points.
+    """
+    from scipy.spatial import Delaunay
+
+    keep = np.ones(len(tgt), dtype=bool)
+    while True:
+        idx = np.flatnonzero(keep)
+        tri = Delaunay(tgt[idx]).simplices.astype(np.int64)
+        area_t = _signed_area2(tgt[idx], tri)
+        area_s = _signed_area2(src[idx], tri)
+        # orient every triangle counter-clockwise in the target
+        flip = area_s * np.sign(area_t) < -1e-9 * np.abs(area_t)
+        bad = np.unique(tri[flip])
+        bad = bad[removable[idx[bad]]]
+        if not flip.any() or bad.size == 0:
+            return keep, tri
+        disp = src[idx] - tgt[idx]
+        scores = []
+        for v in bad:
+            ring = np.unique(tri[(tri == v).any(axis=1)])
+            ring = ring[ring != v]
+            scores.append(np.linalg.norm(disp[v] - np.median(disp[ring], axis=0)))
+        keep[idx[bad[int(np.argmax(scores))]]] = False
+
+
+@functools.cache
+def _kernels() -> types.SimpleNamespace:
+    """The numba loop of the pre-warp, compiled once per process and cached on disk.
+
+    ``affine_field`` rasterises the piecewise-affine field in one pass (~5 ms
+    at 1024x1024, against ~65 ms for per-triangle warpAffine and ~300 ms for a
+    dense ``find_simplex``, toolchain note).  ``nogil`` lets expressions run
+    in parallel threads.
+    """
+    import numba
+
+    jit = numba.njit(cache=True, nogil=True, fastmath=False)
+
+    @jit
+    def affine_field(tgt, src, tris, out, disp, label):
+        height, width = label.shape
+        for py in range(height):
+            for px in range(width):
+                label[py, px] = -1
+        for t in range(tris.shape[0]):
+            i0, i1, i2 = tris[t, 0], tris[t, 1], tris[t, 2]
+            ax, ay = tgt[i0, 0], tgt[i0, 1]
+            bx, by = tgt[i1, 0], tgt[i1, 1]
+            cx, cy = tgt[i2, 0], tgt[i2, 1]
+            area2 = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+            if abs(area2) < 1e-12:
+                continue
+            inv = 1.0 / area2
+            # barycentric weights are affine in (px, py): w = gx * px + gy * py + g0
+            g0x, g0y = -(cy - by) * inv, (cx - bx) * inv
+            g00 = (bx * cy - by * cx) * inv
+            g1x, g1y = -(ay - cy) * inv, (ax - cx) * inv
+            g10 = (cx * ay - cy * ax) * inv
+            y0 = max(int(np.ceil(min(ay, by, cy) - 1e-6)), 0)
+            y1 = min(int(np.floor(max(ay, by, cy) + 1e-6)), height - 1)
+            xlo = max(int(np.ceil(min(ax, bx, cx) - 1e-6)), 0)
+            xhi = min(int(np.floor(max(ax, bx, cx) + 1e-6)), width - 1)
+            for py in range(y0, y1 + 1):
+                # the row's span: where all three weights are >= 0 (scanline interval)
+                lo, hi = float(xlo), float(xhi)
+                for gx, c0 in ((g0x, g0y * py + g00), (g1x, g1y * py + g10),
+                               (-g0x - g1x, 1.0 - (g0y + g1y) * py - g00 - g10)):
+                    if abs(gx) < 1e-15:
+                        if c0 < -1e-9:
+                            hi = -1.0
+                    elif gx > 0:
+                        lo = max(lo, (-1e-9 - c0) / gx)
+                    else:
+                        hi = min(hi, (-1e-9 - c0) / gx)
+                for px in range(max(int(np.ceil(lo - 1e-9)), xlo), min(int(np.floor(hi + 1e-9)), xhi) + 1):
+                    w0 = g0x * px + g0y * py + g00
+                    w1 = g1x * px + g1y * py + g10
+                    w2 = 1.0 - w0 - w1
+                    if w0 < -1e-9 or w1 < -1e-9 or w2 < -1e-9:
+                        continue
+                    sx = w0 * src[i0, 0] + w1 * src[i1, 0] + w2 * src[i2, 0]
+                    sy = w0 * src[i0, 1] + w1 * src[i1, 1] + w2 * src[i2, 1]
+                    out[py, px, 0] = sx
+                    out[py, px, 1] = sy
+                    disp[py, px, 0] = sx - px
+                    disp[py, px, 1] = sy - py
+                    label[py, px] = t
+        for py in range(height):  # identity where no triangle covers (never, with the corner anchors)
+            for px in range(width):
+                if label[py, px] < 0:
+                    out[py, px, 0] = px
+                    out[py, px, 1] = py
+                    disp[py, px, 0] = 0.0
+                    disp[py, px, 1] = 0.0
+
+    return types.SimpleNamespace(affine_field=affine_field)
+
+
+def _prewarp(source_pts, target_pts, *, shape, anchors=8, n_protected=0):
+    """Pre-warp field plus what it did (see :func:`prewarp_field`).
+
+    The first ``n_protected`` points (pins) are never dropped.  Returns
+    ``(field, info)``; ``info`` holds ``triangles`` (T, 3) into ``points``
+    (``points`` = (N, 2, 2) kept [source, target] pairs, anchors included),
+    ``label`` (H, W) triangle per pixel, ``displacement`` (H, W, 2) the field
+    minus the pixel coordinates, ``kept`` / ``dropped`` indices into the given
+    points.
+    """
+    h, w = shape
+    src = np.asarray(source_pts, dtype=np.float64).reshape(-1, 2)
+    tgt = np.asarray(target_pts, dtype=np.float64).reshape(-1, 2)
+    if src.shape != tgt.shape:
+        raise ValueError(f"source_pts {src.shape} and target_pts {tgt.shape} differ in shape")
+    anc = _border_anchors((h, w), anchors)
+    n_anc = len(anc)
+    n_corner = 4
+    # priority: corners (coverage), protected points (pins), landmarks, other anchors
+    order_src = np.concatenate([anc[:n_corner], src, anc[n_corner:]])
+    order_tgt = np.concatenate([anc[:n_corner], tgt, anc[n_corner:]])
+    given = np.concatenate([np.full(n_corner, -1), np.arange(len(src)), np.full(n_anc - n_corner, -1)])
+    ok = np.isfinite(order_src).all(1) & np.isfinite(order_tgt).all(1)
+    ok &= (order_tgt[:, 0] >= 0) & (order_tgt[:, 0] <= w - 1) & (order_tgt[:, 1] >= 0) & (order_tgt[:, 1] <= h - 1)
+    accepted: list[int] = []
+    for i in range(len(order_tgt)):
+        if not ok[i]:
+            continue
+        if accepted:
+            d = np.linalg.norm(order_tgt[accepted] - order_tgt[i], axis=1)
+            if d.min() < _MIN_POINT_SEPARATION:
+                continue
+        accepted.append(i)
+    acc = np.array(accepted)
+    p_src, p_tgt, p_given = order_src[acc], order_tgt[acc], given[acc]
+    removable = (p_given >= n_protected)  # landmarks only; corners/anchors/pins stay
+    keep, tri = _triangulate(p_src, p_tgt, removable)
+    p_src, p_tgt, p_given = p_src[keep], p_tgt[keep], p_given[keep]
+
+    out = np.empty((h, w, 2), dtype=np.float32)
+    disp = np.empty((h, w, 2), dtype=np.float32)
+    label = np.empty((h, w), dtype=np.int32)
+    _kernels().affine_field(p_tgt, p_src, tri, out, disp, label)
+    kept = p_given[p_given >= 0]
+    dropped = np.setdiff1d(np.arange(len(src)), kept)
+    info = {"triangles": tri, "points": np.stack([p_src, p_tgt], 1), "label": label,
+            "displacement": disp, "kept": kept, "dropped": dropped}
+    return out, info
+
+
+def prewarp_field(source_pts, target_pts, *, shape, anchors=8) -> np.ndarray:
+    """Piecewise-affine pre-warp: source coordinates for every target pixel.
+
+    A Delaunay triangulation of the **target** points (plus fixed anchors on
+    the map border) is mapped triangle by triangle, affinely, onto the same
+    triangles of the source points.  Anchors do not move: the maps are rigidly
+    aligned, so far from the face nothing does.
+
+    Parameters
+    ----------
+    source_pts, target_pts : (N, 2) float
+        Corresponding points, map pixels ``(x, y)``.  Non-finite points, target
+        points outside the map and points within 1 px of an earlier one are
+        ignored.
+    shape : (int, int)
+        ``(H, W)`` of the maps.
+    anchors : int or (A, 2) float
+        Number of segments per border edge for evenly spaced border anchors
+        (8: one anchor every 128 px at 1024), or explicit fixed points.  The
+        four map corners are always anchors.
+
+    Returns
+    -------
+    (H, W, 2) float32
+        ``field[row, col] = (x, y)`` in the source map.  Each target point maps
+        exactly onto its source point, and the map is affine inside each
+        triangle.  A point whose triangles would be flipped in the source (a
+        fold-over: two landmarks crossing) is dropped from the triangulation,
+        the one disagreeing most with its neighbours first.
+
+    Convention
+    ----------
+    Map pixels, ``(x, y) = (col, row)``, pixel centres at integers.
+    """
+    out, _ = _prewarp(source_pts, target_pts, shape=shape, anchors=anchors)
+    return out
+
+
+def _vet_landmarks(src_img: np.ndarray, tgt_img: np.ndarray, src_pts: np.ndarray, tgt_pts: np.ndarray) -> np.ndarray:
+    """(N,) bool: landmarks to reject as gross detection errors.
+
+    A landmark is rejected only when it is an isolated outlier (a nose tip
+    found below the mouth): its displacement differs by more than 25 px (5 mm
+    at 1024) from every Delaunay neighbour's, and a coarse DIS flow on the
+    un-warped flow images (1/8 resolution at 1024, ~10 ms for both
+    directions), forward-backward consistent there, disagrees with it by more
+    than 25 px while agreeing with its neighbours at least 3x better.  Lips
+    parting in a jaw-open move apart, but each lip landmark moves like the
+    ones beside it, so none is isolated, and the coarse flow cannot resolve a
+    lip line anyway.
+    """
+    n = len(tgt_pts)
+    out = np.zeros(n, dtype=bool)
+    if n < 4:
+        return out
+    from scipy.spatial import Delaunay
+
+    h, w = tgt_img.shape
+    scale = w / 1024.0
+    level = max(0, int(round(math.log2(max(w, 1) / 128.0))))
+    fwd = dense_flow(src_img, tgt_img, finest_scale=level, refine_iterations=0)
+    bwd = dense_flow(tgt_img, src_img, finest_scale=level, refine_iterations=0)
+    f = _sample(fwd, tgt_pts)
+    fb = np.linalg.norm(f + _sample(bwd, tgt_pts + f), axis=1)
+    disagree = np.linalg.norm((src_pts - tgt_pts) - f, axis=1)
+    disagree = np.where(np.isfinite(disagree), disagree, 0.0)
+    fb = np.where(np.isfinite(fb), fb, np.inf)
+    try:
+        tri = Delaunay(tgt_pts)
+    except Exception:  # degenerate (collinear) landmarks: nothing to compare with
+        return out
+    indptr, nbrs = tri.vertex_neighbor_vertices
+    disp = src_pts - tgt_pts
+    for i in range(n):
+        ring = nbrs[indptr[i]:indptr[i + 1]]
+        if ring.size == 0:
+            continue
+        ref = max(float(np.median(disagree[ring])), 2.0 * scale)
+        isolated = np.linalg.norm(disp[ring] - disp[i], axis=1).min() > 25.0 * scale
+        out[i] = isolated and fb[i] < 3.0 * scale and disagree[i] > 25.0 * scale and disagree[i] > 3.0 * ref
+    return out
+
+
+#: dlib 68 indices of each eye's contour (outer corner, two upper-lid points, inner corner, two
+#: lower-lid points) and of the brow above it, on the subject's right and left.
+_EYES = ((np.arange(36, 42), np.arange(17, 22)), (np.arange(42, 48), np.arange(22, 27)))
+
+
+def eye_closure_weight(source_pts: np.ndarray, target_pts: np.ndarray, usable: np.ndarray, *,
+                       shape: tuple[int, int], max_ratio: float = 0.6) -> np.ndarray | None:
+    """Where a closing eye's lids should follow the landmarks' pre-warp rather than the flow.
+
+    When an eye closes, the upper lid stretches down over the eyeball: the
+    neutral's thin band of lid skin becomes the whole closed lid, and the
+    eyeball disappears under it.  No optical flow follows a stretch of that
+    size (its confidence collapses there, and the rig would keep the neutral's
+    open eye), but the pre-warp does: the lid landmarks move with the lid.  For
+    every eye whose opening in the expression is under ``max_ratio`` of the
+    neutral's, this returns a weight that is 1 over the neutral's eye and its
+    upper lid (up to two thirds of the way to the brow) and fades out over
+    about a fifth of the eye's width, else None.
+
+    Parameters
+    ----------
+    source_pts, target_pts : (68, 2) float
+        Expression and neutral landmarks, map pixels ``(x, y)``.
+    usable : (68,) bool
+        Landmarks that the pre-warp used.  An eye needs both corners and one
+        upper/lower lid pair; a lid point missing (on a hole of the neutral,
+        as eyes often are) takes its partner's place mirrored across the eye.
+    shape : (H, W)
+
+    Returns
+    -------
+    (H, W) float32 in [0, 1], or None when no eye closes.
+    """
+    import cv2
+
+    src = np.asarray(source_pts, np.float64)
+    tgt = np.asarray(target_pts, np.float64)
+    usable = np.asarray(usable, bool)
+    weight = np.zeros(shape, np.float32)
+    closing = False
+    for eye, brow in _EYES:
+        corners, upper, lower = eye[[0, 3]], eye[[1, 2]], eye[[5, 4]]  # lower[i] is below upper[i]
+        pairs = [(u, d) for u, d in zip(upper, lower) if usable[u] and usable[d]]
+        if not usable[corners].all() or not pairs:
+            continue
+        open_src = np.mean([np.linalg.norm(src[u] - src[d]) for u, d in pairs])
+        open_tgt = np.mean([np.linalg.norm(tgt[u] - tgt[d]) for u, d in pairs])
+        if open_src >= max_ratio * max(open_tgt, 1e-6):
+            continue
+        closing = True
+        contour = tgt[eye].copy()
+        c0, c1 = contour[0], contour[3]
+        axis = (c1 - c0) / max(float(np.linalg.norm(c1 - c0)), 1e-6)
+        mid = 0.5 * (c0 + c1)
+        for lid in (upper, lower):  # a lid point on a hole of the neutral: its partner, mirrored
+            for i, j in ((0, 1), (1, 0)):
+                if not usable[lid[i]] and usable[lid[j]]:
+                    q = tgt[lid[j]]
+                    contour[eye.tolist().index(lid[i])] = q - 2.0 * ((q - mid) @ axis) * axis
+        if not (usable[upper].any() and usable[lower].any()):
+            continue
+        width = float(np.linalg.norm(c1 - c0))
+        if usable[brow].all():
+            contour[1:3] += (2.0 / 3.0) * (tgt[brow].mean(0) - contour[1:3]) * [0.0, 1.0]
+        else:
+            contour[1:3] -= [0.0, 0.4 * width]
+        mask = np.zeros(shape, np.uint8)
+        cv2.fillPoly(mask, [np.rint(contour * 16).astype(np.int32)], 255, cv2.LINE_AA, shift=4)
+        soft = cv2.GaussianBlur(mask.astype(np.float32) / 255.0, (0, 0), max(1.0, width / 9.0))
+        weight = np.maximum(weight, np.clip(2.0 * soft, 0.0, 1.0))  # 1 inside, fading outside
+    return weight if closing else None

@@ -1,0 +1,357 @@
+"""Stage 2's 2D landmark detectors, and the 68-point layout they return.
+
+:func:`scanrig.landmarks.detect_landmarks` runs a detector on frontal renders
+of a scan (:mod:`scanrig.frontal`).  This module holds what it runs and what
+the detections mean: the iBUG / dlib 68-point index layout, the
+:class:`LandmarkDetector` protocol, the default :class:`DlibDetector` (dlib's
+HOG frontal face detector and 68-point shape predictor, its model file found
+by :func:`predictor_model_path`), :func:`shape_plausibility` (how face-like a
+detection is, used to rank detections) and :func:`draw_landmarks` (the report
+picture).  Everything here works on 2D images only, so it is kept apart from
+the stage, and the puppet tracker and the capture tools use it directly
+(``puppet.py``, ``capture*.py``); :mod:`scanrig.landmarks` re-exports every
+name.
+
+Convention
+----------
+Landmark indices follow the iBUG 300-W / dlib 68-point order: 0-16 jaw (from
+the subject's right to left), 17-21 right brow, 22-26 left brow, 27-35 nose
+(30 = tip), 36-41 right eye (36 outer corner, 39 inner), 42-47 left eye (42
+inner, 45 outer), 48-67 mouth (48 right corner, 54 left corner).  "Right" is
+the **subject's** right, which appears on the left of a (non-mirrored) frontal
+image.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import threading
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from scanrig.core.errors import StageError
+from scanrig.core.fileio import to_uint8
+
+__all__ = [
+    "INNER_EYE_CORNERS",
+    "INNER_LIPS",
+    "JAW",
+    "LEFT_BROW",
+    "LEFT_EYE",
+    "MOUTH_CORNERS",
+    "NOSE_BOTTOM",
+    "NOSE_BRIDGE",
+    "NOSE_TIP",
+    "N_LANDMARKS",
+    "OUTER_EYE_CORNERS",
+    "OUTER_LIPS",
+    "RIGHT_BROW",
+    "RIGHT_EYE",
+    "DlibDetector",
+    "LandmarkDetector",
+    "draw_landmarks",
+    "predictor_model_path",
+    "shape_plausibility",
+]
+
+#: Number of landmarks (iBUG / dlib 68-point layout).
+N_LANDMARKS = 68
+#: Index groups of the 68-point layout (subject's right / left).
+JAW = tuple(range(0, 17))
+RIGHT_BROW = tuple(range(17, 22))
+LEFT_BROW = tuple(range(22, 27))
+NOSE_BRIDGE = tuple(range(27, 31))
+NOSE_BOTTOM = tuple(range(31, 36))
+RIGHT_EYE = tuple(range(36, 42))
+LEFT_EYE = tuple(range(42, 48))
+OUTER_LIPS = tuple(range(48, 60))
+INNER_LIPS = tuple(range(60, 68))
+NOSE_TIP = 30
+#: Outer eye corners (exocanthion) right, left and inner corners (endocanthion).
+OUTER_EYE_CORNERS = (36, 45)
+INNER_EYE_CORNERS = (39, 42)
+MOUTH_CORNERS = (48, 54)
+
+
+# --------------------------------------------------------------------------------------
+# Detector interface
+# --------------------------------------------------------------------------------------
+
+@runtime_checkable
+class LandmarkDetector(Protocol):
+    """Anything that finds 68 iBUG-order landmarks in an RGB image.
+
+    A detector may also provide ``detect_fast(image)``, a cheaper attempt with
+    the same contract; :func:`scanrig.landmarks.detect_landmarks` then uses it while searching
+    for the frontal view and keeps ``detect`` for the last tries.
+
+    Attributes
+    ----------
+    name : str
+        Recorded as :attr:`scanrig.landmarks.Landmarks.source`.
+    """
+
+    name: str
+
+    def detect(self, image: np.ndarray) -> np.ndarray | None:
+        """Landmarks of the face in ``image``.
+
+        Parameters
+        ----------
+        image : (H, W, 3) uint8
+            RGB image.
+
+        Returns
+        -------
+        (68, 2) float or None
+            ``(x, y)`` = (column, row) pixel coordinates, pixel centres at
+            integers, sub-pixel allowed; ``None`` if no face was found.
+        """
+        ...
+
+
+_DLIB_LOCK = threading.Lock()
+_DLIB_MODELS: dict[str, tuple] = {}
+
+
+def predictor_model_path() -> Path:
+    """Path of dlib's 68-point shape predictor from the ``face-recognition-models`` wheel.
+
+    The file is located beside the package without importing it: the package's
+    own ``pose_predictor_model_location()`` imports ``pkg_resources``, which
+    recent setuptools no longer ships (and warns about where it does).
+
+    Raises
+    ------
+    StageError
+        If the package or the model file is missing.
+    """
+    spec = importlib.util.find_spec("face_recognition_models")
+    if spec is None or not spec.submodule_search_locations:
+        raise StageError(None, "the face-recognition-models package is not installed "
+                         "(pip install face-recognition-models); it provides dlib's 68-point "
+                         "landmark model")
+    path = Path(list(spec.submodule_search_locations)[0]) / "models" / "shape_predictor_68_face_landmarks.dat"
+    if not path.is_file():
+        raise StageError(path, "dlib's 68-point landmark model is missing (reinstall face-recognition-models)")
+    return path
+
+
+def _dlib_models(predictor_path: Path) -> tuple:
+    """(frontal face detector, shape predictor), loaded once per process (~1 s)."""
+    key = str(predictor_path)
+    with _DLIB_LOCK:
+        if key not in _DLIB_MODELS:
+            import dlib
+
+            _DLIB_MODELS[key] = (dlib.get_frontal_face_detector(), dlib.shape_predictor(key))
+        return _DLIB_MODELS[key]
+
+
+class DlibDetector:
+    """dlib's HOG frontal face detector and 68-point shape predictor.
+
+    The models are loaded lazily, once per process.  The HOG detector runs at
+    upsample 0 (faces of about 80 px and more) and, when that finds nothing, at
+    upsample 1 (about 40 px, ~4x slower).  When several boxes are found (false
+    positives happen on hair, clothes, backgrounds) the face is chosen by
+    landmark plausibility first, then by box area weighted by detector score,
+    never by order.  The predictor runs on the image upscaled ``refine_scale``
+    times, because dlib returns integer pixel positions: this gives landmarks
+    to ``1 / refine_scale`` px.
+
+    Parameters
+    ----------
+    upsample : tuple of int
+        HOG upsampling levels tried in order by :meth:`detect`.
+    refine_scale : int
+        Upscaling of the image for the shape predictor (1 = none).
+    predictor_path : Path, optional
+        Another 68-point predictor file; default :func:`predictor_model_path`.
+    """
+
+    name = "dlib"
+
+    def __init__(self, *, upsample: tuple[int, ...] = (0, 1), refine_scale: int = 2,
+                 predictor_path: Path | None = None):
+        self.upsample = tuple(int(u) for u in upsample)
+        self.refine_scale = max(1, int(refine_scale))
+        self._predictor_path = Path(predictor_path) if predictor_path is not None else None
+
+    def _models(self) -> tuple:
+        if self._predictor_path is None:
+            self._predictor_path = predictor_model_path()
+        return _dlib_models(self._predictor_path)
+
+    def detect(self, image: np.ndarray, *, upsample: tuple[int, ...] | None = None) -> np.ndarray | None:
+        """Landmarks of the most face-like detection, see :class:`LandmarkDetector`.
+
+        Parameters
+        ----------
+        image : (H, W, 3) uint8
+            RGB image.
+        upsample : tuple of int, optional
+            Override of the HOG upsampling levels tried in order.
+
+        Returns
+        -------
+        (68, 2) float64 or None
+            Pixel coordinates ``(x, y)``, or ``None`` if no face was found.
+        """
+        faces = self.detect_all(image, upsample=upsample)
+        return faces[0]["points"] if faces else None
+
+    def detect_fast(self, image: np.ndarray) -> np.ndarray | None:
+        """:meth:`detect` at upsample 0 only (faces of about 80 px and more)."""
+        return self.detect(image, upsample=(0,))
+
+    def detect_all(self, image: np.ndarray, *, upsample: tuple[int, ...] | None = None) -> list[dict]:
+        """Every detection at the first upsampling level that finds any, best first.
+
+        Returns
+        -------
+        list of dict
+            Keys ``points`` ((68, 2) float64 pixel coordinates), ``box``
+            ((left, top, right, bottom) px), ``score`` (HOG detector score),
+            ``plausibility`` (see :func:`shape_plausibility`).
+        """
+        import dlib
+
+        image = np.ascontiguousarray(_as_rgb_uint8(image))
+        detector, predictor = self._models()
+        for level in (self.upsample if upsample is None else upsample):
+            rects, scores, _ = detector.run(image, int(level), 0.0)
+            if len(rects) == 0:
+                continue
+            big = None
+            s = self.refine_scale
+            if s > 1:
+                import cv2
+
+                big = np.ascontiguousarray(cv2.resize(image, (image.shape[1] * s, image.shape[0] * s),
+                                                      interpolation=cv2.INTER_LINEAR))
+            found = []
+            for rect, score in zip(rects, scores):
+                if big is None:
+                    shape = predictor(image, rect)
+                    pts = np.array([[p.x, p.y] for p in shape.parts()], dtype=np.float64)
+                else:
+                    # Pixel centre i of the upscaled image is at (i + 0.5) / s - 0.5.
+                    big_rect = dlib.rectangle(int(rect.left() * s), int(rect.top() * s),
+                                              int(rect.right() * s + s - 1), int(rect.bottom() * s + s - 1))
+                    shape = predictor(big, big_rect)
+                    pts = (np.array([[p.x, p.y] for p in shape.parts()], dtype=np.float64) + 0.5) / s - 0.5
+                box = (rect.left(), rect.top(), rect.right(), rect.bottom())
+                found.append({"points": pts, "box": box, "score": float(score),
+                              "plausibility": shape_plausibility(pts)})
+
+            def rank(f):
+                area = max(f["box"][2] - f["box"][0], 1) * max(f["box"][3] - f["box"][1], 1)
+                return (f["plausibility"] >= 0.8, area * (1.0 + min(max(f["score"], 0.0), 3.0)))
+
+            return sorted(found, key=rank, reverse=True)
+        return []
+
+
+def shape_plausibility(points2d: np.ndarray) -> float:
+    """How face-like a 68-point configuration is, 0 (not at all) to 1.
+
+    Six loose checks in the frame of the eye line, in units of the distance
+    between the eye centres (about 63 mm), wide enough for +-45 degrees of yaw
+    or pitch: nose tip, mouth and chin below the eyes and centred, brows above,
+    jaw width.
+
+    Parameters
+    ----------
+    points2d : (68, 2) float
+        Image coordinates.
+
+    Returns
+    -------
+    float
+        Fraction of the checks passed.
+    """
+    p = np.asarray(points2d, dtype=np.float64)
+    if p.shape != (N_LANDMARKS, 2) or not np.isfinite(p).all():
+        return 0.0
+    right, left = p[list(RIGHT_EYE)].mean(0), p[list(LEFT_EYE)].mean(0)
+    e = left - right
+    d = float(np.hypot(*e))
+    if d < 1e-6:
+        return 0.0
+    u = e / d
+    v = np.array([-u[1], u[0]])  # image "down" of an upright face
+    loc = (p - (left + right) / 2) @ np.stack([u, v]).T / d
+    mouth = loc[list(OUTER_LIPS)].mean(0)
+    brows = loc[list(RIGHT_BROW + LEFT_BROW)].mean(0)
+    checks = [
+        0.3 <= loc[NOSE_TIP, 1] <= 1.4 and abs(loc[NOSE_TIP, 0]) < 0.4,
+        0.6 <= mouth[1] <= 2.0 and abs(mouth[0]) < 0.4,
+        1.1 <= loc[8, 1] <= 3.2 and abs(loc[8, 0]) < 0.5,
+        -1.0 <= brows[1] <= -0.05,
+        1.3 <= float(np.hypot(*(p[16] - p[0]))) / d <= 3.2,
+        loc[NOSE_TIP, 1] < mouth[1] < loc[8, 1],
+    ]
+    return float(np.mean(checks))
+
+
+# --------------------------------------------------------------------------------------
+# Report drawing
+# --------------------------------------------------------------------------------------
+
+_CONTOURS = (JAW, RIGHT_BROW, LEFT_BROW, NOSE_BRIDGE, NOSE_BOTTOM)
+_LOOPS = (RIGHT_EYE, LEFT_EYE, OUTER_LIPS, INNER_LIPS)
+
+
+def draw_landmarks(image: np.ndarray, points2d: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """Draw landmarks and their contours on a copy of an image (for the report).
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8, or float in [0, 1]
+        RGB.
+    points2d : (68, 2) float
+        ``(x, y)`` px, sub-pixel.
+    valid : (68,) bool, optional
+        Points to draw (default: the finite ones).
+
+    Returns
+    -------
+    (H, W, 3) uint8
+        RGB copy with contours (cyan) and points (green, eye corners used for
+        the unit in magenta).
+    """
+    import cv2
+
+    out = np.ascontiguousarray(_as_rgb_uint8(image)).copy()
+    pts = np.asarray(points2d, dtype=np.float64)
+    ok = np.isfinite(pts).all(axis=1)
+    if valid is not None:
+        ok &= np.asarray(valid, dtype=bool)
+    shift = 4
+    fixed = np.round(np.nan_to_num(pts) * (1 << shift)).astype(np.int64)
+    radius = max(2, round(min(out.shape[:2]) / 200))
+    thick = max(1, radius // 2)
+    for group, closed in [(g, False) for g in _CONTOURS] + [(g, True) for g in _LOOPS]:
+        idx = list(group) + ([group[0]] if closed else [])
+        for a, b in zip(idx[:-1], idx[1:]):
+            if ok[a] and ok[b]:
+                cv2.line(out, tuple(map(int, fixed[a])), tuple(map(int, fixed[b])), (0, 220, 255), thick,
+                         cv2.LINE_AA, shift)
+    for i in np.flatnonzero(ok):
+        color = (255, 0, 255) if i in OUTER_EYE_CORNERS + INNER_EYE_CORNERS else (0, 255, 0)
+        cv2.circle(out, tuple(map(int, fixed[i])), radius << shift, color, -1, cv2.LINE_AA, shift)
+    return out
+
+
+def _as_rgb_uint8(image: np.ndarray) -> np.ndarray:
+    image = np.asarray(image)
+    if image.dtype.kind == "f":
+        image = to_uint8(image)
+    if image.ndim == 2:
+        image = np.repeat(image[:, :, None], 3, axis=2)
+    if image.shape[2] == 4:
+        image = image[:, :, :3]
+    return image.astype(np.uint8, copy=False)

@@ -1,0 +1,84 @@
+"""Write a built rig into RIG_DIR as one consistent set of files.
+
+Every file is first written into ``RIG_DIR/.staging/`` and only when all of
+them exist are they renamed into place, so a failed or interrupted build never
+leaves a half-written rig (at worst a stale ``.staging`` folder, removed by the
+next build).  Outputs of expressions no longer in the rig are removed.
+
+Layout::
+
+    RIG_DIR/rig.glb              glTF 2.0, morph targets + per-expression textures
+    RIG_DIR/rig.usda             USD with UsdSkel blend shapes
+    RIG_DIR/rig.json             manifest: names, unit, scale, timings, quality
+    RIG_DIR/report.html          visual quality report
+    RIG_DIR/shapes/<name>.obj    neutral and every expression (+ .mtl)
+    RIG_DIR/textures/<name>.png  matching textures
+    RIG_DIR/maps/<name>.exr      cylindrical maps in the neutral UV space
+    RIG_DIR/masks/<region>.png   region masks in the texture layout (16-bit)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+from scanrig.export import exporters as export
+from scanrig.masks import maskset as masks
+from scanrig import unwrap
+from scanrig.core.fileio import write_text
+from scanrig.rig import Rig
+
+
+def write_outputs(out_dir: Path, rig: Rig, neutral, results) -> None:
+    """Write the rig, maps and report; see the module docstring for the layout.
+
+    Parameters
+    ----------
+    out_dir : Path
+    rig : Rig
+    neutral : pipeline.NeutralStage
+    results : list of pipeline.ExpressionResult
+        In ``rig.names`` order; ``warped`` is None for cached results, whose
+        map is already in ``out_dir/maps``.
+    """
+    from scanrig.pipeline.report import write_report
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    staging = out_dir / ".staging"
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir()
+    try:
+        unwrap.write_maps(staging / "maps" / f"{neutral.scan_name}.exr", neutral.maps)
+        for r in results:
+            if r.warped is not None:
+                unwrap.write_maps(staging / "maps" / f"{r.name}.exr", r.warped)
+        export.write_shapes(staging, rig)
+        export.write_glb(staging / "rig.glb", rig)
+        export.write_usd(staging / "rig.usda", rig)
+        if rig.masks is not None:
+            rig.metadata["masks"] = masks.write_masks(staging, rig.names, rig.masks)
+        write_text(staging / "rig.json", json.dumps(rig.metadata, indent=2))
+        write_report(staging / "report.html", rig, neutral, results)
+        _commit(staging, out_dir)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    keep = {"neutral", neutral.scan_name, *rig.names, *(rig.masks.regions if rig.masks is not None else [])}
+    for sub, suffixes in (("shapes", (".obj", ".mtl")), ("textures", (".png",)), ("maps", (".exr",)),
+                          ("masks", (".png",))):
+        folder = out_dir / sub
+        if folder.is_dir():
+            for f in folder.iterdir():
+                if f.suffix in suffixes and f.stem not in keep:
+                    f.unlink()
+
+
+def _commit(staging: Path, out_dir: Path) -> None:
+    """Rename every staged file onto its final path (each rename is atomic)."""
+    for src in sorted(staging.rglob("*")):
+        if src.is_file():
+            dst = out_dir / src.relative_to(staging)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(src, dst)
+

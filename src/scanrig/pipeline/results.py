@@ -1,0 +1,101 @@
+"""What the build's stages produce for the neutral and for each expression,
+and how those results are stored in (and read back from) the build cache.
+
+Kept apart from :mod:`scanrig.pipeline` so the orchestration reads on its own;
+:mod:`scanrig.outputs` and :mod:`scanrig.report` consume these records.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from scanrig import extract
+from scanrig import unwrap
+from scanrig.pipeline.cache import Cache
+
+
+@dataclass
+class NeutralStage:
+    """Everything derived from the neutral scan alone."""
+
+    scan_name: str
+    mm_per_unit: float
+    landmarks_source: str
+    cylinder: unwrap.Cylinder
+    maps: unwrap.FaceMaps
+    landmarks_mm: np.ndarray  # (68, 3) head frame (NaN where invalid)
+    landmarks_xy: np.ndarray  # (68, 2) neutral map pixels
+    landmarks_valid: np.ndarray  # (68,) bool
+    frontal: np.ndarray  # (h, w, 3) uint8 frontal render with landmarks drawn (report)
+    artist: extract.ArtistMesh
+    region: np.ndarray  # (H, W) bool face region of the neutral map
+    texture: np.ndarray  # (S, S, 3) float32 neutral texture in the artist layout
+    texture_region: np.ndarray  # (S, S) bool face region in the texture layout
+    timings: dict = field(default_factory=dict)
+
+
+@dataclass
+class ExpressionResult:
+    """One expression's shape, texture, maps and quality figures."""
+
+    name: str
+    vertices_mm: np.ndarray  # (V, 3) head frame
+    filled: np.ndarray  # (V,) bool: vertices filled from the surrounding displacement
+    texture: np.ndarray  # (S, S, 3) float32
+    warped: unwrap.FaceMaps | None  # None when served from the cache (its EXR is already on disk)
+    frontal: np.ndarray  # (h, w, 3) uint8 frontal render with landmarks drawn
+    displacement: np.ndarray  # (H, W) float32 mm, |warped - neutral| over the face region, NaN elsewhere
+    quality: dict
+    timings: dict
+    cached: bool = False
+
+
+def maps_arrays(prefix: str, maps: unwrap.FaceMaps) -> dict:
+    return {f"{prefix}position": maps.position, f"{prefix}color": maps.color,
+            f"{prefix}normal": maps.normal, f"{prefix}valid": maps.valid}
+
+
+_OPTIONAL_ARTIST = ("surface", "neutral_valid", "source_index")
+
+
+def neutral_to_cache(cache: Cache, name: str, key: str, st: NeutralStage) -> None:
+    a = st.artist
+    cache.store("neutral", name, key, {
+        **maps_arrays("maps_", st.maps), "landmarks_xy": st.landmarks_xy, "landmarks_mm": st.landmarks_mm, "landmarks_valid": st.landmarks_valid,
+        "frontal": st.frontal, "region": st.region, "texture": st.texture, "texture_region": st.texture_region,
+        "artist_vertices": a.vertices, "artist_faces": a.faces, "artist_map_xy": a.map_xy, "artist_uv": a.uv,
+        **{f"artist_{k}": getattr(a, k) for k in _OPTIONAL_ARTIST if getattr(a, k) is not None},
+    }, meta={"scan_name": st.scan_name, "mm_per_unit": st.mm_per_unit, "landmarks_source": st.landmarks_source,
+             "cylinder": st.cylinder.to_dict(), "own_layout": bool(a.own_layout),
+             "map_shape": list(a.map_shape), "timings": st.timings})
+
+
+def neutral_from_cache(d: dict) -> NeutralStage:
+    meta = d["meta"]
+    maps = unwrap.FaceMaps(position=d["maps_position"], color=d["maps_color"], normal=d["maps_normal"],
+                           valid=d["maps_valid"])
+    artist = extract.ArtistMesh(vertices=d["artist_vertices"], faces=d["artist_faces"], map_xy=d["artist_map_xy"],
+                                uv=d["artist_uv"], own_layout=meta["own_layout"], map_shape=tuple(meta["map_shape"]),
+                                **{k: d.get(f"artist_{k}") for k in _OPTIONAL_ARTIST})
+    return NeutralStage(scan_name=meta["scan_name"], mm_per_unit=meta["mm_per_unit"],
+                        landmarks_source=meta["landmarks_source"],
+                        cylinder=unwrap.Cylinder.from_dict(meta["cylinder"]), maps=maps,
+                        landmarks_mm=d["landmarks_mm"], landmarks_xy=d["landmarks_xy"],
+                        landmarks_valid=d["landmarks_valid"], frontal=d["frontal"], artist=artist,
+                        region=d["region"], texture=d["texture"], texture_region=d["texture_region"],
+                        timings=meta["timings"])
+
+
+def expression_to_cache(cache: Cache, name: str, key: str, r: ExpressionResult) -> None:
+    cache.store("expression", name, key, {
+        "vertices_mm": r.vertices_mm, "filled": r.filled, "texture": r.texture, "frontal": r.frontal,
+        "displacement": r.displacement.astype(np.float16),
+    }, meta={"quality": r.quality, "timings": r.timings})
+
+
+def expression_from_cache(name: str, d: dict) -> ExpressionResult:
+    return ExpressionResult(name=name, vertices_mm=d["vertices_mm"], filled=d["filled"], texture=d["texture"],
+                            warped=None, frontal=d["frontal"], displacement=d["displacement"].astype(np.float32),
+                            quality=d["meta"]["quality"], timings=d["meta"]["timings"], cached=True)

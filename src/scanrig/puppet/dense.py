@@ -1,0 +1,220 @@
+"""Dense refinement of the video solve: optical flow between the rig's render and the frame.
+
+68 landmarks carry little of what a face does: a landmark detector follows a
+blink or a pucker only part of the way, and an expression that moves the skin
+between landmarks (cheeks, lids) hardly moves them.  The rig itself says much
+more: its texture is the subject's skin.  Per frame, :class:`DenseRefiner`
+renders the rig at the landmark solve's pose and weights (grey, at a reduced
+scale, only around the face), measures the optical flow from that render to
+the frame, and takes one Gauss-Newton step of the pose and the weights
+against a thousand or so textured surface points whose projections should
+move by the flow, together with the landmark residuals and the solver's
+temporal prior.  The pose is eliminated (Schur complement) so that the
+weights stay an exact box-constrained QP (:func:`scanrig.retarget.box_qp`).
+
+This is analysis by synthesis, with the flow as the data term: unlike the
+landmarks, it has no detector bias to calibrate, since the render and the
+frame show the same skin.
+
+Convention: image coordinates in pixels, ``(x, y) = (col, row)``, pixel
+centres at integers; rig coordinates in rig units; :class:`scanrig.retarget.Pose`
+maps one to the other.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from scanrig.correspond.flow import dense_flow, normalised_grey
+from scanrig.core.raster import rasterize
+from scanrig.align.rigid import rotation_from_vector
+from scanrig.rig import Rig
+from scanrig.scans import sample_texture, uv_to_pixels
+
+__all__ = ["DenseRefiner"]
+
+
+class DenseRefiner:
+    """One flow-based Gauss-Newton step per frame on top of :class:`scanrig.retarget.PoseExpressionSolver`.
+
+    Parameters
+    ----------
+    rig : Rig
+        Loaded with textures.
+    solver : PoseExpressionSolver
+        The landmark solver whose pose, weights and priors are refined
+        (its state is updated in place).
+    masks : bool
+        Render the masked expressions (as the solver does).
+    face_px : int
+        The face is rendered and the flow measured with the face about this
+        many pixels wide (frames with a bigger face are reduced): the cost
+        stays fixed whatever the video size.
+    samples : int
+        Most surface points used per frame.
+    dense_weight : float
+        Weight of all the flow points together relative to all the landmarks.
+    """
+
+    def __init__(self, rig: Rig, solver, *, masks: bool = True, face_px: int = 160, samples: int = 1500,
+                 dense_weight: float = 10.0, texture_size: int = 256, finest_scale: int = 0):
+        if rig.neutral_texture.size == 0:
+            raise ValueError("dense refinement renders the rig: load it with textures")
+        self.solver = solver
+        self.faces = np.ascontiguousarray(rig.faces, np.int64)
+        obs = np.flatnonzero(solver.observable)
+        self.obs = obs
+        size = int(texture_size)
+
+        def grey(t):
+            small = cv2.resize(np.asarray(t, np.float32), (size, size), interpolation=cv2.INTER_AREA)
+            return cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
+
+        self.t0 = grey(rig.neutral_texture)
+        dt = []
+        for k in obs:
+            d = grey(rig.textures[k]) - self.t0
+            if masks and rig.masks is not None:
+                d *= cv2.resize(rig.texture_mask(int(k)), (size, size), interpolation=cv2.INTER_AREA)
+            dt.append(d)
+        self.dt = np.stack(dt) if dt else np.zeros((0, size, size), np.float32)
+        self.uvp = uv_to_pixels(rig.uv, size, size).astype(np.float32)
+        self.neutral = rig.neutral.astype(np.float64)
+        dv = rig.deltas[obs].astype(np.float64)
+        if masks and rig.masks is not None:
+            dv = dv * rig.vertex_masks()[obs][..., None]
+        self.dv = dv  # (Ko, V, 3)
+        self.face_px, self.samples, self.dense_weight = int(face_px), int(samples), float(dense_weight)
+        self.finest_scale = int(finest_scale)
+        self.rng = np.random.default_rng(0)
+        self.face_width = 2.5 * solver.iod  # rig units
+        self.last_points = 0
+
+    # ---------------------------------------------------------------- rendering
+
+    def _render(self, pose, w: np.ndarray, frame_shape: tuple[int, int]):
+        """Grey render around the face: (image, G-buffer, crop origin (x0, y0), scale, vertices).
+
+        The crop is the landmarks' box (brows to chin, contour to contour)
+        grown by a tenth of its size: the skin whose motion the expressions
+        make, not the hair or the neck.
+        """
+        verts = self.neutral + np.tensordot(w, self.dv, axes=(0, 0)) if len(w) else self.neutral
+        y = (verts - pose.origin) @ pose.rotation.T
+        xy = pose.scale * y[:, :2] / (1.0 + pose.kappa * y[:, 2:3]) + pose.translation
+        scale = min(1.0, self.face_px / max(pose.scale * self.face_width, 1.0))
+        h, w_img = frame_shape
+        box = pose.project(self.solver._shape(w))
+        margin = 0.1 * (box.max(0) - box.min(0))
+        lo = np.maximum(np.floor(box.min(0) - margin), 0)
+        hi = np.minimum(np.ceil(box.max(0) + margin), [w_img - 1, h - 1])
+        if np.any(hi - lo < 16):
+            return None
+        width, height = (int((hi - lo)[0] * scale) + 1, int((hi - lo)[1] * scale) + 1)
+        pix = (xy - lo) * scale  # crop pixel = (frame pixel - lo) * scale (pixel centres kept, to 1/2 px)
+        near = (pix[:, 0] > -2) & (pix[:, 1] > -2) & (pix[:, 0] < width + 1) & (pix[:, 1] < height + 1)
+        inside = near[self.faces].any(axis=1)
+        gb = rasterize(pix, y[:, 2], self.faces, width=width, height=height, face_mask=inside)
+        tex = self.t0 + np.tensordot(w, self.dt, axes=(0, 0)) if len(w) else self.t0
+        bary = gb.bary
+        f = np.maximum(gb.face, 0)
+        tri = self.faces[f]
+        uv = np.einsum("hwj,hwjc->hwc", bary, self.uvp[tri])
+        img = sample_texture(tex[..., None], uv)[..., 0]
+        return img, gb, lo, scale, verts
+
+    # ---------------------------------------------------------------- refinement
+
+    def refine(self, frame_gray: np.ndarray, landmarks: np.ndarray) -> None:
+        """Refine ``solver.pose`` and ``solver.w_obs`` in place with the flow from render to frame.
+
+        ``frame_gray`` (H, W) uint8; ``landmarks`` (68, 2) the frame's
+        (smoothed) landmarks in pixels, as given to the solver.
+        """
+        from scanrig.puppet.solver import box_qp
+
+        s = self.solver
+        pose, w_cur = s.pose, s.w_obs.copy()
+        if pose is None or len(w_cur) == 0:
+            return
+        out = self._render(pose, w_cur, frame_gray.shape)
+        if out is None:
+            return
+        img, gb, lo, scale, verts = out
+        mask = gb.face >= 0
+        height, width = mask.shape
+        # the frame, cut and scaled into the render's pixels
+        m = np.array([[scale, 0, -lo[0] * scale], [0, scale, -lo[1] * scale]], np.float64)
+        interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+        frame = cv2.warpAffine(frame_gray, m, (width, height), flags=interp, borderMode=cv2.BORDER_REPLICATE)
+        inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        if inner.sum() < 200:  # the face (nearly) outside the frame: nothing to measure
+            return
+        sigma = max(2.0, 0.03 * width)
+        # render and frame differ in exposure and shading: the flow compares their local texture only
+        a = normalised_grey(img, inner, inner, sigma)
+        b = normalised_grey(frame.astype(np.float32) / 255.0, np.ones(inner.shape, np.float32), np.ones_like(inner), sigma)
+        flow = dense_flow(b, a, finest_scale=self.finest_scale, patch_size=8, patch_stride=4, refine_iterations=5)
+        # textured points of the render (flow is defined by texture), spread over the face
+        gx = cv2.Sobel(a, cv2.CV_32F, 1, 0, ksize=3)
+        gy = cv2.Sobel(a, cv2.CV_32F, 0, 1, ksize=3)
+        grad = np.hypot(gx, gy)
+        cand = np.flatnonzero(inner.ravel() & (grad.ravel() > np.percentile(grad[inner], 40)))
+        if len(cand) < 50:
+            return
+        pick = self.rng.choice(cand, size=min(self.samples, len(cand)), replace=False)
+        rows, cols = np.divmod(pick, width)
+        fid = gb.face[rows, cols]
+        bc = gb.bary[rows, cols].astype(np.float64)  # (n, 3)
+        tri = self.faces[fid]  # (n, 3)
+        pts = np.einsum("nj,njc->nc", bc, verts[tri])
+        dpts = np.einsum("nj,knjc->knc", bc, self.dv[:, tri]) if len(w_cur) else np.zeros((0, len(pick), 3))
+        r_dense = flow[rows, cols].astype(np.float64) / scale  # frame pixels
+        # robust (Cauchy) weights against flow outliers: occlusions, specularities
+        mag = np.linalg.norm(r_dense, axis=1)
+        c = 1.0 / (1.0 + (mag / 2.0) ** 2)
+
+        x = np.asarray(landmarks, np.float64)[s.valid]
+        lmk = s._shape(w_cur)
+        r_lmk = x - pose.project(lmk)
+        j_p_d, j_w_d = self._jacobian(pose, pts, dpts)
+        j_p_l, j_w_l = self._jacobian(pose, lmk, s.dL)
+        cl = np.repeat(s.c, 2)
+        cd = np.repeat(c, 2) * self.dense_weight * float(s.c.sum()) / max(float(c.sum()), 1e-9)
+        jp = np.concatenate([j_p_d, j_p_l])
+        jw = np.concatenate([j_w_d, j_w_l])
+        r = np.concatenate([r_dense.reshape(-1), r_lmk.reshape(-1)])
+        cw = np.concatenate([cd, cl])
+        hpp = jp.T @ (jp * cw[:, None])
+        hpw = jp.T @ (jw * cw[:, None])
+        hww = jw.T @ (jw * cw[:, None])
+        gp, gw = jp.T @ (cw * r), jw.T @ (cw * r)
+        hpp += np.diag(np.full(len(hpp), 1e-6 * np.diag(hpp).mean() + 1e-12))
+        hpp_inv = np.linalg.inv(hpp)
+        a_red = hww - hpw.T @ hpp_inv @ hpw
+        b_red = gw - hpw.T @ hpp_inv @ gp
+        diag = np.maximum(np.diag(a_red), 1e-4 * max(float(np.diag(a_red).mean()), 1e-12))
+        lam_t, lam_0 = s.smoothing * diag, s.damping * diag
+        w_prev = s.w_prev
+        h = a_red + np.diag(lam_t + lam_0)
+        g = b_red + a_red @ w_cur + lam_t * w_prev
+        w_new = box_qp(h, g, w_cur)
+        dp = hpp_inv @ (gp - hpw @ (w_new - w_cur))
+        rot = rotation_from_vector(dp[:3]) @ pose.rotation
+        u, _, vt = np.linalg.svd(rot)
+        pose = type(pose)(rotation=u @ vt, scale=float(pose.scale * math.exp(float(np.clip(dp[3], -0.2, 0.2)))),
+                          translation=pose.translation + dp[4:6], kappa=pose.kappa, origin=pose.origin)
+        s.pose, s.w_obs = pose, w_new
+        self.last_points = len(pick)
+
+    @staticmethod
+    def _jacobian(pose, pts: np.ndarray, dpts: np.ndarray):
+        """d proj / d (rotation, log scale, translation) (2n, 6) and d proj / d w (2n, Ko)."""
+        from scanrig.puppet.solver import pose_jacobian
+
+        _, jp, jx = pose_jacobian(pose, pts, perspective=False)
+        jw = np.einsum("nij,knj->nik", jx, dpts)  # (n, 2, Ko)
+        return jp.reshape(-1, 6), jw.reshape(-1, dpts.shape[0])

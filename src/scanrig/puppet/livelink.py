@@ -1,0 +1,246 @@
+"""Live expression weights: Live Link Face packets and JSON messages over UDP and WebSocket.
+
+:class:`LiveListener` receives a live stream on a local port, UDP and WebSocket
+on the same port number, and queues one :class:`LiveFrame` per message: Live
+Link Face packets (binary, :func:`parse_live_link`; :func:`live_link_packet`
+encodes one) or JSON messages (:func:`parse_json_message`).  The ``--listen``
+source of ``scanrig puppet``; :mod:`scanrig.weights_io` has the overview and
+re-exports these names.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import socket
+import struct
+import threading
+import time
+from dataclasses import dataclass
+
+from scanrig.puppet.weight_files import _META_COLUMNS
+
+__all__ = [
+    "LIVE_LINK_NAMES",
+    "LiveFrame",
+    "LiveListener",
+    "live_link_packet",
+    "parse_json_message",
+    "parse_live_link",
+]
+
+#: The 61 values of a Live Link Face packet, in its order (52 ARKit shapes, then head and eyes).
+LIVE_LINK_NAMES = (
+    "EyeBlinkLeft", "EyeLookDownLeft", "EyeLookInLeft", "EyeLookOutLeft", "EyeLookUpLeft", "EyeSquintLeft",
+    "EyeWideLeft", "EyeBlinkRight", "EyeLookDownRight", "EyeLookInRight", "EyeLookOutRight", "EyeLookUpRight",
+    "EyeSquintRight", "EyeWideRight", "JawForward", "JawLeft", "JawRight", "JawOpen", "MouthClose",
+    "MouthFunnel", "MouthPucker", "MouthLeft", "MouthRight", "MouthSmileLeft", "MouthSmileRight",
+    "MouthFrownLeft", "MouthFrownRight", "MouthDimpleLeft", "MouthDimpleRight", "MouthStretchLeft",
+    "MouthStretchRight", "MouthRollLower", "MouthRollUpper", "MouthShrugLower", "MouthShrugUpper",
+    "MouthPressLeft", "MouthPressRight", "MouthLowerDownLeft", "MouthLowerDownRight", "MouthUpperUpLeft",
+    "MouthUpperUpRight", "BrowDownLeft", "BrowDownRight", "BrowInnerUp", "BrowOuterUpLeft", "BrowOuterUpRight",
+    "CheekPuff", "CheekSquintLeft", "CheekSquintRight", "NoseSneerLeft", "NoseSneerRight", "TongueOut",
+    "HeadYaw", "HeadPitch", "HeadRoll", "LeftEyeYaw", "LeftEyePitch", "LeftEyeRoll", "RightEyeYaw",
+    "RightEyePitch", "RightEyeRoll",
+)
+
+
+def parse_live_link(packet: bytes) -> tuple[str, float | None, dict[str, float]] | None:
+    """Decode a Live Link Face UDP packet.
+
+    Layout (big-endian): version (u8), device id (i32 length + UTF-8), subject
+    name (i32 length + UTF-8), frame time (i32 frame, f32 sub-frame, i32 rate
+    numerator, i32 denominator), value count (u8), then that many f32 (the
+    :data:`LIVE_LINK_NAMES`).
+
+    Returns
+    -------
+    (subject, seconds or None, {name: value}) or None
+        None if ``packet`` is not such a packet (or carries no face).
+    """
+    try:
+        off = 1
+        (n,) = struct.unpack_from(">i", packet, off)
+        if not 0 <= n <= 256:
+            return None
+        off += 4 + n
+        (n,) = struct.unpack_from(">i", packet, off)
+        if not 0 <= n <= 256:
+            return None
+        subject = packet[off + 4: off + 4 + n].decode("utf-8", "replace")
+        off += 4 + n
+        frame, sub, num, den = struct.unpack_from(">ifii", packet, off)
+        off += 16
+        count = packet[off]
+        off += 1
+        if count == 0 or len(packet) != off + 4 * count or count > len(LIVE_LINK_NAMES):
+            return None
+        vals = struct.unpack_from(f">{count}f", packet, off)
+    except (struct.error, IndexError):
+        return None
+    seconds = (frame + sub) * den / num if num > 0 and den > 0 else None
+    return subject, seconds, dict(zip(LIVE_LINK_NAMES[:count], vals))
+
+
+def live_link_packet(values: dict[str, float], *, subject: str = "scanrig", device: str = "scanrig-test",
+                     frame: int = 0, fps: int = 60) -> bytes:
+    """Encode a Live Link Face packet (for tests and for forwarding)."""
+    vals = [float(values.get(n, 0.0)) for n in LIVE_LINK_NAMES]
+    d, s = device.encode(), subject.encode()
+    return (bytes([6]) + struct.pack(">i", len(d)) + d + struct.pack(">i", len(s)) + s
+            + struct.pack(">ifii", frame, 0.0, fps, 1) + bytes([len(vals)]) + struct.pack(f">{len(vals)}f", *vals))
+
+
+def parse_json_message(data: bytes | str) -> dict | None:
+    """A JSON weights message as ``{"weights": {name: v}}`` or ``{"values": [...], "names": [...]}``.
+
+    Accepted: ``{"type": "weights", "weights": {...}}``, ``{"weights": {...}}``,
+    ``{"values": [...]}`` (rig order, or with ``"names"``), or a bare ``{name: v}``.
+    Returns None for anything else.
+    """
+    try:
+        msg = json.loads(data)
+    except (ValueError, UnicodeDecodeError):
+        return None
+    if not isinstance(msg, dict):
+        return None
+    out: dict = {}
+    if isinstance(msg.get("weights"), dict):
+        out["weights"] = {str(k): float(v) for k, v in msg["weights"].items() if isinstance(v, (int, float))}
+    elif isinstance(msg.get("values"), list):
+        out["values"] = [float(v) for v in msg["values"]]
+        if isinstance(msg.get("names"), list):
+            out["weights"] = dict(zip(map(str, msg["names"]), out.pop("values")))
+    elif msg and all(isinstance(v, (int, float)) for v in msg.values()):
+        out["weights"] = {str(k): float(v) for k, v in msg.items() if str(k).lower() not in _META_COLUMNS}
+    else:
+        return None
+    if isinstance(msg.get("time"), (int, float)):
+        out["time"] = float(msg["time"])
+    return out
+
+
+@dataclass
+class LiveFrame:
+    """One received frame: wall-clock arrival time, and weights by name or in rig order."""
+
+    arrival: float
+    weights: dict | None = None
+    values: list | None = None
+    source: str = ""
+
+
+class LiveListener:
+    """Receives weights on a local port: UDP datagrams and WebSocket messages.
+
+    Both listen on ``(host, port)`` (UDP and TCP are separate port spaces).
+    Frames are queued in arrival order; :meth:`get` takes the next one.
+
+    Parameters
+    ----------
+    port : int
+        Port (0: any free port; see :attr:`udp_port` and :attr:`ws_port`).
+    host : str
+        Address to bind (default loopback; use 0.0.0.0 to receive from a phone
+        on the local network).
+    """
+
+    def __init__(self, port: int, *, host: str = "127.0.0.1"):
+        from http.server import ThreadingHTTPServer
+
+        self.host = host
+        self.frames: queue.Queue[LiveFrame] = queue.Queue(maxsize=10000)
+        self.dropped = 0
+        self.udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.udp.bind((host, port))
+        self.udp.settimeout(0.2)
+        self.udp_port = self.udp.getsockname()[1]
+        try:
+            self.http = ThreadingHTTPServer((host, port or self.udp_port), _ws_handler(self))
+        except OSError:
+            self.http = ThreadingHTTPServer((host, 0), _ws_handler(self))
+        self.http.daemon_threads = True
+        self.ws_port = self.http.server_address[1]
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=self._udp_loop, daemon=True, name="scanrig-udp"),
+                         threading.Thread(target=self.http.serve_forever, daemon=True, name="scanrig-ws-in")]
+        for t in self._threads:
+            t.start()
+
+    def _put(self, frame: LiveFrame) -> None:
+        try:
+            self.frames.put_nowait(frame)
+        except queue.Full:
+            self.dropped += 1
+
+    def _udp_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data, _ = self.udp.recvfrom(65536)
+            except TimeoutError:
+                continue
+            except OSError:
+                break
+            self.feed(data, source="udp")
+
+    def feed(self, data: bytes | str, *, source: str = "") -> bool:
+        """Queue one message (UDP payload or WebSocket message); False if it was not understood."""
+        now = time.perf_counter()
+        if isinstance(data, bytes) and data[:1] not in (b"{", b"[", b" ", b"\n"):
+            ll = parse_live_link(data)
+            if ll is None:
+                return False
+            self._put(LiveFrame(arrival=now, weights=ll[2], source=source or "live-link"))
+            return True
+        msg = parse_json_message(data)
+        if msg is None:
+            return False
+        self._put(LiveFrame(arrival=now, weights=msg.get("weights"), values=msg.get("values"), source=source))
+        return True
+
+    def get(self, timeout: float | None = None) -> LiveFrame | None:
+        try:
+            return self.frames.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def close(self) -> None:
+        self._stop.set()
+        self.http.shutdown()
+        self.http.server_close()
+        self.udp.close()
+        for t in self._threads:
+            t.join(timeout=2)
+
+
+def _ws_handler(listener: LiveListener):
+    from http.server import BaseHTTPRequestHandler
+
+    from scanrig.viewer import websocket
+
+    class Handler(BaseHTTPRequestHandler):
+        protocol_version = "HTTP/1.1"
+
+        def log_message(self, *args):
+            pass
+
+        def do_GET(self):  # noqa: N802
+            key = self.headers.get("Sec-WebSocket-Key")
+            if self.headers.get("Upgrade", "").lower() != "websocket" or not key:
+                body = b"scanrig puppet: send weights as WebSocket JSON messages or UDP datagrams\n"
+                self.send_response(426)
+                self.send_header("Content-Length", str(len(body)))
+                self.end_headers()
+                self.wfile.write(body)
+                return
+            ws = websocket.accept_upgrade(self, key)
+            try:
+                while True:
+                    msg = ws.receive()
+                    listener.feed(msg, source="websocket")
+            except (websocket.ConnectionClosed, OSError):
+                pass
+            finally:
+                ws.close()
+
+    return Handler

@@ -1,0 +1,73 @@
+"""Rendering a rig to images: virtual subject videos for the retargeting benchmark and tests.
+
+:func:`render_rig` draws the rig with given weights and its blended texture
+through a perspective camera placed in the face's own frame, :func:`face_axes`,
+with the head turned by :func:`head_rotation`.  :mod:`scanrig.calibration`
+renders the rig, :mod:`scanrig.retarget` uses its face frame;
+:mod:`scanrig.puppet` re-exports the public names.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from scanrig.align.rigid import rotation_from_vector
+from scanrig.rig import Rig
+
+__all__ = ["face_axes", "head_rotation", "render_rig"]
+
+
+def head_rotation(yaw: float = 0.0, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
+    """(3, 3) rotation of the head from facing the camera, in camera axes (x right, y down, z away).
+
+    ``yaw`` about the vertical axis, then ``pitch`` about the horizontal one,
+    then ``roll`` about the viewing axis, degrees.
+    """
+    return rotation_from_vector(np.radians([0.0, 0.0, roll])) @ rotation_from_vector(np.radians([pitch, 0.0, 0.0])) \
+        @ rotation_from_vector(np.radians([0.0, yaw, 0.0]))
+
+
+def face_axes(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(centre, right, up, forward) of the rig's face in its own frame (see
+    :func:`scanrig.viewer.server.face_view`), in rig units."""
+    from scanrig.viewer.server import face_view
+
+    v = face_view(rig)
+    k = 1000.0 / rig.mm_per_unit
+    return (np.asarray(v["target"]) * k, np.asarray(v["right"]), np.asarray(v["up"]), np.asarray(v["forward"]))
+
+
+def render_rig(rig: Rig, weights, *, size: tuple[int, int] = (640, 480), yaw: float = 0.0, pitch: float = 0.0,
+               roll: float = 0.0, shift: tuple[float, float] = (0.0, 0.0), face_width: float = 0.45,
+               distance_iod: float = 10.0, background: float = 0.45, masks: bool = True) -> np.ndarray:
+    """A perspective render of the rig with ``weights`` and its blended texture, (H, W, 3) uint8 RGB.
+
+    The head turns by ``yaw``/``pitch``/``roll`` degrees from facing the camera
+    and moves by ``shift`` pixels; ``face_width`` is the width of the face (2.5
+    inter-ocular distances) as a fraction of the image width, ``distance_iod``
+    the camera distance in inter-ocular distances (10: about 63 cm).
+    """
+    from scanrig.core.fileio import to_uint8
+    from scanrig.core.raster import interpolate, rasterize
+    from scanrig.scans import sample_texture, uv_to_pixels
+
+    w_img, h_img = size
+    verts = rig.evaluate(weights, masks=masks).astype(np.float64)
+    centre, right, up, fwd = face_axes(rig)
+    base = np.stack([right, -up, -fwd])  # rig -> camera axes (x right, y down, z into the scene)
+    rot = head_rotation(yaw, pitch, roll)
+    lmv = rig.landmark_vertices
+    iod = float(np.linalg.norm(rig.neutral[lmv[42:48]].mean(0) - rig.neutral[lmv[36:42]].mean(0))) \
+        if lmv is not None else float(np.linalg.norm(verts.max(0) - verts.min(0)) / 3)
+    cam = (verts - centre) @ (rot @ base).T
+    dist = distance_iod * iod
+    z = cam[:, 2] + dist
+    f = face_width * w_img / (2.5 * iod) * dist
+    xy = np.stack([f * cam[:, 0] / z + 0.5 * w_img - 0.5 + shift[0], f * cam[:, 1] / z + 0.5 * h_img - 0.5 + shift[1]], 1)
+    gb = rasterize(xy, z, rig.faces, width=w_img, height=h_img)
+    tex = rig.texture(weights, masks=masks)
+    s = tex.shape[0]
+    uvp = interpolate(gb, rig.faces, uv_to_pixels(rig.uv, s, s))
+    img = sample_texture(tex, uvp)
+    img[~gb.mask] = background
+    return to_uint8(img)

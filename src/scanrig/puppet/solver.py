@@ -1,0 +1,369 @@
+"""Retargeting for ``scanrig puppet``: head pose and expression weights from 2D landmarks.
+
+:class:`PoseExpressionSolver` fits the rig's own landmark vertices, moved by
+the expressions, to a frame's 68 landmarks through a camera of unknown focal
+length (:class:`Pose`), alternating Gauss-Newton pose steps with an exact
+box-constrained quadratic program for the weights (:func:`box_qp`); the model
+is in :mod:`scanrig.puppet`, which re-exports these names.
+:func:`scanrig.calibration.calibrate_landmarks` renders the rig and detects
+its landmarks first, so the solve runs against the rig as the landmark
+detector sees it; :class:`scanrig.retarget_dense.DenseRefiner` then refines
+each frame by the optical flow between the rig's render and the frame.
+:class:`VideoPuppeteer` chains the landmark tracking of :mod:`scanrig.tracking`,
+its smoothing and the solve: video frames in, weights out.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from scanrig.puppet.calibration import LandmarkCalibration, calibrate_landmarks
+from scanrig.core.errors import InputError
+from scanrig.puppet.dense import DenseRefiner
+from scanrig.align.rigid import rotation_from_vector
+from scanrig.puppet.render import face_axes
+from scanrig.rig import Rig
+from scanrig.puppet.tracking import LandmarkTracker, OneEuroFilter
+
+__all__ = [
+    "LANDMARK_WEIGHTS",
+    "FrameResult",
+    "LandmarkCalibration",
+    "Pose",
+    "PoseExpressionSolver",
+    "VideoPuppeteer",
+    "box_qp",
+    "calibrate_landmarks",
+    "pose_jacobian",
+]
+
+
+def box_qp(h: np.ndarray, g: np.ndarray, x0: np.ndarray | None = None, *, max_iter: int = 50) -> np.ndarray:
+    """``argmin 1/2 x'Hx - g'x`` subject to ``0 <= x <= 1`` (H symmetric positive definite).
+
+    A primal active-set method: solve on the free variables, clamp the ones
+    that leave the box, release the clamped ones whose gradient points inside;
+    exact in a few iterations for the few dozen variables of a rig.
+    """
+    n = len(g)
+    lo = np.zeros(n, bool)
+    hi = np.zeros(n, bool)
+    if x0 is not None:
+        lo, hi = x0 <= 0.0, x0 >= 1.0
+    x = np.zeros(n)
+    for _ in range(max_iter):
+        free = ~(lo | hi)
+        x = np.where(hi, 1.0, 0.0)
+        if free.any():
+            rhs = g[free] - h[np.ix_(free, hi)].sum(axis=1)
+            try:
+                x[free] = np.linalg.solve(h[np.ix_(free, free)], rhs)
+            except np.linalg.LinAlgError:
+                x[free] = np.linalg.lstsq(h[np.ix_(free, free)], rhs, rcond=None)[0]
+        below, above = free & (x < 0), free & (x > 1)
+        if below.any() or above.any():
+            # clamp the worst violator only and re-solve (keeps the method monotone)
+            viol = np.where(below, -x, 0) + np.where(above, x - 1, 0)
+            j = int(np.argmax(viol))
+            (lo if below[j] else hi)[j] = True
+            continue
+        grad = h @ x - g
+        rel_lo = lo & (grad < -1e-12)
+        rel_hi = hi & (grad > 1e-12)
+        if not (rel_lo.any() or rel_hi.any()):
+            return x
+        j = int(np.argmax(np.where(rel_lo, -grad, 0) + np.where(rel_hi, grad, 0)))
+        lo[j] = hi[j] = False
+    return np.clip(x, 0.0, 1.0)
+
+
+@dataclass
+class Pose:
+    """Head pose seen through a camera of unknown focal length.
+
+    Image point of a rig point ``X``: ``y = rotation @ (X - origin)``, then
+    ``scale * y[:2] / (1 + kappa * y[2]) + translation``.  ``rotation`` maps rig
+    coordinates to camera axes (x right, y down, z away from the camera);
+    ``kappa`` is one over the camera distance (0: weak perspective).
+    """
+
+    rotation: np.ndarray
+    scale: float
+    translation: np.ndarray
+    kappa: float = 0.0
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        y = (np.asarray(points, np.float64) - self.origin) @ self.rotation.T
+        return self.scale * y[:, :2] / (1.0 + self.kappa * y[:, 2:3]) + self.translation
+
+    def angles_deg(self) -> tuple[float, float, float]:
+        """(yaw, pitch, roll) of the head relative to facing the camera, degrees (approximate)."""
+        r = self.rotation @ np.diag([1.0, -1.0, -1.0])
+        yaw = math.degrees(math.asin(max(-1.0, min(1.0, -r[2, 0]))))
+        pitch = math.degrees(math.atan2(r[2, 1], r[2, 2]))
+        roll = math.degrees(math.atan2(r[1, 0], r[0, 0]))
+        return yaw, pitch, roll
+
+
+def pose_jacobian(pose: Pose, points: np.ndarray, *, perspective: bool = True):
+    """Projections of rig points and their derivatives, for Gauss-Newton steps on a :class:`Pose`.
+
+    Returns
+    -------
+    proj : (n, 2) float64
+        ``pose.project(points)``, pixels.
+    j_pose : (n, 2, 6) or (n, 2, 7) float64
+        d proj / d (rotation increment (3, left-multiplied, radians), log
+        scale, translation x, y[, kappa]).
+    j_points : (n, 2, 3) float64
+        d proj / d point (rig units).
+    """
+    y = (np.asarray(points, np.float64) - pose.origin) @ pose.rotation.T
+    d = 1.0 + pose.kappa * y[:, 2]
+    s = pose.scale
+    proj = s * y[:, :2] / d[:, None] + pose.translation
+    dpdy = np.zeros((len(y), 2, 3))
+    dpdy[:, 0, 0] = dpdy[:, 1, 1] = s / d
+    dpdy[:, 0, 2] = -s * pose.kappa * y[:, 0] / d ** 2
+    dpdy[:, 1, 2] = -s * pose.kappa * y[:, 1] / d ** 2
+    dydw = np.zeros((len(y), 3, 3))
+    dydw[:, 0, 1], dydw[:, 0, 2] = y[:, 2], -y[:, 1]
+    dydw[:, 1, 0], dydw[:, 1, 2] = -y[:, 2], y[:, 0]
+    dydw[:, 2, 0], dydw[:, 2, 1] = y[:, 1], -y[:, 0]
+    j = np.zeros((len(y), 2, 7 if perspective else 6))
+    j[:, :, :3] = dpdy @ dydw
+    j[:, :, 3] = s * y[:, :2] / d[:, None]
+    j[:, 0, 4] = 1.0
+    j[:, 1, 5] = 1.0
+    if perspective:
+        j[:, :, 6] = -s * y[:, :2] * (y[:, 2] / d ** 2)[:, None]
+    return proj, j, dpdy @ pose.rotation
+
+
+#: Per-landmark confidence.  The jaw contour (0-16) is a silhouette that slides over the face as
+#: the head turns, which no fixed 3D landmark model follows: it counts 1/50 (in the retargeting
+#: benchmark, 0.5 (the chin 1) gave a mean weight error of 0.145 with landmarks alone, 0.1 gave 0.113,
+#: 0.02 gave 0.107); the jaw's opening is seen by the lips.
+LANDMARK_WEIGHTS = np.ones(68)
+LANDMARK_WEIGHTS[0:17] = 0.02
+
+
+class PoseExpressionSolver:
+    """Head pose and expression weights from 2D landmarks, against the rig's landmark vertices.
+
+    Parameters
+    ----------
+    rig : Rig
+        Needs :attr:`Rig.landmark_vertices`.
+    masks : bool
+        Use the masked expressions (what the viewer shows).
+    smoothing : float
+        Pull towards the previous frame's weights, relative to each
+        expression's own landmark motion (0 = none).
+    damping : float
+        Pull towards 0, same scale (keeps look-alike expressions from fighting).
+    min_motion : float
+        An expression whose largest landmark motion in the face's plane is
+        below this fraction of the inter-ocular distance cannot be seen in 2D
+        landmarks: it is held at 0 (:attr:`observable`).
+    perspective : bool
+        Estimate the perspective strength (``Pose.kappa``) along with the pose.
+    iterations : int
+        Pose / weights alternations per frame.
+    """
+
+    def __init__(self, rig: Rig, *, masks: bool = True, smoothing: float = 0.05, damping: float = 0.01,
+                 min_motion: float = 0.02, perspective: bool = True, iterations: int = 3,
+                 landmark_weights: np.ndarray | None = None, calibration: LandmarkCalibration | None = None):
+        if rig.landmark_vertices is None:
+            raise InputError(None, "the rig has no landmark vertices (rig.json 'landmark_vertices'): "
+                             "rebuild it with a scanrig version that records them to puppeteer it from video")
+        idx = np.asarray(rig.landmark_vertices)
+        self.valid = idx >= 0
+        if self.valid.sum() < 20:
+            raise InputError(None, f"the rig knows only {int(self.valid.sum())} of its 68 landmark vertices")
+        self.names = list(rig.names)
+        sel = idx[self.valid]
+        L0 = rig.neutral[sel].astype(np.float64)
+        self.origin = L0.mean(axis=0)
+        self.L0 = L0
+        deltas = rig.deltas[:, sel].astype(np.float64)
+        if masks and rig.masks is not None:
+            deltas = deltas * rig.vertex_masks()[:, sel][..., None]
+        _, right, up, _ = face_axes(rig)
+        vertex_in_plane = np.linalg.norm(np.stack([deltas @ right, deltas @ up], -1), axis=2)  # (K, n)
+        self.calibrated = calibration is not None
+        if calibration is not None:
+            L0 = calibration.neutral[self.valid]
+            self.origin = L0.mean(axis=0)
+            self.L0 = L0
+            # the detector's view of every landmark, including those that it moves along with the
+            # moving ones (its shape prior couples the eyes, the lips and the jaw)
+            deltas = np.where(calibration.detected[:, None, None], calibration.deltas[:, self.valid], deltas)
+        lm_all = np.full((68, 3), np.nan)
+        lm_all[self.valid] = L0
+        er, el = np.nanmean(lm_all[36:42], 0), np.nanmean(lm_all[42:48], 0)
+        self.iod = float(np.linalg.norm(el - er)) if np.isfinite(er).all() and np.isfinite(el).all() else \
+            float(np.linalg.norm(L0.max(0) - L0.min(0)) / 2.5)
+        self.motion = vertex_in_plane.max(axis=1) / self.iod  # (K,) largest in-plane landmark motion
+        self.observable = self.motion >= min_motion
+        self.dL = deltas[self.observable]  # (Ko, n, 3)
+        self.c = (landmark_weights if landmark_weights is not None else LANDMARK_WEIGHTS)[self.valid]
+        self.smoothing, self.damping, self.iterations = float(smoothing), float(damping), int(iterations)
+        self.perspective = bool(perspective)
+        self.pose: Pose | None = None
+        self.w_obs = np.zeros(int(self.observable.sum()))
+        self.w_prev = self.w_obs.copy()
+        self.residual_px = float("nan")
+
+    def reset(self) -> None:
+        self.pose = None
+        self.w_obs[:] = 0
+
+    def _shape(self, w: np.ndarray) -> np.ndarray:
+        return self.L0 + np.tensordot(w, self.dL, axes=(0, 0)) if len(w) else self.L0
+
+    def _init_pose(self, X: np.ndarray, x: np.ndarray) -> Pose:
+        Xc = X - self.origin
+        a = np.concatenate([Xc, np.ones((len(X), 1))], 1)
+        sol, *_ = np.linalg.lstsq(a * self.c[:, None], x * self.c[:, None], rcond=None)
+        p, t = sol[:3].T, sol[3]
+        r1 = p[0] / np.linalg.norm(p[0])
+        r2 = p[1] - r1 * (r1 @ p[1])
+        r2 /= np.linalg.norm(r2)
+        r = np.stack([r1, r2, np.cross(r1, r2)])
+        s = 0.5 * (np.linalg.norm(p[0]) + np.linalg.norm(p[1]))
+        return Pose(rotation=r, scale=float(s), translation=t.copy(), kappa=0.0, origin=self.origin)
+
+    def _refine_pose(self, pose: Pose, X: np.ndarray, x: np.ndarray, iters: int = 3,
+                     kappa_prev: float | None = None) -> Pose:
+        cw = np.repeat(self.c, 2)
+        n = 7 if self.perspective else 6
+        for _ in range(iters):
+            proj, j, _ = pose_jacobian(pose, X, perspective=self.perspective)
+            y = (X - pose.origin) @ pose.rotation.T
+            res = (x - proj).reshape(-1)
+            jj = j.reshape(-1, n)
+            h = jj.T @ (jj * cw[:, None])
+            reg = np.full(n, 1e-6) * np.diag(h).mean()
+            g = jj.T @ (res * cw)
+            if self.perspective:
+                # kappa: weakly held at its previous value (the camera does not change)
+                kp = pose.kappa if kappa_prev is None else kappa_prev
+                reg[6] = 1e-3 * h[6, 6] + 1e-12
+                g[6] -= reg[6] * (pose.kappa - kp)
+            dlt = np.linalg.solve(h + np.diag(reg), g)
+            rot = rotation_from_vector(dlt[:3]) @ pose.rotation
+            u, _, vt = np.linalg.svd(rot)
+            kappa = pose.kappa
+            if self.perspective:
+                zmax = float(np.abs(y[:, 2]).max()) + 1e-9
+                kappa = float(np.clip(kappa + dlt[6], 0.0, 0.4 / zmax))
+            pose = Pose(rotation=u @ vt, scale=float(pose.scale * math.exp(float(np.clip(dlt[3], -0.5, 0.5)))),
+                        translation=pose.translation + dlt[4:6], kappa=kappa, origin=self.origin)
+        return pose
+
+    def _solve_weights(self, pose: Pose, X: np.ndarray, x: np.ndarray, w_cur: np.ndarray,
+                       w_prev: np.ndarray) -> np.ndarray:
+        ko = len(w_prev)
+        if ko == 0:
+            return w_prev
+        proj, _, jx = pose_jacobian(pose, X, perspective=False)
+        a = np.einsum("nij,knj->nik", jx, self.dL).reshape(-1, ko) / (pose.scale * self.iod)
+        b = (x - proj).reshape(-1) / (pose.scale * self.iod) + a @ w_cur
+        cw = np.repeat(self.c, 2)
+        h = a.T @ (a * cw[:, None])
+        g = a.T @ (b * cw)
+        diag = np.maximum(np.diag(h), 1e-4 * max(float(np.diag(h).mean()), 1e-12))
+        lam_t, lam_0 = self.smoothing * diag, self.damping * diag
+        h = h + np.diag(lam_t + lam_0)
+        g = g + lam_t * w_prev
+        return box_qp(h, g, w_cur)
+
+    def solve(self, points: np.ndarray) -> tuple[np.ndarray, Pose]:
+        """Weights (K,) in rig order (unobservable ones 0) and the pose, for 68 landmarks (pixels)."""
+        x = np.asarray(points, np.float64)[self.valid]
+        w_prev = self.w_obs.copy()
+        self.w_prev = w_prev
+        w = w_prev.copy()
+        kappa_prev = None if self.pose is None else self.pose.kappa
+        if self.pose is None:
+            self.pose = self._init_pose(self._shape(w), x)
+        pose = self.pose
+        for _ in range(self.iterations):
+            X = self._shape(w)
+            pose = self._refine_pose(pose, X, x, kappa_prev=kappa_prev)
+            w = self._solve_weights(pose, X, x, w, w_prev)
+        pose = self._refine_pose(pose, self._shape(w), x, iters=1, kappa_prev=kappa_prev)
+        self.pose, self.w_obs = pose, w
+        res = x - pose.project(self._shape(w))
+        self.residual_px = float(np.sqrt(np.mean(np.sum(res ** 2, 1))))
+        out = np.zeros(len(self.names), np.float32)
+        out[self.observable] = w
+        return out, pose
+
+
+@dataclass
+class FrameResult:
+    """One video frame's puppeteering result."""
+
+    index: int
+    time: float
+    weights: np.ndarray | None  # (K,), None when no face was found
+    landmarks: np.ndarray | None
+    pose: Pose | None
+    detected: bool
+    seconds: float  # processing time of the frame (landmarks + solve)
+
+
+class VideoPuppeteer:
+    """Frames in, weights out: :class:`LandmarkTracker`, One-Euro smoothing, :class:`PoseExpressionSolver`.
+
+    A frame without a face repeats the previous weights (or zeros before any).
+    """
+
+    def __init__(self, rig: Rig, *, masks: bool = True, smoothing: float = 0.05, min_cutoff: float = 2.0,
+                 beta: float = 1.0, refine_scale: int = 2, calibrate: bool = True, dense: bool = True,
+                 progress: Callable[[int, int], None] | None = None):
+        self.tracker = LandmarkTracker(refine_scale=refine_scale)
+        self.calibration = calibrate_landmarks(rig, masks=masks, progress=progress) if calibrate else None
+        self.solver = PoseExpressionSolver(rig, masks=masks, smoothing=smoothing, calibration=self.calibration)
+        self.dense = DenseRefiner(rig, self.solver, masks=masks) if dense else None
+        self.filter = OneEuroFilter(min_cutoff=min_cutoff, beta=beta)
+        self.last = np.zeros(len(rig.names), np.float32)
+        self.lost = 0
+
+    def process(self, image: np.ndarray, index: int, t: float) -> FrameResult:
+        t0 = time.perf_counter()
+        anchor = None
+        if self.solver.pose is not None:
+            anchor = np.full((68, 2), np.nan)
+            anchor[self.solver.valid] = self.solver.pose.project(self.solver.L0)
+            if not np.isfinite(anchor[36:48]).all():
+                anchor = None
+        import cv2
+
+        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        pts, detected = self.tracker(gray, anchor)
+        if pts is None:
+            self.lost += 1
+            self.filter.reset()
+            self.solver.reset()
+            return FrameResult(index, t, None, None, None, detected, time.perf_counter() - t0)
+        c, iod = LandmarkTracker._eye_frame(pts)
+        # smooth the face's shape (landmarks relative to the eyes), not the head's motion: no lag on head moves
+        smooth = self.filter((pts - c) / iod, t) * iod + c
+        w, pose = self.solver.solve(smooth)
+        if self.dense is not None:
+            self.dense.refine(gray, smooth)
+            pose = self.solver.pose
+            w = np.zeros(len(w), np.float32)
+            w[self.solver.observable] = self.solver.w_obs
+        self.last = w
+        return FrameResult(index, t, w, smooth, pose, detected, time.perf_counter() - t0)
