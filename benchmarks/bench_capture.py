@@ -38,13 +38,15 @@ def main() -> None:
 
     import numpy as np
 
-    from scanrig.capture.session import CaptureOptions, capture, capture_frames
-    from scanrig.capture.frames import open_frames
-    from scanrig.capture.live import LiveFusion
-    from scanrig.landmarks.detect import DlibDetector
-    from scanrig.synth import builtin
-    from scanrig.synth import sensor
-    from scanrig.synth import sensor_score
+    from scanrig.capture import (
+        CaptureOptions,
+        LiveFusion,
+        capture,
+        capture_frames,
+        open_frames,
+    )
+    from scanrig.landmarks import DlibDetector
+    from scanrig.synth import builtin, sensor, sensor_score
 
     # the cache is keyed by the virtual sensor's source, so a changed noise model re-records
     key = hashlib.sha1(Path(sensor.__file__).read_bytes()).hexdigest()[:8]

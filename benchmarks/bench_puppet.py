@@ -31,16 +31,15 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from _synthrig import make_photo_rig  # noqa: E402
-
-from scanrig.puppet.run import render_rig, run_puppet  # noqa: E402
+from scanrig.puppet import render_rig, run_puppet  # noqa: E402
 from scanrig.rig import Rig  # noqa: E402
 
 
 def make_builtin_rig(out: Path) -> None:
     """Scans of the built-in virtual subject, then the real pipeline."""
-    from scanrig.pipeline.build import build
+    from scanrig.pipeline import build
+    from scanrig.synth import synthesize
     from scanrig.synth.builtin import builtin_subject
-    from scanrig.synth.writer import synthesize
 
     subject = builtin_subject()
     names = [n for n in subject.expressions if n != "smileBlink"]

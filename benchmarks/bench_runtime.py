@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 
-from scanrig.masks.maskset import MaskSet
+from scanrig.masks import MaskSet
 from scanrig.rig import Rig
 
 

@@ -21,8 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scanrig.export import exporters as export
-from scanrig.masks import maskset as masks
+from scanrig import export, masks
 from scanrig.rig import Rig
 
 
@@ -151,7 +150,7 @@ def photo_landmarks():
     if "photo" not in _PHOTO_CACHE:
         from skimage import data
 
-        from scanrig.landmarks.detect import DlibDetector
+        from scanrig.landmarks import DlibDetector
 
         img = data.astronaut()
         pts = DlibDetector().detect(img)

@@ -35,29 +35,19 @@ A hole region touching no known vertex at all gets zero displacement.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.sparse.linalg import spsolve
 
-from scanrig.mesh.artist import ArtistMesh, face_region, load_artist_mesh, make_artist_mesh, map_uv
-from scanrig.mesh.holes import fill_neutral_holes
-from scanrig.core.mapsample import sample_map, sample_map_valid
-from scanrig.core.obj_io import read_obj
+from .core import interpolate, rasterize, sample_map_valid
+from .correspond import push_pull
+from .mesh import ArtistMesh
+from .scans import uv_to_pixels
 
 __all__ = [
-    "ArtistMesh",
-    "bake_texture",
-    "fill_from_neutral",
-    "fill_neutral_holes",
-    "distrust_rims",
-    "extract_shape",
-    "face_region",
-    "fill_invalid",
-    "harmonic_fill",
-    "load_artist_mesh",
-    "make_artist_mesh",
-    "map_uv",
-    "read_obj",
-    "sample_map",
-    "sample_map_valid",
+    "bake_texture", "fill_from_neutral", "distrust_rims", "extract_shape", "fill_invalid", "harmonic_fill",
 ]
 
 
@@ -70,7 +60,6 @@ def _graph(artist: ArtistMesh):
     cached = artist._cache.get("graph")
     if cached is not None:
         return cached
-    import scipy.sparse as sp
 
     n = artist.n_vertices
     if artist.source_index is not None:
@@ -97,9 +86,6 @@ def harmonic_fill(artist: ArtistMesh, values: np.ndarray, known: np.ndarray) -> 
     weights); copies of a vertex (``source_index``) are one node.  Unknown
     regions that touch no known vertex get zeros.
     """
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-    from scipy.sparse.linalg import spsolve
 
     values = np.asarray(values, dtype=np.float64)
     known = np.asarray(known, dtype=bool)
@@ -168,7 +154,6 @@ def extract_shape(artist: ArtistMesh, warped) -> tuple[np.ndarray, np.ndarray]:
 
 def _fill_lookup(covered: np.ndarray) -> np.ndarray:
     """For every pixel, the flat index of the nearest covered pixel (approximate L2)."""
-    import cv2
 
     h, w = covered.shape
     flat_cov = np.flatnonzero(covered.ravel())
@@ -189,10 +174,6 @@ def _layout_lookup(artist: ArtistMesh, size: int, dilate: int):
     cached = artist._cache.get(key)
     if cached is not None:
         return cached
-    import cv2
-
-    from scanrig.core.raster import interpolate, rasterize
-    from scanrig.scans import uv_to_pixels
 
     tex_xy = uv_to_pixels(artist.uv, size, size)
     gb = rasterize(tex_xy, np.zeros(len(tex_xy)), artist.faces, width=size, height=size)
@@ -248,7 +229,6 @@ def distrust_rims(valid: np.ndarray, *, min_area_px: float = 20000.0, rim_px: fl
     -------
     (H, W) bool
     """
-    import cv2
 
     scale = valid.shape[1] / 1024.0
     invalid = (~valid).astype(np.uint8)
@@ -290,7 +270,6 @@ def fill_from_neutral(color: np.ndarray, valid: np.ndarray, neutral_color: np.nd
     valid : (H, W) bool
         ``valid | neutral_valid``: where the result holds data.
     """
-    from scanrig.correspond.flow import push_pull
 
     both = valid & neutral_valid
     offset = np.where(both[..., None], color - neutral_color, 0.0).astype(np.float32)
@@ -323,7 +302,6 @@ def bake_texture(artist: ArtistMesh, color_map: np.ndarray, *, size: int = 1024,
     -------
     (size, size, 3) float32
     """
-    import cv2
 
     color = np.asarray(color_map, dtype=np.float32)
     if valid is not None:

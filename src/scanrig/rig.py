@@ -29,6 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .core import InputError, read_image, read_obj
+from .masks import load_masks
+
 
 @dataclass
 class Rig:
@@ -103,10 +106,6 @@ class Rig:
         scanrig.errors.InputError
             Naming the missing or malformed file.
         """
-        from scanrig.core.errors import InputError
-        from scanrig.extract import read_obj
-        from scanrig.core.fileio import read_image
-        from scanrig.masks.maskset import load_masks
 
         rig_dir = Path(rig_dir)
         manifest_path = rig_dir / "rig.json"
@@ -356,7 +355,6 @@ def canonical_name(name: str) -> str:
 
 def _read_obj_vertices(path: Path, n_expected: int) -> np.ndarray:
     """The ``v`` lines of an OBJ as (N, 3) float32 (fast path for the rig's shapes)."""
-    from scanrig.core.errors import InputError
 
     if not path.is_file():
         raise InputError(path, "shape file missing (every expression in rig.json needs shapes/<name>.obj)")
@@ -373,3 +371,32 @@ def _read_obj_vertices(path: Path, n_expected: int) -> np.ndarray:
     if not np.isfinite(verts).all():
         raise InputError(path, "vertices with NaN or infinite coordinates")
     return verts.astype(np.float32)
+
+
+def face_view(rig) -> dict:
+    """How to look at the face, in glb coordinates (metres): ``target`` (centre), ``right``
+    (the subject's right-to-left eye direction, i.e. screen right), ``up`` and ``forward``
+    (out of the face, towards the viewer), ``radius``.  From the landmark vertices when the
+    rig has them, else the file's axes (+y up, +z forward)."""
+    scale = rig.mm_per_unit / 1000.0
+    verts = np.asarray(rig.neutral, np.float64) * scale
+    lo, hi = verts.min(0), verts.max(0)
+    centre = 0.5 * (lo + hi)
+    radius = float(0.5 * np.linalg.norm(hi - lo))
+    right, up, fwd = np.eye(3)
+    lmv = rig.landmark_vertices
+    if lmv is not None and (lmv[36:48] >= 0).all() and (lmv[48:68] >= 0).sum() >= 4:
+        lm = verts[lmv.clip(0)]
+        er, el = lm[36:42].mean(0), lm[42:48].mean(0)
+        mouth = lm[48:68][lmv[48:68] >= 0].mean(0)
+        x = el - er
+        x /= np.linalg.norm(x)
+        y = 0.5 * (er + el) - mouth
+        y -= x * (x @ y)
+        if np.linalg.norm(y) > 1e-9:
+            y /= np.linalg.norm(y)
+            z = np.cross(x, y)
+            right, up, fwd = x, y, z
+            centre = 0.5 * (0.5 * (er + el) + mouth)
+    return {"target": centre.round(6).tolist(), "right": np.round(right, 6).tolist(),
+            "up": np.round(up, 6).tolist(), "forward": np.round(fwd, 6).tolist(), "radius": round(radius, 6)}

@@ -19,10 +19,10 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from scanrig.core.errors import InputError
-from scanrig.core.fileio import atomic_path, read_image, write_png
+from .core import InputError, atomic_path, interpolate, read_image, write_png
 
 #: File suffixes recognised as scans in a scans folder.
 SCAN_SUFFIXES = (".obj", ".ply", ".glb", ".gltf")
@@ -97,7 +97,7 @@ def load_scan(path: str | Path, *, name: str | None = None) -> Scan:
         No geometry, non-finite coordinates, a referenced texture file that is
         missing or unreadable, or neither texture nor vertex colours.
     """
-    import trimesh
+    import trimesh  # heavy: trimesh (and its optional deps) on first use
 
     path = Path(path)
     if not path.is_file():
@@ -180,7 +180,6 @@ def sample_texture(texture: np.ndarray, xy: np.ndarray) -> np.ndarray:
     Returns float32 of shape ``xy.shape[:-1] + (C,)``; coordinates outside the
     image are clamped to its border.
     """
-    import cv2
 
     xy = np.asarray(xy, dtype=np.float32)
     points = xy.reshape(-1, 2)
@@ -202,7 +201,6 @@ def shade(scan: Scan, gbuffer) -> np.ndarray:
     Texture lookup through interpolated UVs for textured scans, interpolated
     vertex colours otherwise; zeros where the G-buffer is empty.
     """
-    from scanrig.core.raster import interpolate
 
     if scan.has_texture:
         h, w = scan.texture.shape[:2]

@@ -41,13 +41,23 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from scanrig.align.rigid import BROWS, LEFT_EYE, MOUTH_AND_CHIN, RIGHT_EYE, landmark_frame
-from scanrig.core.errors import InputError, StageError
-from scanrig.core.fileio import atomic_path
-from scanrig.core.raster import GBuffer, rasterize
-from scanrig.scans import Scan, uv_to_pixels
+from .align import landmark_frame
+from .core import (
+    BROWS,
+    CHIN,
+    LEFT_EYE,
+    MOUTH_AND_CHIN,
+    RIGHT_EYE,
+    GBuffer,
+    InputError,
+    StageError,
+    atomic_path,
+    rasterize,
+)
+from .scans import Scan, uv_to_pixels
 
 #: Channel names of a map file, in :class:`FaceMaps` order.
 POSITION_CHANNELS = ("P.X", "P.Y", "P.Z")
@@ -243,7 +253,7 @@ def fit_cylinder(vertices_mm: np.ndarray, landmarks_mm: np.ndarray, valid: np.nd
     h = q[:, 1]
     near = radius > 0.25 * half_width
     lm_h = (lm - origin) @ rot[:, 1]
-    low = [i for i in (7, 8, 9) if ok[i]] or [i for i in MOUTH_AND_CHIN if ok[i]]
+    low = [i for i in CHIN if ok[i]] or [i for i in MOUTH_AND_CHIN if ok[i]]
     h_chin = float(lm_h[low].min()) if low else -1.2 * s
     h_cap = (h_chin - 0.5 * s, 1.3 * s)
     hv = h[near]
@@ -311,7 +321,7 @@ def _exact_kernel():
     """
     global _EXACT_KERNEL
     if _EXACT_KERNEL is None:
-        import numba
+        import numba  # heavy: numba compiles on first use
 
         @numba.njit(cache=True, nogil=True, error_model="numpy")
         def kernel(face, bary, faces, vloc, vhead, vnorm, attr, sin_c, cos_c, h_r, pos, nrm, out):
@@ -376,7 +386,7 @@ def _face_kernel():
     """numba kernel: per-face facing cosine and seam test, and vertex normals, in one pass."""
     global _FACE_KERNEL
     if _FACE_KERNEL is None:
-        import numba
+        import numba  # heavy: numba compiles on first use
 
         @numba.njit(cache=True, nogil=True, error_model="numpy")
         def kernel(vloc, theta, faces, cosine, seam, vnorm):
@@ -455,7 +465,6 @@ def _sample(texture: np.ndarray, xy: np.ndarray) -> np.ndarray:
     (H, W) coordinate images directly: ``sample_texture`` lays its points out
     as one (P, 1) column, which ``cv2.remap`` refuses beyond 32767 points.
     """
-    import cv2
 
     return cv2.remap(np.ascontiguousarray(texture, dtype=np.float32), np.ascontiguousarray(xy[..., 0]),
                      np.ascontiguousarray(xy[..., 1]), interpolation=cv2.INTER_LINEAR,
@@ -575,7 +584,7 @@ def write_maps(path: str | Path, maps: FaceMaps) -> None:
     at no cost.  A header attribute ``scanrigMaps = "facemaps/1"`` tags the
     file.  Round trips through :func:`read_maps` are bit-exact.
     """
-    import OpenEXR
+    import OpenEXR  # heavy: OpenEXR, only for EXR files
 
     h, w = _check_maps(maps)
     valid = np.asarray(maps.valid, dtype=bool)
@@ -608,7 +617,7 @@ def read_maps(path: str | Path) -> FaceMaps:
         Naming ``path`` when it is missing, not an OpenEXR file, or not a
         scanrig map (missing channels, wrong tag).
     """
-    import OpenEXR
+    import OpenEXR  # heavy: OpenEXR, only for EXR files
 
     path = Path(path)
     if not path.is_file():

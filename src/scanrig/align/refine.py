@@ -17,9 +17,13 @@ output; :mod:`scanrig.align` holds the landmark + ICP half it corrects.
 
 from __future__ import annotations
 
+import time
+
+import cv2
 import numpy as np
 
-from scanrig.align.rigid import face_coordinates, rotation_from_vector, upper_face_mask
+from ..core import rotation_angle_deg, rotation_from_vector
+from .rigid import face_coordinates, upper_face_mask
 
 #: Pixels whose flow confidence is below this are not used by :func:`refine_with_correspondence`.
 REFINE_MIN_CONFIDENCE = 0.5
@@ -148,7 +152,6 @@ def transform_maps(matrix: np.ndarray, maps):
     colours and ``valid`` are shared with ``maps`` (not copied).  Used to apply
     the correction of :func:`refine_with_correspondence` to the warped maps.
     """
-    import cv2
 
     m = np.asarray(matrix, dtype=np.float64)
     valid = np.asarray(maps.valid, dtype=bool)[..., None]
@@ -180,7 +183,7 @@ def _pair_kernel():
     """
     global _PAIR_KERNEL
     if _PAIR_KERNEL is None:
-        import numba
+        import numba  # heavy: numba compiles on first use
 
         @numba.njit(cache=True, nogil=True)
         def kernel(q, g, p, rot, t, centre, wt_prior, wd_prior, tangent_weight, cd, ct, redescending,
@@ -403,9 +406,6 @@ def refine_with_correspondence(neutral_maps, warped_maps, region: np.ndarray, *,
     core; the first call in a process loads the numba kernel (compiled once,
     cached on disk).
     """
-    import time
-
-    import cv2
 
     t_start = time.perf_counter()
     nvalid = np.asarray(neutral_maps.valid, dtype=bool)
@@ -486,7 +486,7 @@ def refine_with_correspondence(neutral_maps, warped_maps, region: np.ndarray, *,
     delta[:3, :3] = r_mat
     delta[:3, 3] = t_vec
     moved = float(np.mean(np.linalg.norm(p @ r_mat.T + t_vec - p, axis=1)))
-    angle = float(np.degrees(np.arccos(np.clip((np.trace(r_mat) - 1.0) / 2.0, -1.0, 1.0))))
+    angle = rotation_angle_deg(r_mat)
     inl = float((wk * prior).sum() / prior.sum())
     info = dict(points=int(len(q)), stride=stride, noise_mm=noise, tau_mm=float(tau_final), inlier_fraction=inl,
                 rotation_deg=angle, correction_mm=moved, iterations=int(total))

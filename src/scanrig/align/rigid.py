@@ -46,8 +46,22 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from scanrig.core.errors import StageError
+from ..core import (
+    EYE_CORNERS,
+    INNER_EYE_CORNERS,
+    LEFT_EYE,
+    MOUTH_AND_CHIN,
+    OUTER_EYE_CORNERS,
+    RIGHT_EYE,
+    StageError,
+    cross_rows,
+    rigid_from_points,
+    rotation_from_vector,
+    transform_points,
+    vertex_normals,
+)
 
 #: Landmarks used to initialise the alignment (iBUG 68-point indices).
 #:
@@ -68,11 +82,6 @@ from scanrig.core.errors import StageError
 RIGID_LANDMARKS: tuple[int, ...] = (27, 28, 29, 30, 36, 39, 42, 45)
 #: Kabsch weights of :data:`RIGID_LANDMARKS`, same order.
 RIGID_WEIGHTS: tuple[float, ...] = (1.0, 1.0, 1.0, 0.5, 1.0, 1.0, 1.0, 1.0)
-
-RIGHT_EYE = tuple(range(36, 42))  # the subject's right eye (image left in a frontal photo)
-LEFT_EYE = tuple(range(42, 48))
-BROWS = tuple(range(17, 27))
-MOUTH_AND_CHIN = tuple(range(48, 68)) + (7, 8, 9)
 
 #: A correspondence farther than this (point to point) after ICP is not an
 #: inlier: it is a part of the upper face that moved, or no overlap.
@@ -144,118 +153,6 @@ class Alignment:
         return cls(matrix=np.asarray(d["matrix"], dtype=np.float64).reshape(4, 4),
                    residual_mm=float(d["residual_mm"]), landmark_rms_mm=float(d["landmark_rms_mm"]),
                    inlier_fraction=float(d["inlier_fraction"]), iterations=int(d["iterations"]))
-
-
-# --------------------------------------------------------------------------- small geometry helpers
-
-def apply(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply a (4, 4) rigid/affine ``matrix`` to points (..., 3); NaNs stay NaN."""
-    m = np.asarray(matrix, dtype=np.float64)
-    p = np.asarray(points, dtype=np.float64)
-    return p @ m[:3, :3].T + m[:3, 3]
-
-
-def rigid_from_points(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-    """Least-squares rigid motion (Kabsch) taking ``src`` (K, 3) onto ``dst`` (K, 3).
-
-    Returns the (4, 4) matrix ``M`` minimising ``sum w_k |R src_k + t - dst_k|^2``
-    with ``R`` a proper rotation (``det R = +1``: a reflection is never
-    returned).  Rows with a NaN in either array, or zero weight, are ignored.
-
-    Raises
-    ------
-    ValueError
-        Fewer than 3 usable points, or all of them on one line.
-    """
-    src = np.asarray(src, dtype=np.float64).reshape(-1, 3)
-    dst = np.asarray(dst, dtype=np.float64).reshape(-1, 3)
-    if src.shape != dst.shape:
-        raise ValueError(f"rigid_from_points: shapes differ ({src.shape} vs {dst.shape})")
-    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
-    ok = np.isfinite(src).all(1) & np.isfinite(dst).all(1) & np.isfinite(w) & (w > 0)
-    src, dst, w = src[ok], dst[ok], w[ok]
-    if len(src) < 3:
-        raise ValueError(f"rigid_from_points: need at least 3 points, got {len(src)}")
-    w = w / w.sum()
-    cs = w @ src
-    cd = w @ dst
-    a = src - cs
-    b = dst - cd
-    sv = np.linalg.svd(a * np.sqrt(w)[:, None], compute_uv=False)
-    if sv[1] <= 1e-9 * max(sv[0], 1e-300):
-        raise ValueError("rigid_from_points: the points are collinear, the rotation is undetermined")
-    h = (a * w[:, None]).T @ b
-    u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
-    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    m = np.eye(4)
-    m[:3, :3] = r
-    m[:3, 3] = cd - r @ cs
-    return m
-
-
-def rotation_from_vector(w: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation of the axis-angle vector ``w`` (3,) (radians; Rodrigues' formula)."""
-    a = float(np.linalg.norm(w))
-    if a < 1e-15:
-        return np.eye(3)
-    k = w / a
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(a) * kx + (1 - np.cos(a)) * (kx @ kx)
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (M, 3) arrays (np.cross is several times slower)."""
-    out = np.empty_like(a)
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray, vertex_mask: np.ndarray | None = None, *,
-                   smooth: int = 0) -> np.ndarray:
-    """Area-weighted unit vertex normals (N, 3) float64 (zero for unused vertices).
-
-    With ``vertex_mask`` only the faces touching a masked vertex are used, so
-    the masked vertices get exact normals at a fraction of the cost.
-    ``smooth`` extra passes average the normals over one more ring of
-    triangles each (a noisy scan's 1-ring normals are too rough for
-    point-to-plane ICP; two passes average over ~3 vertex spacings).
-    The orientation follows the faces' winding (counter-clockwise = front).
-    """
-    v_all = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    used = None
-    if vertex_mask is not None:  # work on the region's vertices only
-        vm = np.asarray(vertex_mask, dtype=bool)
-        f = f[vm[f[:, 0]] | vm[f[:, 1]] | vm[f[:, 2]]]
-        touched = np.zeros(len(v_all), dtype=bool)
-        touched[f.ravel()] = True
-        used = np.flatnonzero(touched)
-        remap = np.empty(len(v_all), dtype=np.int64)
-        remap[used] = np.arange(len(used))
-        f = remap[f]
-        v = v_all[used]
-    else:
-        v = v_all
-    fn = _cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    area = np.sqrt(np.einsum("ij,ij->i", fn, fn))
-    flat = f.ravel()
-    n = np.empty((len(v), 3))
-    for it in range(smooth + 1):
-        if it:
-            fn = (n[f[:, 0]] + n[f[:, 1]] + n[f[:, 2]]) * area[:, None]
-        for c in range(3):
-            n[:, c] = np.bincount(flat, weights=np.repeat(fn[:, c], 3), minlength=len(v))
-        norm = np.sqrt(np.einsum("ij,ij->i", n, n))
-        norm[norm == 0] = np.inf
-        n /= norm[:, None]
-    if used is None:
-        return n
-    out = np.zeros((len(v_all), 3))
-    out[used] = n
-    return out
 
 
 # --------------------------------------------------------------------------- landmark frame and masks
@@ -401,10 +298,10 @@ def face_coordinates(vertices: np.ndarray, landmarks: np.ndarray, valid: np.ndar
     # einsum, not matmul: (N, 3) @ (3, 3) goes through a threaded BLAS, ~40x slower on a busy machine
     p = np.einsum("ij,jk->ik", np.asarray(vertices, dtype=np.float64) - origin, rot)
     q = (lm - origin) @ rot
-    corners = [i for i in (36, 39, 42, 45) if ok[i]] or [i for i in RIGHT_EYE + LEFT_EYE if ok[i]]
+    corners = [i for i in EYE_CORNERS if ok[i]] or [i for i in RIGHT_EYE + LEFT_EYE if ok[i]]
     v_eye = q[corners, 1].mean()
-    outer = [i for i in (36, 45) if ok[i]] or corners
-    inner = [i for i in (39, 42) if ok[i]] or corners
+    outer = [i for i in OUTER_EYE_CORNERS if ok[i]] or corners
+    inner = [i for i in INNER_EYE_CORNERS if ok[i]] or corners
     return p, q, ok, s, v_eye, q[outer, 2].min(), q[inner, 2].mean()
 
 
@@ -425,7 +322,7 @@ def _cloud_samples(points: np.ndarray, voxel: float, viewpoint: np.ndarray) -> t
     cloud).  PCA normals have no sign: each is flipped to face a point in
     front of the face, which orients every surface a frontal view sees.
     """
-    import small_gicp
+    import small_gicp  # heavy: only for ICP
 
     cloud, _ = small_gicp.preprocess_points(np.ascontiguousarray(points, dtype=np.float64),
                                             downsampling_resolution=float(voxel), num_neighbors=12)
@@ -462,7 +359,7 @@ def _robust_plane_icp(src, src_n, tgt, tgt_n, tree, init, *, d_start, d_end, max
         c = 2.385 * sigma
         wgt = 1.0 / (1.0 + (res / c) ** 2)
         centre = (wgt @ pp) / wgt.sum()
-        jac = np.concatenate([_cross(pp - centre, n), n], axis=1)  # (M, 6)
+        jac = np.concatenate([cross_rows(pp - centre, n), n], axis=1)  # (M, 6)
         jw = jac * wgt[:, None]
         a = jw.T @ jac
         b = -jw.T @ res
@@ -497,7 +394,7 @@ def _landmark_init(lm_src, ok_src, lm_dst, ok_dst):
     used = list(idx)
     for _ in range(3):
         m = rigid_from_points(lm_src[used], lm_dst[used], [wmap[i] for i in used])
-        err = np.linalg.norm(apply(m, lm_src[used]) - lm_dst[used], axis=1)
+        err = np.linalg.norm(transform_points(m, lm_src[used]) - lm_dst[used], axis=1)
         rms = float(np.sqrt(np.mean(err ** 2)))
         if len(used) <= 4 or rms < 3.0:
             break
@@ -549,7 +446,6 @@ def prepare_neutral(vertices_mm: np.ndarray, faces: np.ndarray | None, landmarks
         Naming ``path`` when the neutral's landmarks cannot place the region
         or its upper face holds fewer than :data:`MIN_UPPER_FACE_POINTS` samples.
     """
-    from scipy.spatial import cKDTree
 
     v = np.asarray(vertices_mm, dtype=np.float64).reshape(-1, 3)
     lm = np.asarray(landmarks_mm, dtype=np.float64).reshape(68, 3)
@@ -677,7 +573,7 @@ def align_to_neutral(vertices_mm: np.ndarray, faces: np.ndarray | None, landmark
     matrix, iterations = _robust_plane_icp(src, n_src, tgt, n_dst, tree, init, d_start=d_start, d_end=3.0)
 
     # quality figures
-    p = apply(matrix, src)
+    p = transform_points(matrix, src)
     dist, idx = tree.query(p, k=1, distance_upper_bound=INLIER_DISTANCE_MM, workers=1)
     found = np.isfinite(dist)
     inl = np.zeros(len(p), dtype=bool)
@@ -689,7 +585,7 @@ def align_to_neutral(vertices_mm: np.ndarray, faces: np.ndarray | None, landmark
         residual = float(np.sqrt(np.mean(r ** 2)))
     else:
         residual = float("inf")
-    err = np.linalg.norm(apply(matrix, lm_src[common]) - lm_dst[common], axis=1)
+    err = np.linalg.norm(transform_points(matrix, lm_src[common]) - lm_dst[common], axis=1)
     landmark_rms = float(np.sqrt(np.mean(err ** 2)))
 
     if inlier_fraction < min_inlier_fraction:

@@ -2,6 +2,6 @@
 
 import sys
 
-from scanrig.bench.run import main
+from .run import main
 
 sys.exit(main())

@@ -37,8 +37,23 @@ import time
 from pathlib import Path
 
 import numpy as np
+from rich.console import Console
+from scipy.spatial import cKDTree
 
-from scanrig.core.errors import InputError, ScanrigError
+from .. import align, landmarks
+from .._version import __version__
+from ..core import (
+    InputError,
+    ScanrigError,
+    rotation_angle_deg,
+    transform_points,
+    write_text,
+)
+from ..pipeline import build, expression_scale
+from ..scans import find_scans, load_scan
+from ..synth import resolve_expression_name, synthesize
+from .nricp import sample_closest_texture, template_fit
+from .score import load_groundtruth, read_rig_dir, score_rig, score_rig_dir
 
 #: Stages 2-7 recorded per expression in rig.json ``timings.per_expression`` (``refine_s``: the rigid
 #: alignment's refinement from the correspondence, stage 3's second half; absent keys count 0).
@@ -116,7 +131,6 @@ def machine_info() -> dict:
             versions[mod] = __import__(mod).__version__
         except Exception:  # noqa: BLE001 - only informative
             pass
-    from scanrig import __version__
 
     return {"platform": platform.platform(), "python": platform.python_version(), "cpu": cpu, "cores": cores,
             "memory_gb": mem_gb, "scanrig": __version__, "versions": versions}
@@ -130,7 +144,7 @@ def _peak_rss_mb() -> float:
                 return int(line.split()[1]) / 1024.0
     except OSError:
         pass
-    import resource
+    import resource  # optional: Unix only
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -139,7 +153,6 @@ def _peak_rss_mb() -> float:
 
 def supports_correspondence() -> bool:
     """Whether ``pipeline.build`` takes the ``correspondence`` ablation switch."""
-    from scanrig.pipeline.build import build
 
     return "correspondence" in inspect.signature(build).parameters
 
@@ -156,7 +169,6 @@ def _runner_main(argv: list[str]) -> int:
     p.add_argument("--correspondence", default=None)
     a = p.parse_args(argv)
     t0 = time.perf_counter()
-    from scanrig.pipeline.build import build
 
     import_s = time.perf_counter() - t0
     kwargs = {}
@@ -250,23 +262,8 @@ def timing_summary(runs: list[dict]) -> dict:
 
 # ============================================================================ the template-fitting peer
 
-def _expression_scale(estimate: float, neutral_scale: float) -> float:
-    try:  # the pipeline's own rule when it has one (an unknown unit snaps to the neutral's)
-        from scanrig.pipeline.build import _expression_scale as rule
-
-        return float(rule(estimate, neutral_scale))
-    except ImportError:
-        return float(estimate)
-
-
 def _peer_prepare(scans_dir: Path, rig_dir: Path, neutral_name: str) -> dict:
     """What every expression's fit shares: the template (rig neutral, head mm), the neutral scan and landmarks."""
-    from scipy.spatial import cKDTree
-
-    from scanrig.landmarks import detect as landmarks
-    from scanrig.scans import find_scans, load_scan
-    from scanrig.bench.score import read_rig_dir
-    from scanrig.bench.template_fit import sample_closest_texture
 
     rig = read_rig_dir(rig_dir)
     paths = find_scans(scans_dir)
@@ -283,7 +280,6 @@ def _peer_prepare(scans_dir: Path, rig_dir: Path, neutral_name: str) -> dict:
     neutral_texture, _ = sample_closest_texture(template_mm, rig["faces"], rig["uv"], n_mm, neutral.faces,
                                                 target_uv=neutral.uv, target_texture=neutral.texture,
                                                 target_vertex_colors=neutral.vertex_colors, size=size)
-    from scanrig.align import rigid as align
 
     reference = None
     if hasattr(align, "prepare_neutral"):  # the neutral's side of the alignment, once (as the pipeline does)
@@ -299,16 +295,12 @@ def _peer_prepare(scans_dir: Path, rig_dir: Path, neutral_name: str) -> dict:
 
 def _peer_expression(sh: dict, name: str) -> dict:
     """Template-fit one expression scan with the pipeline's own loading, landmarks, unit and alignment."""
-    from scanrig.align import rigid as align
-    from scanrig.landmarks import detect as landmarks
-    from scanrig.scans import load_scan
-    from scanrig.bench.template_fit import template_fit
 
     t0 = time.perf_counter()
     scan = load_scan(sh["paths"][name], name=name)
     t1 = time.perf_counter()
     lm = landmarks.detect_landmarks(scan)
-    s = _expression_scale(landmarks.mm_per_unit(lm), sh["neutral_scale"])
+    s = expression_scale(landmarks.mm_per_unit(lm), sh["neutral_scale"])
     t2 = time.perf_counter()
     v_mm = scan.vertices * s
     lm_mm = lm.points * s
@@ -319,8 +311,8 @@ def _peer_expression(sh: dict, name: str) -> dict:
         al = align.align_to_neutral(v_mm, scan.faces, lm_mm, lm.valid, sh["neutral_vertices_mm"],
                                     sh["neutral_faces"], sh["neutral_landmarks_mm"], sh["neutral_valid"],
                                     path=scan.path)
-    target = align.apply(al.matrix, v_mm)
-    target_lm = align.apply(al.matrix, np.where(lm.valid[:, None], lm_mm, 0.0))
+    target = transform_points(al.matrix, v_mm)
+    target_lm = transform_points(al.matrix, np.where(lm.valid[:, None], lm_mm, 0.0))
     t3 = time.perf_counter()
     use = sh["template_landmark_ok"] & lm.valid
     fit = template_fit(sh["template_mm"], sh["template_faces"], target, scan.faces,
@@ -386,7 +378,6 @@ def run_peer(scans_dir: Path, rig_dir: Path, *, neutral_name: str = "neutral", w
     Returns ``neutral`` (V, 3), ``shapes`` (name -> (V, 3), rig frame), ``faces``, ``uv``,
     ``neutral_texture``, ``textures``, ``errors`` and ``timings`` (per expression and medians).
     """
-    from scanrig.bench.score import read_rig_dir
 
     log = log or (lambda *_: None)
     t0 = time.perf_counter()
@@ -484,8 +475,8 @@ def alignment_errors(alignments: dict, gt, neutral_name: str, neutral_scale: flo
         exact = scale(neutral_scale) @ gt.poses[neutral_name] @ np.linalg.inv(gt.poses[n]) @ scale(1.0 / s_e)
         d = np.asarray(m) @ np.linalg.inv(exact)
         r = d[:3, :3] / np.cbrt(np.linalg.det(d[:3, :3]))
-        ang = float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
-        moved = pts @ d[:3, :3].T + d[:3, 3]
+        ang = rotation_angle_deg(r)
+        moved = transform_points(d, pts)
         out[n] = {"rotation_deg": ang, "displacement_mm": float(np.linalg.norm(moved - pts, axis=1).mean())}
     return out
 
@@ -495,7 +486,6 @@ def alignment_errors(alignments: dict, gt, neutral_name: str, neutral_scale: flo
 def _resolve(name: str, available) -> str | None:
     """``name`` among ``available`` by scanrig.synth's spelling rules (exact match without synth)."""
     try:
-        from scanrig.synth.subject import resolve_expression_name
 
         return resolve_expression_name(name, available)
     except Exception:  # noqa: BLE001 - unknown name, or no synth
@@ -711,7 +701,6 @@ def _jsonable(x):
 
 def _synthesize(subject: str, out: Path, expressions, *, unit: str) -> tuple[float, list[str]]:
     """Synthesise the scans; (seconds, scan names in the synth's order)."""
-    from scanrig.synth import synthesize
 
     t = time.perf_counter()
     result = synthesize(out, subject=subject, expressions=expressions, seed=0, unit=unit)
@@ -743,7 +732,6 @@ def _subset(scans: Path, names: list[str], out: Path) -> Path:
 
 def bench_subject(subject: str, work: Path, *, quick: bool, runs: int, log, peer_workers: int = 2) -> dict:
     """Everything measured for one subject (see the module docstring)."""
-    from scanrig.bench.score import load_groundtruth, score_rig, score_rig_dir
 
     mode = "quick" if quick else "full"
     resolution = 512 if quick else 1024
@@ -862,7 +850,6 @@ def run_bench(out: str | Path, *, quick: bool = False, subject: str = "all", run
         ``verdict`` (target -> value, threshold, pass), ``passed``, ``files``, ``total_s``.
     """
     if console is None:
-        from rich.console import Console
 
         console = Console(stderr=True)
     out = Path(out)
@@ -899,7 +886,6 @@ def run_bench(out: str | Path, *, quick: bool = False, subject: str = "all", run
     report = {"quick": quick, "machine": machine_info(), "subjects": results, "verdict": v,
               "passed": bool(v) and all(x["pass"] for x in v.values()), "total_s": time.perf_counter() - t0,
               "targets": QUICK_FLOOR if quick else TARGETS}
-    from scanrig.core.fileio import write_text
 
     write_text(out / "bench.json", json.dumps(_jsonable(report), indent=1))
     write_text(out / "bench.md", markdown(report))

@@ -38,9 +38,20 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
-from scanrig.core.errors import InputError
+from ..core import (
+    InputError,
+    rasterize,
+    read_image,
+    read_obj,
+    rigid_from_points,
+    rotation_angle_deg,
+    transform_points,
+)
+from ..scans import uv_to_pixels
 
 __all__ = [
     "GroundTruth",
@@ -71,7 +82,7 @@ def _closest_kernel():
     """Closest point of each query among candidate triangles (numba, compiled once)."""
     global _KERNEL
     if _KERNEL is None:
-        import numba
+        import numba  # heavy: numba compiles on first use
 
         @numba.njit(cache=True, nogil=True)
         def kernel(vertices, faces, points, nearest, offsets, vf, out_tri, out_bary, out_d2):
@@ -166,7 +177,6 @@ class MeshQuery:
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, *, face_mask: np.ndarray | None = None):
-        from scipy.spatial import cKDTree
 
         self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
         self.faces = np.ascontiguousarray(faces, dtype=np.int64)
@@ -366,10 +376,6 @@ def face_texture_mask(uv: np.ndarray, faces: np.ndarray, vertex_mask: np.ndarray
     ``erode`` texels are taken off the border (bilinear texture lookups there
     mix in what lies outside the face).
     """
-    import cv2
-
-    from scanrig.core.raster import rasterize
-    from scanrig.scans import uv_to_pixels
 
     h, w = (size, size) if np.isscalar(size) else size
     faces = np.asarray(faces, dtype=np.int64)
@@ -388,8 +394,10 @@ def _exact_closest(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray):
     subject meshes carry thin non-skin parts (eyelashes, eye occlusion
     strips) where the nearest-vertex candidates of :class:`MeshQuery` can miss.
     """
-    import trimesh
-    from trimesh.triangles import points_to_barycentric
+    import trimesh  # heavy: trimesh (and its optional deps) on first use
+    from trimesh.triangles import (
+        points_to_barycentric,  # heavy: trimesh (and its optional deps) on first use
+    )
 
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     closest, dist, tri = trimesh.proximity.closest_point(mesh, points)
@@ -520,12 +528,9 @@ def rigid_part(rig_e: np.ndarray, true_e: np.ndarray, motion: np.ndarray, *, sta
         return {}
     a, b = rig_e[static], true_e[static]
     ca, cb = a.mean(axis=0), b.mean(axis=0)
-    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    t = cb - r @ ca
-    moved = rig_e @ r.T + t
-    angle = float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
+    m = rigid_from_points(a, b)
+    moved = transform_points(m, rig_e)
+    angle = rotation_angle_deg(m[:3, :3])
     return {"static_points": int(static.sum()), "static_error_mm": stats(np.linalg.norm(a - b, axis=1)),
             "rigid": {"rotation_deg": angle, "translation_mm": float(np.linalg.norm(cb - ca)),
                       "displacement_mm": float(np.linalg.norm(moved - rig_e, axis=1).mean())},
@@ -568,8 +573,6 @@ def read_rig_dir(rig_dir: str | Path) -> dict:
     ``shapes`` (name -> (V, 3)), ``faces``, ``uv`` (V, 2), ``neutral_texture``
     and ``textures`` (name -> (S, S, 3); absent files are skipped), ``metadata``.
     """
-    from scanrig.core.obj_io import read_obj
-    from scanrig.core.fileio import read_image
 
     rig_dir = Path(rig_dir)
     manifest = rig_dir / "rig.json"

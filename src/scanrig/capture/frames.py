@@ -31,12 +31,14 @@ from __future__ import annotations
 import json
 import re
 import struct
-from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from scanrig.core.errors import InputError
+from ..core import InputError
+from .realsense import read_bag
+from .source import FrameSource, Intrinsics
 
 #: TUM RGB-D calibrations (fx, fy, cx, cy) of the freiburg sequences, and the default.
 TUM_INTRINSICS = {
@@ -53,28 +55,6 @@ RECORDING_SUFFIXES = (".bag", ".db3")
 
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
 _PNG_END = b"IEND\xaeB`\x82"
-
-
-@dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole intrinsics of the colour camera (depth is registered to it)."""
-
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    depth_scale: float  # metres per depth unit
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    def project(self, p: np.ndarray) -> np.ndarray:
-        """Camera points (N, 3) to pixel coordinates (N, 2)."""
-        p = np.asarray(p, dtype=np.float64)
-        z = p[:, 2]
-        return np.stack([self.fx * p[:, 0] / z + self.cx, self.fy * p[:, 1] / z + self.cy], 1)
 
 
 def read_intrinsics(path: str | Path) -> Intrinsics:
@@ -140,76 +120,6 @@ def png_header(path: Path) -> tuple[int, int, int, int]:
     return w, h, depth, ctype
 
 
-class FrameSource:
-    """Random access to a recording's frames (subclasses give the storage).
-
-    Attributes
-    ----------
-    path : Path
-        The recording (folder or file), for messages.
-    layout : str
-    intrinsics : Intrinsics
-    names : list of str
-        One label per frame (the colour file name), capture order.
-    notes : list of str
-        Facts about how the recording was read (defaults assumed...).
-    """
-
-    path: Path
-    layout: str
-    intrinsics: Intrinsics
-    names: list[str]
-    notes: list[str]
-
-    def __len__(self) -> int:
-        return len(self.names)
-
-    def depth_path(self, i: int) -> Path:
-        return self.path
-
-    def color_path(self, i: int) -> Path:
-        return self.path
-
-    def depth(self, i: int) -> np.ndarray:
-        """(H, W) uint16 raw depth of frame ``i`` (metres = value * depth_scale)."""
-        raise NotImplementedError
-
-    def color(self, i: int) -> np.ndarray:
-        """(H, W, 3) uint8 RGB colour of frame ``i``."""
-        raise NotImplementedError
-
-    def _check_depth(self, img: np.ndarray | None, i: int) -> np.ndarray:
-        p = self.depth_path(i)
-        if img is None:
-            raise InputError(p, "depth image cannot be decoded (corrupt file)")
-        if img.ndim != 2 or img.dtype != np.uint16:
-            raise InputError(p, f"depth must be a 16-bit single-channel image, got {img.dtype} with shape "
-                             f"{img.shape}")
-        k = self.intrinsics
-        if img.shape != (k.height, k.width):
-            raise InputError(p, f"depth is {img.shape[1]}x{img.shape[0]}, the intrinsics say {k.width}x{k.height}")
-        return img
-
-    def _check_color(self, img: np.ndarray | None, i: int) -> np.ndarray:
-        import cv2
-
-        p = self.color_path(i)
-        if img is None:
-            raise InputError(p, "colour image cannot be decoded (corrupt file)")
-        if img.dtype != np.uint8:
-            raise InputError(p, f"colour must be 8-bit, got {img.dtype}")
-        if img.ndim == 2:
-            img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
-        elif img.shape[2] == 4:
-            img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
-        else:
-            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-        k = self.intrinsics
-        if img.shape[:2] != (k.height, k.width):
-            raise InputError(p, f"colour is {img.shape[1]}x{img.shape[0]}, the intrinsics say {k.width}x{k.height}")
-        return img
-
-
 class _FileFrames(FrameSource):
     """Frames stored as image files (frames folder, TUM)."""
 
@@ -230,16 +140,14 @@ class _FileFrames(FrameSource):
         return self.color_files[i]
 
     def depth(self, i: int) -> np.ndarray:
-        import cv2
 
         data = np.fromfile(self.depth_files[i], dtype=np.uint8)
-        return self._check_depth(cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None, i)
+        return self.check_depth(cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None, i)
 
     def color(self, i: int) -> np.ndarray:
-        import cv2
 
         data = np.fromfile(self.color_files[i], dtype=np.uint8)
-        return self._check_color(cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None, i)
+        return self.check_color(cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None, i)
 
     def validate(self) -> None:
         """Check every PNG's header against the intrinsics (cheap: no decoding)."""
@@ -343,29 +251,6 @@ def _tum_folder(root: Path) -> _FileFrames:
     return src
 
 
-class ArrayFrames(FrameSource):
-    """Frames held in memory (RealSense bags, live capture, tests)."""
-
-    def __init__(self, path: str | Path, intrinsics: Intrinsics, colors: list[np.ndarray], depths: list[np.ndarray],
-                 *, names: list[str] | None = None, layout: str = "memory", notes: list[str] | None = None):
-        self.path = Path(path)
-        self.layout = layout
-        self.intrinsics = intrinsics
-        self._colors = colors
-        self._depths = depths
-        self.names = names or [f"{i:06d}" for i in range(len(colors))]
-        self.notes = notes or []
-
-    def depth(self, i: int) -> np.ndarray:
-        return self._check_depth(self._depths[i], i)
-
-    def color(self, i: int) -> np.ndarray:
-        img = self._colors[i]
-        if img is None or img.dtype != np.uint8 or img.ndim != 3:
-            raise InputError(self.path, f"frame {self.names[i]}: colour must be (H, W, 3) uint8 RGB")
-        return img
-
-
 def open_frames(path: str | Path) -> FrameSource:
     """Open a recording: a frames folder, a TUM RGB-D folder or a RealSense ``.bag``.
 
@@ -378,8 +263,6 @@ def open_frames(path: str | Path) -> FrameSource:
     """
     path = Path(path)
     if path.is_file() and path.suffix.lower() in RECORDING_SUFFIXES:
-        from scanrig.capture.realsense import read_bag
-
         return read_bag(path)
     if not path.exists():
         raise InputError(path, "frames folder not found")

@@ -29,10 +29,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
-from scanrig.align.rigid import rotation_from_vector
-from scanrig.capture.frames import Intrinsics
+from ..core import rotate_points, rotation_from_vector
+from .kernels import kernels
+from .source import Intrinsics
 
 #: Map extent: angle either side of the front (degrees), height above / below eye level (mm).
 THETA_MAX_DEG = 118.0
@@ -75,7 +77,7 @@ class HeadCylinder:
 
     def to_ref(self, q: np.ndarray) -> np.ndarray:
         """Cylinder-frame points (N, 3) to the reference camera (mm)."""
-        return rotate(self.rotation, q) + self.origin
+        return rotate_points(self.rotation, q) + self.origin
 
     def cell_coords(self, q: np.ndarray):
         """(col, row, r) float arrays of cylinder-frame points (N, 3); pixel centres at integers."""
@@ -150,9 +152,6 @@ def frame_points(depth_raw: np.ndarray, intr: Intrinsics, roi: tuple[int, int, i
         Use every ``stride``-th pixel in x and y (for sensors that see the
         head with many more pixels than the map has cells).
     """
-    import cv2
-
-    from scanrig.capture.kernels import kernels
 
     if stride > 1:
         s = int(stride)
@@ -178,38 +177,6 @@ def frame_points(depth_raw: np.ndarray, intr: Intrinsics, roi: tuple[int, int, i
     n = kernels()["backproject"](crop, zs, x0, y0, intr.fx, intr.fy, intr.cx, intr.cy, scale,
                                  float(z_range[0]), float(z_range[1]), pts, cos, px)
     return FramePoints(pts[:n], cos[:n], px[:n])
-
-
-def rotate(r: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """``p @ r.T`` for points (N, 3), written out: a BLAS matmul with an (N, 3) operand is slow and
-    contends for threads (10x slower than this on two busy cores)."""
-    x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    return np.stack([r[0, 0] * x + r[0, 1] * y + r[0, 2] * z, r[1, 0] * x + r[1, 1] * y + r[1, 2] * z,
-                     r[2, 0] * x + r[2, 1] * y + r[2, 2] * z], 1)
-
-
-def transform(m: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Rigid (4, 4) transform of points (N, 3)."""
-    x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    r, t = m[:3, :3], m[:3, 3]
-    return np.stack([r[0, 0] * x + r[0, 1] * y + r[0, 2] * z + t[0], r[1, 0] * x + r[1, 1] * y + r[1, 2] * z + t[1],
-                     r[2, 0] * x + r[2, 1] * y + r[2, 2] * z + t[2]], 1)
-
-
-def rotation_deg(r: np.ndarray) -> float:
-    return float(np.rad2deg(np.arccos(np.clip((np.trace(r) - 1) / 2, -1.0, 1.0))))
-
-
-def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """(4, 4) rigid transform minimising |T src - dst| (rows paired)."""
-    ms, md = src.mean(0), dst.mean(0)
-    u, _, vt = np.linalg.svd((src - ms).T @ (dst - md))
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    r = vt.T @ np.diag([1, 1, d]) @ u.T
-    m = np.eye(4)
-    m[:3, :3] = r
-    m[:3, 3] = md - r @ ms
-    return m
 
 
 # --------------------------------------------------------------------------------------
@@ -244,7 +211,6 @@ class HeadMap:
     def fuse_frame(self, fp: FramePoints, g: np.ndarray, *, min_cos: float, gate_mm: float = 6.0) -> int:
         """Fuse a frame's points at pose ``g`` (cylinder <- camera): head points only, weight
         cos^2 * (600 mm / z)^4 (view angle, and depth noise growing with z^2)."""
-        from scanrig.capture.kernels import kernels
 
         c = self.cyl
         return int(kernels()["fuse"](fp.points, fp.cos, np.ascontiguousarray(g, np.float64), min_cos, c.h_max,
@@ -261,7 +227,6 @@ class HeadMap:
 
     def update_target(self, *, sigma_cells: float = 1.2, min_weight: float = 0.15) -> None:
         """Rebuild the registration target: the smoothed mean surface and its normals."""
-        import cv2
 
         c = self.cyl
         h, w = c.height, c.width
@@ -273,7 +238,6 @@ class HeadMap:
         pos = pos[pos > 0]
         ref = float(np.median(pos)) if len(pos) else 1.0
         valid = (wb > min_weight * ref) & (cv2.dilate(ws, np.ones((3, 3), np.uint8)) > 0)
-        from scanrig.capture.kernels import kernels
 
         kernels()["target"](wb.astype(np.float64), rb.astype(np.float64), valid, c.theta_min, c.d_theta, c.h_max,
                             c.d_h, self.t_valid, self.t_r, self.t_pts, self.t_nrm)
@@ -299,7 +263,6 @@ class HeadMap:
         -------
         (4, 4) cylinder <- camera, RegistrationStats
         """
-        from scanrig.capture.kernels import kernels
 
         icp = kernels()["icp"]
         c = self.cyl

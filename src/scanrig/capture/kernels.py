@@ -8,6 +8,10 @@ Compiled once per machine (cached on disk by numba), like :mod:`scanrig.raster`.
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
+
 _KERNELS: dict = {}
 
 
@@ -15,10 +19,8 @@ def kernels() -> dict:
     """``{"icp": ..., "splat": ...}`` compiled lazily."""
     if _KERNELS:
         return _KERNELS
-    import math
 
-    import numba
-    import numpy as np
+    import numba  # heavy: numba compiles on first use
 
     @numba.njit(cache=True, nogil=True)
     def icp(src, rot, t, theta_min, d_theta, h_max, d_h, width, height, t_valid, t_pts, t_nrm, thr, c_rob,

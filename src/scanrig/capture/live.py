@@ -22,12 +22,20 @@ from pathlib import Path
 
 import numpy as np
 
-from scanrig.capture.session import CaptureOptions, CaptureResult, choose_keyframes, finish_map, write_capture
-from scanrig.capture.frames import ArrayFrames, Intrinsics
-from scanrig.capture.mesh import grid_mesh
-from scanrig.capture.texture import Keyframe, bake_texture
-from scanrig.capture.track import FrameReport, Reference, Tracker, check_scale, detect, frontal_angle
-from scanrig.core.errors import ScanrigError
+from ..core import ScanrigError
+from ..landmarks import DlibDetector
+from .mesh import grid_mesh
+from .realsense import RealSenseCamera
+from .session import (
+    CaptureOptions,
+    CaptureResult,
+    choose_keyframes,
+    finish_map,
+    write_capture,
+)
+from .source import ArrayFrames, Intrinsics
+from .texture import Keyframe, bake_texture
+from .track import FrameReport, Reference, Tracker, check_scale, detect, frontal_angle
 
 #: Map region whose filling measures progress: angle (degrees) and height (mm) around the eyes.
 COVERAGE_THETA_DEG = 80.0
@@ -40,7 +48,6 @@ class LiveFusion:
     def __init__(self, intrinsics: Intrinsics, *, detector=None, options: CaptureOptions | None = None,
                  min_frames: int = 90, max_seconds: float = 20.0, side_deg: float = 15.0, fps: float = 30.0):
         if detector is None:
-            from scanrig.landmarks.detect import DlibDetector
 
             detector = DlibDetector()
         self.intr = intrinsics
@@ -188,14 +195,12 @@ def capture_live(out_dir: str | Path, expressions: Sequence[str] = ("neutral",),
     """
     own = camera is None
     if own:
-        from scanrig.capture.realsense import RealSenseCamera
 
         camera = RealSenseCamera()
     if prompt is None:
         def prompt(msg):
             input(msg + "  [Enter] ")
     if detector is None:
-        from scanrig.landmarks.detect import DlibDetector
 
         detector = DlibDetector()
     results = {}

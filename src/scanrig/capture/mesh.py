@@ -9,6 +9,7 @@ neighbouring cells triangulated into the scan's mesh.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 _BILATERAL = None
@@ -17,7 +18,7 @@ _BILATERAL = None
 def _bilateral_kernel():
     global _BILATERAL
     if _BILATERAL is None:
-        import numba
+        import numba  # heavy: numba compiles on first use
 
         @numba.njit(cache=True, nogil=True)
         def kernel(r, conf, valid, radius, sigma_s, sigma_r, out):
@@ -65,7 +66,6 @@ def clean_region(valid: np.ndarray, *, max_hole_cells: int = 400) -> tuple[np.nd
 
     Returns the region and the mask of filled holes.
     """
-    import cv2
 
     v = cv2.morphologyEx(valid.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     n, lab, stats, _ = cv2.connectedComponentsWithStats(v, connectivity=4)
@@ -87,7 +87,6 @@ def clean_region(valid: np.ndarray, *, max_hole_cells: int = 400) -> tuple[np.nd
 
 def fill_holes(r: np.ndarray, known: np.ndarray, holes: np.ndarray) -> np.ndarray:
     """Fill ``holes`` of a radius map from the surrounding ``known`` cells (membrane interpolation)."""
-    import cv2
 
     if not holes.any():
         return r

@@ -12,14 +12,14 @@ from pathlib import Path
 
 import numpy as np
 
-from scanrig.capture.frames import ArrayFrames, Intrinsics
-from scanrig.core.errors import InputError, ScanrigError
+from ..core import InputError, ScanrigError
+from .source import ArrayFrames, Intrinsics
 
 
 def import_realsense(path: str | Path | None = None):
     """``pyrealsense2``, or a clear error saying how to get it."""
     try:
-        import pyrealsense2 as rs
+        import pyrealsense2 as rs  # optional: pyrealsense2 (extra "realsense")
     except ImportError:
         what = "reading a RealSense .bag recording" if path is not None else "live capture"
         msg = (f"{what} needs Intel's pyrealsense2 package, which is not installed (pip install pyrealsense2; "

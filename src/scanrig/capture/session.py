@@ -36,12 +36,15 @@ from pathlib import Path
 
 import numpy as np
 
-from scanrig.capture.fusion import HeadCylinder
-from scanrig.capture.frames import RECORDING_SUFFIXES, FrameSource, open_frames
-from scanrig.capture.mesh import bilateral, clean_region, fill_holes, grid_mesh
-from scanrig.capture.texture import Keyframe, bake_texture
-from scanrig.capture.track import FrameReport, Tracker, TrackOptions, detect, find_reference
-from scanrig.core.errors import InputError
+from ..core import InputError, write_text
+from ..landmarks import DlibDetector
+from ..scans import write_textured_obj
+from .frames import RECORDING_SUFFIXES, open_frames
+from .fusion import HeadCylinder
+from .mesh import bilateral, clean_region, fill_holes, grid_mesh
+from .source import FrameSource
+from .texture import Keyframe, bake_texture
+from .track import FrameReport, Tracker, TrackOptions, detect, find_reference
 
 ProgressCallback = Callable[[str, int, int], None]
 
@@ -167,7 +170,6 @@ def capture(source: FrameSource, *, name: str = "scan", options: CaptureOptions 
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     if detector is None:
-        from scanrig.landmarks.detect import DlibDetector
 
         detector = DlibDetector()
     n = len(source) if opt.max_frames is None else min(len(source), opt.max_frames)
@@ -319,8 +321,6 @@ def choose_keyframes(ref_index: int, poses: dict[int, np.ndarray], reports: dict
 
 def write_capture(result: CaptureResult, out_obj: str | Path) -> CaptureResult:
     """Write OBJ + MTL + PNG and ``<name>.capture.json`` (each file atomically)."""
-    from scanrig.core.fileio import write_text
-    from scanrig.scans import write_textured_obj
 
     out_obj = Path(out_obj)
     t = time.perf_counter()
@@ -387,7 +387,6 @@ def capture_session(session_dir: str | Path, out_dir: str | Path, *, expressions
         recordings = {e: recordings[e] for e in expressions}
     sources = {name: open_frames(path) for name, path in recordings.items()}
     if detector is None:
-        from scanrig.landmarks.detect import DlibDetector
 
         detector = DlibDetector()
     results = {}
@@ -402,9 +401,3 @@ def capture_session(session_dir: str | Path, out_dir: str | Path, *, expressions
         progress("done", len(sources), len(sources))
     return results
 
-
-def capture_live(out_dir: str | Path, expressions: Sequence[str] = ("neutral",), **kwargs) -> dict[str, CaptureResult]:
-    """``scanrig capture --realsense``: see :func:`scanrig.capture_live.capture_live`."""
-    from scanrig.capture.live import capture_live as run
-
-    return run(out_dir, expressions, **kwargs)

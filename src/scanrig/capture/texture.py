@@ -17,11 +17,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
-from scanrig.capture.fusion import HeadCylinder, rotate, transform
-from scanrig.capture.frames import Intrinsics
-from scanrig.core.raster import rasterize
+from ..core import rasterize, rotate_points, transform_points
+from ..scans import sample_texture
+from .fusion import HeadCylinder
+from .source import Intrinsics
 
 #: Minimum |cos| of the viewing angle for a keyframe to texture a point.
 MIN_COS = 0.25
@@ -46,7 +48,6 @@ class Keyframe:
 def sample_image(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Bilinear lookup of an (H, W, C) or (H, W) image at pixel coordinates ``xy`` (N, 2),
     border clamped: :func:`scanrig.scans.sample_texture` for a flat list of points."""
-    from scanrig.scans import sample_texture
 
     xy = np.asarray(xy, dtype=np.float32).reshape(-1, 2)
     image = np.asarray(image, dtype=np.float32)
@@ -55,7 +56,6 @@ def sample_image(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 def texel_surface(cyl: HeadCylinder, r_map: np.ndarray, region: np.ndarray, scale: int):
     """Cylinder-frame position (Ht, Wt, 3), unit normal and validity of every texel."""
-    import cv2
 
     h, w = r_map.shape
     # extend the radius beyond the region so bilinear lookups at its border stay on the surface
@@ -104,7 +104,6 @@ def bake_texture(cyl: HeadCylinder, intr: Intrinsics, r_map: np.ndarray, region:
     -------
     texture (H * scale, W * scale, 3) float32 in [0, 1], stats (per-keyframe share, gains)
     """
-    import cv2
 
     q, nrm, valid = texel_surface(cyl, r_map, region, scale)
     ht, wt = valid.shape
@@ -112,14 +111,14 @@ def bake_texture(cyl: HeadCylinder, intr: Intrinsics, r_map: np.ndarray, region:
     cols, wts = [], []
     for kf in keyframes:
         cam_from_cyl = np.linalg.inv(kf.cyl_from_cam)
-        x = transform(cam_from_cyl, qv)
-        n_cam = rotate(cam_from_cyl[:3, :3], nv)
+        x = transform_points(cam_from_cyl, qv)
+        n_cam = rotate_points(cam_from_cyl[:3, :3], nv)
         z = x[:, 2]
         xy = intr.project(x)
         ray = x / np.linalg.norm(x, axis=1, keepdims=True)
         cos = -(n_cam * ray).sum(1)
         # z-buffer of the fused mesh in this camera
-        mv = transform(cam_from_cyl, mesh_q)
+        mv = transform_points(cam_from_cyl, mesh_q)
         mxy = intr.project(mv)
         gb = rasterize(mxy, mv[:, 2], mesh_faces, width=intr.width, height=intr.height)
         zbuf = gb.depth
@@ -169,7 +168,6 @@ def bake_texture(cyl: HeadCylinder, intr: Intrinsics, r_map: np.ndarray, region:
 
 def fill_texture(texture: np.ndarray, known: np.ndarray) -> np.ndarray:
     """Fill unknown texels from the known ones (push-pull), so lookups near borders do not bleed."""
-    import cv2
 
     out = texture.copy()
     m = known.astype(np.float32)

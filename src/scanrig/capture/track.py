@@ -23,7 +23,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from scanrig.capture.fusion import (
+from ..core import (
+    MOUTH_CORNERS,
+    OUTER_EYE_CORNERS,
+    InputError,
+    rigid_from_points,
+    rotation_angle_deg,
+    transform_points,
+)
+from .fusion import (
     R_MAX_MM,
     R_MIN_MM,
     FramePoints,
@@ -31,12 +39,8 @@ from scanrig.capture.fusion import (
     HeadMap,
     frame_points,
     head_axes,
-    kabsch,
-    rotation_deg,
-    transform,
 )
-from scanrig.capture.frames import FrameSource, Intrinsics
-from scanrig.core.errors import InputError
+from .source import FrameSource, Intrinsics
 
 #: Landmarks used to place the head and re-initialise (brows, nose, eyes: rigid, not on the silhouette).
 RIGID_LANDMARKS = tuple(range(17, 48))
@@ -115,7 +119,7 @@ def frontal_angle(lm3d: np.ndarray) -> float:
     nod hides less of the face than a turn.
     """
     _, rot = head_axes(lm3d)
-    centre = lm3d[[36, 45, 48, 54]].mean(0)
+    centre = lm3d[list(OUTER_EYE_CORNERS + MOUTH_CORNERS)].mean(0)
     v = rot.T @ (-centre / np.linalg.norm(centre))  # direction to the camera, head frame
     yaw = np.rad2deg(np.arctan2(v[0], v[2]))
     pitch = np.rad2deg(np.arctan2(v[1], v[2]))
@@ -129,7 +133,7 @@ def detect(detector, source: FrameSource, i: int, depth: np.ndarray):
         return None
     pts = np.asarray(pts, dtype=np.float64)
     lm3d = lift_landmarks(pts, depth, source.intrinsics)
-    key = [36, 45, 48, 54]
+    key = list(OUTER_EYE_CORNERS + MOUTH_CORNERS)
     if np.isnan(lm3d[key]).any() or np.isnan(lm3d[list(RIGID_LANDMARKS)]).any(axis=1).mean() > 0.3:
         return None
     return pts, lm3d
@@ -242,7 +246,7 @@ class Tracker:
     # --------------------------------------------------------------- helpers
     def _head(self, fp: FramePoints, g: np.ndarray, margin_mm: float = 0.0):
         """Cylinder-frame points, fusion weights and mask of the head points of a frame at pose ``g``."""
-        q = transform(g, fp.points)
+        q = transform_points(g, fp.points)
         r = np.hypot(q[:, 0], q[:, 2])
         c = self.cyl
         h_top, h_bot = c.h_max, c.h_max - c.height * c.d_h
@@ -253,7 +257,7 @@ class Tracker:
         return q[keep], w, keep
 
     def predict_roi(self, g: np.ndarray) -> tuple[tuple[float, float, float, float], tuple[float, float]]:
-        pts = transform(np.linalg.inv(g), self.map.sample_target())
+        pts = transform_points(np.linalg.inv(g), self.map.sample_target())
         xy = self.intr.project(pts)
         (x0, y0), (x1, y1) = xy.min(0), xy.max(0)
         m = 0.25 * max(x1 - x0, y1 - y0) + 10
@@ -297,7 +301,7 @@ class Tracker:
         elif g_last is not None and not relocalised:
             # head motion between the two frames: rotation, and displacement of the head centre
             d = np.linalg.inv(g_last) @ g
-            ang = rotation_deg(d[:3, :3])
+            ang = rotation_angle_deg(d[:3, :3])
             tr = float(np.linalg.norm(np.linalg.inv(g)[:3, 3] - np.linalg.inv(g_last)[:3, 3]))
             k = min(gap, 10)
             if ang > self.opt.max_step_deg * k or tr > self.opt.max_step_mm * k:
@@ -319,5 +323,5 @@ class Tracker:
     def relocalise(self, lm3d: np.ndarray) -> np.ndarray:
         """Initial cylinder <- camera pose from a frame's 3D landmarks (Kabsch against the reference's)."""
         idx = [k for k in RIGID_LANDMARKS if np.isfinite(lm3d[k]).all() and np.isfinite(self.ref.landmarks_3d[k]).all()]
-        t = kabsch(lm3d[idx], self.ref.landmarks_3d[idx])
+        t = rigid_from_points(lm3d[idx], self.ref.landmarks_3d[idx])
         return self.g_ref @ t

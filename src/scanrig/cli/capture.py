@@ -14,6 +14,10 @@ from typing import Annotated
 
 import typer
 
+from ..capture import CaptureOptions, capture_frames, capture_live, capture_session
+from ..core import ScanrigError
+from .console import console, fail, progress_bar
+
 
 def capture_command(
     frames: Annotated[Path | None, typer.Argument(
@@ -32,24 +36,20 @@ def capture_command(
     frame_step: Annotated[int, typer.Option(help="Fuse every k-th frame only (faster, noisier).")] = 1,
 ) -> None:
     """Fuse RGB-D frames of a held expression into a textured scan (OBJ + MTL + PNG + <name>.capture.json)."""
-    from scanrig.capture.session import CaptureOptions, capture_frames, capture_live, capture_session
-    from scanrig.cli.main import _fail, _progress, console
-    from scanrig.core.errors import ScanrigError
-
     modes = [frames is not None, session is not None, realsense]
     if sum(modes) != 1:
-        _fail(ScanrigError("give exactly one of FRAMES, --session SESSION_DIR or --realsense"))
+        fail(ScanrigError("give exactly one of FRAMES, --session SESSION_DIR or --realsense"))
     if out is None:
-        _fail(ScanrigError("-o/--out is required (the .obj to write, or the scans folder)"))
+        fail(ScanrigError("-o/--out is required (the .obj to write, or the scans folder)"))
     names = [e.strip() for e in expressions.split(",") if e.strip()] if expressions else None
     opt = CaptureOptions(frame_step=frame_step)
     try:
         if frames is not None:
-            with _progress("capture") as progress:
+            with progress_bar("capture") as progress:
                 res = capture_frames(frames, out, options=opt, progress=progress)
             results = {res.name: res}
         elif session is not None:
-            with _progress("capture") as progress:
+            with progress_bar("capture") as progress:
                 results = capture_session(session, out, expressions=names, options=opt, progress=progress)
         else:
             def status(name: str, info: dict) -> None:
@@ -59,7 +59,7 @@ def capture_command(
             results = capture_live(out, names or ["neutral"], options=opt, status=status)
             console.print()
     except ScanrigError as exc:
-        _fail(exc)
+        fail(exc)
     for name, res in results.items():
         t = res.timings.get("total_s", res.timings.get("processing_s", 0.0))
         console.print(f"{name}: {len(res.used)} frames fused, {len(res.rejected)} rejected, reference "

@@ -8,45 +8,22 @@ from __future__ import annotations
 
 import json
 import sys
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
-from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from scanrig.cli.capture import capture_command
-from scanrig.core.errors import ScanrigError
+from ..bench import run_bench
+from ..core import ScanrigError
+from ..pipeline import build as run_build
+from ..puppet import puppet
+from ..synth import synthesize, write_session
+from ..viewer import view
+from .capture import capture_command
+from .console import console, fail, progress_bar
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Turn 3D scans of facial expressions into a photoreal blendshape rig.")
-console = Console(stderr=True)
-
-
-@contextmanager
-def _progress(label: str):
-    """A rich progress bar; yields a ``(description, done, total)`` callback."""
-    bar = Progress(TextColumn(f"[bold]{label}[/]"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("{task.description}"), TimeElapsedColumn(), console=console,
-                   disable=not console.is_terminal)
-    with bar:
-        task = bar.add_task("", total=None)
-
-        def callback(description: str, done: int, total: int) -> None:
-            bar.update(task, description=description, completed=done, total=total)
-            if bar.disable:
-                console.print(f"{label}: [{done}/{total}] {description}", highlight=False)
-
-        yield callback
-
-
-def _fail(exc: Exception) -> None:
-    console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
-    raise typer.Exit(2)
-
-
 @app.command()
 def build(
     scans_dir: Annotated[Path, typer.Argument(help="Folder with one scan per expression (neutral.obj, jawOpen.obj, ...).")],
@@ -54,24 +31,22 @@ def build(
     neutral: Annotated[str, typer.Option(help="Name of the neutral scan (file stem).")] = "neutral",
     resolution: Annotated[int, typer.Option(help="Side of the cylindrical maps, pixels.")] = 1024,
     artist_mesh: Annotated[Path | None, typer.Option(help="OBJ in the neutral scan's frame to use as the rig mesh.")] = None,
-    vertices: Annotated[int, typer.Option(help="Vertex count of the decimated artist mesh (without --artist-mesh).")] = 12000,
+    vertices: Annotated[int | None, typer.Option(help="Vertex count of the decimated artist mesh (default 12000; not with --artist-mesh).")] = None,
     texture_size: Annotated[int | None, typer.Option(help="Side of the output textures (default: resolution).")] = None,
     jobs: Annotated[int, typer.Option("--jobs", "-j", help="Expressions processed in parallel.")] = 1,
     no_cache: Annotated[bool, typer.Option("--no-cache", help="Recompute everything, ignoring RIG_DIR/.cache.")] = False,
     split_symmetric: Annotated[bool, typer.Option("--split-symmetric", help="Split symmetric expressions into <name>_L and <name>_R.")] = False,
 ) -> None:
     """Build a rig: scans folder in, RIG_DIR with rig.glb, shapes/, textures/, maps/, rig.json, report.html out."""
-    from scanrig.pipeline.build import build as run_build
-
-    if artist_mesh is not None and vertices != 12000:
-        _fail(ScanrigError("--artist-mesh and --vertices exclude each other"))
+    if artist_mesh is not None and vertices is not None:
+        fail(ScanrigError("--artist-mesh and --vertices exclude each other"))
     try:
-        with _progress("build") as progress:
+        with progress_bar("build") as progress:
             rig = run_build(scans_dir, out, neutral=neutral, resolution=resolution, artist_mesh=artist_mesh,
-                            vertices=vertices, texture_size=texture_size, jobs=jobs, use_cache=not no_cache,
+                            vertices=12000 if vertices is None else vertices, texture_size=texture_size, jobs=jobs, use_cache=not no_cache,
                             split_symmetric=split_symmetric, progress=progress)
     except ScanrigError as exc:
-        _fail(exc)
+        fail(exc)
     t = rig.metadata["timings"]
     cached = sum(q.get("cached", False) for q in rig.metadata["quality"].values())
     console.print(f"rig: {len(rig.names)} expressions, {len(rig.neutral)} vertices, unit {rig.unit}; "
@@ -94,23 +69,20 @@ def synth(
     n_frames: Annotated[int, typer.Option(help="Frames per expression with --frames.")] = 300,
 ) -> None:
     """Make a virtual subject's expression scans (and optionally raw RGB-D frames) with exact ground truth."""
-    from scanrig.synth import synthesize
-    from scanrig.synth.sensor import write_session
-
     names = [e.strip() for e in expressions.split(",") if e.strip()] if expressions else None
     raw_sensors = ("kinect1", "realsense", "structure")
     if frames and sensor not in raw_sensors:
-        _fail(ScanrigError(f"--frames simulates an RGB-D sensor: choose --sensor from {', '.join(raw_sensors)}"))
+        fail(ScanrigError(f"--frames simulates an RGB-D sensor: choose --sensor from {', '.join(raw_sensors)}"))
     try:
-        with _progress("synth") as progress:
+        with progress_bar("synth") as progress:
             result = synthesize(out_dir, subject=subject, expressions=names, sensor=sensor, seed=seed, unit=unit,
                                 lighting=lighting, ict_dir=ict_dir, progress=progress)
         if frames:
-            with _progress("frames") as progress:
+            with progress_bar("frames") as progress:
                 write_session(out_dir / "frames", subject=subject, expressions=result.expressions, sensor=sensor,
                               seed=seed, n_frames=n_frames, ict_dir=ict_dir, progress=progress)
     except ScanrigError as exc:
-        _fail(exc)
+        fail(exc)
     console.print(f"synth: {len(result.expressions)} scans of the {subject} subject ({sensor}) in {out_dir}"
                   + (f", raw frames in {out_dir / 'frames'}" if frames else ""))
 
@@ -123,12 +95,10 @@ def bench(
     runs: Annotated[int, typer.Option(help="Timed repetitions of the build (median reported).")] = 3,
 ) -> None:
     """Benchmark accuracy and speed against ground truth and the template-fitting peer."""
-    from scanrig.bench.run import run_bench
-
     try:
         summary = run_bench(out, quick=quick, subject=subject, runs=runs, console=console)
     except ScanrigError as exc:
-        _fail(exc)
+        fail(exc)
     print(json.dumps(summary.get("verdict", {}), indent=2))
     if not summary.get("passed", True):
         raise typer.Exit(1)
@@ -146,12 +116,10 @@ def view_command(
     no_browser: Annotated[bool, typer.Option("--no-browser", help="Do not open a web browser.")] = False,
 ) -> None:
     """Show a rig in the web browser: sliders, masks, live weights, side by side, Enter VR."""
-    from scanrig.viewer import view
-
     try:
         view(rig_dir, host=host, port=port, scans=scans, open_browser=not no_browser)
     except (ScanrigError, RuntimeError) as exc:  # RuntimeError: three.js not installed
-        _fail(exc)
+        fail(exc)
 
 
 @app.command("puppet")
@@ -173,14 +141,12 @@ def puppet_command(
     landmarks_only: Annotated[bool, typer.Option("--landmarks-only", help="Video/webcam: solve from the 68 landmarks only, without the optical-flow refinement (faster on a slow machine, follows blinks and puckers less).")] = False,
 ) -> None:
     """Drive a rig live from video, a webcam or streamed weights; optionally record it."""
-    from scanrig.puppet.run import puppet
-
     try:
         puppet(rig_dir, video=video, camera=camera, weights=weights, listen=listen, listen_host=listen_host,
                mapping=mapping, record=record, no_masks=no_masks, view=not no_view,
                open_browser=not no_browser, port=port, viewer_url=viewer, fps=fps, dense=not landmarks_only)
     except (ScanrigError, RuntimeError, ConnectionError) as exc:  # no camera, viewer unreachable
-        _fail(exc)
+        fail(exc)
 
 
 def main() -> None:  # pragma: no cover - console entry point

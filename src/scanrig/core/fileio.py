@@ -13,7 +13,10 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+import cv2
 import numpy as np
+
+from .errors import InputError
 
 
 @contextlib.contextmanager
@@ -53,25 +56,28 @@ def to_uint8(image: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(np.asarray(image, dtype=np.float32) * 255.0), 0, 255).astype(np.uint8)
 
 
-def write_png(path: str | Path, image: np.ndarray) -> None:
-    """Write an RGB(A) or grey image atomically as PNG.
+def png_bytes(image: np.ndarray) -> bytes:
+    """Encode an image as PNG bytes.
 
     ``image`` is (H, W), (H, W, 3) or (H, W, 4), uint8 or uint16, or float in
-    [0, 1] (converted to uint8).  Channels are RGB order.
+    [0, 1] (converted to uint8).  Channels are RGB(A) order.
     """
-    import cv2
-
     image = np.asarray(image)
     if image.dtype.kind == "f":
         image = to_uint8(image)
     if image.ndim == 3 and image.shape[2] == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+        image = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR)
     elif image.ndim == 3 and image.shape[2] == 4:
-        image = cv2.cvtColor(image, cv2.COLOR_RGBA2BGRA)
+        image = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGBA2BGRA)
     ok, buf = cv2.imencode(".png", image)
     if not ok:
-        raise OSError(f"{path}: PNG encoding failed")
-    write_bytes(path, buf.tobytes())
+        raise ValueError(f"PNG encoding failed for an image of shape {image.shape}, dtype {image.dtype}")
+    return buf.tobytes()
+
+
+def write_png(path: str | Path, image: np.ndarray) -> None:
+    """Write an image atomically as PNG (what :func:`png_bytes` accepts)."""
+    write_bytes(path, png_bytes(image))
 
 
 def read_image(path: str | Path) -> np.ndarray:
@@ -82,10 +88,6 @@ def read_image(path: str | Path) -> np.ndarray:
     scanrig.errors.InputError
         If the file is missing or cannot be decoded.
     """
-    import cv2
-
-    from scanrig.core.errors import InputError
-
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "image file not found")
@@ -99,3 +101,4 @@ def read_image(path: str | Path) -> np.ndarray:
     elif image.shape[2] == 4:
         image = image[:, :, :3]
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB).astype(np.float32) / scale
+

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scanrig.core.errors import InputError
+from .errors import InputError
 
 __all__ = ["read_obj"]
 

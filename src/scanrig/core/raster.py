@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+
 @dataclass(frozen=True)
 class GBuffer:
     """Per-pixel visibility of a rasterised mesh.
@@ -106,7 +107,7 @@ def _rasterize_kernel():
     """
     global _KERNEL
     if _KERNEL is None:
-        import numba
+        import numba  # heavy: numba compiles on first use
 
         @numba.njit(cache=True, nogil=True)
         def kernel(xy, depth, faces, face_ids, face, bary, zbuf):

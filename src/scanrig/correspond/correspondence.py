@@ -60,32 +60,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scanrig.correspond.edits import (
-    EDITS_SUFFIX,
-    Edits,
-    _draw_dots,
-    _polygon_mask,
-    find_edits,
-    load_edits,
-)
-from scanrig.correspond.flow import NEUTRAL_GREY, _flow_pass, dense_flow, flow_image
-from scanrig.correspond.prewarp import _prewarp, _vet_landmarks, eye_closure_weight, prewarp_field
-from scanrig.unwrap import FaceMaps
-from scanrig.correspond.warp import _kernels, _remap, _sample, warp_maps
+from ..unwrap import FaceMaps
+from .edits import Edits, _draw_dots, _polygon_mask
+from .flow import _flow_pass, flow_image
+from .prewarp import _vet_landmarks, eye_closure_weight, prewarp
+from .warp import _kernels, _remap, sample_points, warp_maps
 
-__all__ = [
-    "EDITS_SUFFIX",
-    "NEUTRAL_GREY",
-    "Correspondence",
-    "Edits",
-    "correspond",
-    "dense_flow",
-    "find_edits",
-    "flow_image",
-    "load_edits",
-    "prewarp_field",
-    "warp_maps",
-]
+__all__ = ["Correspondence", "correspond"]
 
 
 @dataclass
@@ -227,7 +208,7 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
     lap("vet_landmarks")
     pts_src = np.concatenate([pins_px[:, 0], src_lm[lm_idx]])
     pts_tgt = np.concatenate([pins_px[:, 1], tgt_lm[lm_idx]])
-    pre, info = _prewarp(pts_src, pts_tgt, shape=(h, w), anchors=anchors, n_protected=n_pins)
+    pre, info = prewarp(pts_src, pts_tgt, shape=(h, w), anchors=anchors, n_protected=n_pins)
     lap("prewarp_field")
 
     # 3.-8. flow passes: pre-warp, forward/backward flow, confidence, fill, compose
@@ -263,12 +244,12 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
 
     # 10. diagnostics
     all_idx = np.flatnonzero(lm_ok)
-    lm_res = np.linalg.norm(_sample(source_xy, tgt_lm[all_idx]) - src_lm[all_idx], axis=1)
+    lm_res = np.linalg.norm(sample_points(source_xy, tgt_lm[all_idx]) - src_lm[all_idx], axis=1)
     fin = np.isfinite(lm_res)
     landmark_rms = float(np.sqrt(np.mean(lm_res[fin] ** 2))) if fin.any() else float("nan")
     used = fin & ~np.isin(all_idx, rejected_idx)
     used_rms = float(np.sqrt(np.mean(lm_res[used] ** 2))) if used.any() else float("nan")
-    pin_res = (np.linalg.norm(_sample(source_xy, pins_px[:, 1]) - pins_px[:, 0], axis=1)
+    pin_res = (np.linalg.norm(sample_points(source_xy, pins_px[:, 1]) - pins_px[:, 0], axis=1)
                if n_pins else np.zeros(0))
     sub = (slice(None, None, 4), slice(None, None, 4))  # summaries on a 1/16 subsample
     tv = np.asarray(target.valid, dtype=bool)[sub]

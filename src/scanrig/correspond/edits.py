@@ -25,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from scanrig.core.errors import InputError
+from ..core import InputError
 
 __all__ = ["EDITS_SUFFIX", "Edits", "find_edits", "load_edits"]
 

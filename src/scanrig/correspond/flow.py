@@ -26,9 +26,9 @@ import types
 import cv2
 import numpy as np
 
-from scanrig.unwrap import FaceMaps
-from scanrig.correspond.warp import _kernels as _warp_kernels
-from scanrig.correspond.warp import _remap
+from ..unwrap import FaceMaps
+from .warp import _kernels as _warp_kernels
+from .warp import _remap
 
 __all__ = ["NEUTRAL_GREY", "dense_flow", "flow_image", "normalised_grey"]
 
@@ -60,7 +60,7 @@ def _kernels() -> types.SimpleNamespace:
     1024x1024) into one: the flow-image quantisation, the confidence and the
     push-pull blend.  ``nogil`` lets expressions run in parallel threads.
     """
-    import numba
+    import numba  # heavy: numba compiles on first use
 
     jit = numba.njit(cache=True, nogil=True, fastmath=False)
 

@@ -20,10 +20,13 @@ import functools
 import math
 import types
 
+import cv2
 import numpy as np
+from scipy.spatial import Delaunay
 
-from scanrig.correspond.flow import dense_flow
-from scanrig.correspond.warp import _sample
+from ..core import LEFT_BROW, LEFT_EYE, RIGHT_BROW, RIGHT_EYE
+from .flow import dense_flow
+from .warp import sample_points
 
 __all__ = ["eye_closure_weight", "prewarp_field"]
 
@@ -65,7 +68,6 @@ def _triangulate(src: np.ndarray, tgt: np.ndarray, removable: np.ndarray):
     Returns ``(keep, triangles)``: a bool mask over the points and (T, 3) int
     indices into the kept points.
     """
-    from scipy.spatial import Delaunay
 
     keep = np.ones(len(tgt), dtype=bool)
     while True:
@@ -97,7 +99,7 @@ def _kernels() -> types.SimpleNamespace:
     dense ``find_simplex``, toolchain note).  ``nogil`` lets expressions run
     in parallel threads.
     """
-    import numba
+    import numba  # heavy: numba compiles on first use
 
     jit = numba.njit(cache=True, nogil=True, fastmath=False)
 
@@ -161,7 +163,7 @@ def _kernels() -> types.SimpleNamespace:
     return types.SimpleNamespace(affine_field=affine_field)
 
 
-def _prewarp(source_pts, target_pts, *, shape, anchors=8, n_protected=0):
+def prewarp(source_pts, target_pts, *, shape, anchors=8, n_protected=0):
     """Pre-warp field plus what it did (see :func:`prewarp_field`).
 
     The first ``n_protected`` points (pins) are never dropped.  Returns
@@ -245,7 +247,7 @@ def prewarp_field(source_pts, target_pts, *, shape, anchors=8) -> np.ndarray:
     ----------
     Map pixels, ``(x, y) = (col, row)``, pixel centres at integers.
     """
-    out, _ = _prewarp(source_pts, target_pts, shape=shape, anchors=anchors)
+    out, _ = prewarp(source_pts, target_pts, shape=shape, anchors=anchors)
     return out
 
 
@@ -266,15 +268,14 @@ def _vet_landmarks(src_img: np.ndarray, tgt_img: np.ndarray, src_pts: np.ndarray
     out = np.zeros(n, dtype=bool)
     if n < 4:
         return out
-    from scipy.spatial import Delaunay
 
     h, w = tgt_img.shape
     scale = w / 1024.0
     level = max(0, int(round(math.log2(max(w, 1) / 128.0))))
     fwd = dense_flow(src_img, tgt_img, finest_scale=level, refine_iterations=0)
     bwd = dense_flow(tgt_img, src_img, finest_scale=level, refine_iterations=0)
-    f = _sample(fwd, tgt_pts)
-    fb = np.linalg.norm(f + _sample(bwd, tgt_pts + f), axis=1)
+    f = sample_points(fwd, tgt_pts)
+    fb = np.linalg.norm(f + sample_points(bwd, tgt_pts + f), axis=1)
     disagree = np.linalg.norm((src_pts - tgt_pts) - f, axis=1)
     disagree = np.where(np.isfinite(disagree), disagree, 0.0)
     fb = np.where(np.isfinite(fb), fb, np.inf)
@@ -296,7 +297,7 @@ def _vet_landmarks(src_img: np.ndarray, tgt_img: np.ndarray, src_pts: np.ndarray
 
 #: dlib 68 indices of each eye's contour (outer corner, two upper-lid points, inner corner, two
 #: lower-lid points) and of the brow above it, on the subject's right and left.
-_EYES = ((np.arange(36, 42), np.arange(17, 22)), (np.arange(42, 48), np.arange(22, 27)))
+_EYES = ((np.array(RIGHT_EYE), np.array(RIGHT_BROW)), (np.array(LEFT_EYE), np.array(LEFT_BROW)))
 
 
 def eye_closure_weight(source_pts: np.ndarray, target_pts: np.ndarray, usable: np.ndarray, *,
@@ -327,7 +328,6 @@ def eye_closure_weight(source_pts: np.ndarray, target_pts: np.ndarray, usable: n
     -------
     (H, W) float32 in [0, 1], or None when no eye closes.
     """
-    import cv2
 
     src = np.asarray(source_pts, np.float64)
     tgt = np.asarray(target_pts, np.float64)

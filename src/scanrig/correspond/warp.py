@@ -2,7 +2,7 @@
 
 :func:`warp_maps` resamples all of an expression's maps at the correspondence
 (one ``cv2.remap`` of a validity-weighted stack, so invalid pixels never leak
-into valid ones); ``_remap`` and ``_sample`` are the bilinear lookups of dense
+into valid ones); ``_remap`` and ``sample_points`` are the bilinear lookups of dense
 fields and of points that :mod:`scanrig.flow`, :mod:`scanrig.prewarp` and
 :mod:`scanrig.correspond` share.  It is the lowest layer of the stage and
 imports none of them.
@@ -23,7 +23,7 @@ import types
 import cv2
 import numpy as np
 
-from scanrig.unwrap import FaceMaps
+from ..unwrap import FaceMaps
 
 __all__ = ["warp_maps"]
 
@@ -39,7 +39,7 @@ def _kernels() -> types.SimpleNamespace:
     (the normalised resampling).  ``nogil`` lets expressions run in parallel
     threads.
     """
-    import numba
+    import numba  # heavy: numba compiles on first use
 
     jit = numba.njit(cache=True, nogil=True, fastmath=False)
 
@@ -139,7 +139,7 @@ def _remap(image: np.ndarray, xy: np.ndarray, *, border=cv2.BORDER_CONSTANT) -> 
     return out.reshape(xy.shape[:2] + image.shape[2:])
 
 
-def _sample(image: np.ndarray, pts: np.ndarray) -> np.ndarray:
+def sample_points(image: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Bilinear ``image`` (H, W, C) at points (N, 2); NaN outside."""
     pts = np.asarray(pts, dtype=np.float32).reshape(1, -1, 2)
     if pts.shape[1] == 0:

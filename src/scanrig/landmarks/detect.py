@@ -41,82 +41,28 @@ from pathlib import Path
 
 import numpy as np
 
-from scanrig.landmarks.detectors import (
+from ..core import (
     INNER_EYE_CORNERS,
-    INNER_LIPS,
-    JAW,
-    LEFT_BROW,
-    LEFT_EYE,
-    MOUTH_CORNERS,
     N_LANDMARKS,
-    NOSE_BOTTOM,
-    NOSE_BRIDGE,
-    NOSE_TIP,
     OUTER_EYE_CORNERS,
-    OUTER_LIPS,
-    RIGHT_BROW,
-    RIGHT_EYE,
-    DlibDetector,
-    LandmarkDetector,
-    draw_landmarks,
-    predictor_model_path,
-    shape_plausibility,
+    InputError,
+    StageError,
 )
-from scanrig.core.errors import InputError, StageError
-from scanrig.landmarks.frontal import (
-    FACE_FILL,
+from ..scans import Scan
+from .detectors import DlibDetector, LandmarkDetector
+from .frontal import (
     FACE_FILL_RANGE,
-    MESH_FILL,
     FrontalView,
     _up_candidates,
-    lift_to_surface,
     look_rotation,
     mean_normal,
     render_frontal,
 )
-from scanrig.landmarks.search import MIN_VALID, REFINE_ANGLE_DEG, _face_frame, _search, _try
-from scanrig.scans import Scan
+from .search import REFINE_ANGLE_DEG, _face_frame, _search, detect_in_view
 
 __all__ = [
-    "COMMON_UNITS",
-    "FACE_FILL",
-    "FACE_FILL_RANGE",
-    "INNER_EYE_CORNERS",
-    "INNER_EYE_DISTANCE_MM",
-    "INNER_LIPS",
-    "JAW",
-    "LEFT_BROW",
-    "LEFT_EYE",
-    "MESH_FILL",
-    "MIN_VALID",
-    "MOUTH_CORNERS",
-    "NOSE_BOTTOM",
-    "NOSE_BRIDGE",
-    "NOSE_TIP",
-    "N_LANDMARKS",
-    "OUTER_EYE_CORNERS",
-    "OUTER_EYE_DISTANCE_MM",
-    "OUTER_LIPS",
-    "REFINE_ANGLE_DEG",
-    "RIGHT_BROW",
-    "RIGHT_EYE",
-    "UNIT_SNAP_FACTOR",
-    "DlibDetector",
-    "FrontalView",
-    "LandmarkDetector",
-    "Landmarks",
-    "detect_landmarks",
-    "draw_landmarks",
-    "landmarks_to_json",
-    "lift_to_surface",
-    "load_manual_landmarks",
-    "look_rotation",
-    "manual_landmarks_path",
-    "mean_normal",
-    "mm_per_unit",
-    "predictor_model_path",
-    "render_frontal",
-    "shape_plausibility",
+    "COMMON_UNITS", "INNER_EYE_DISTANCE_MM", "OUTER_EYE_DISTANCE_MM", "UNIT_SNAP_FACTOR", "Landmarks",
+    "detect_landmarks", "landmarks_to_json", "load_manual_landmarks", "manual_landmarks_path", "mm_per_unit",
     "unit_name",
 ]
 
@@ -305,7 +251,7 @@ def detect_landmarks(scan: Scan, *, detector: LandmarkDetector | None = None, si
             break
         new_view = render_frontal(scan, size=size, view_rotation=look_rotation(direction, up),
                                   frame_points=points[valid])
-        new = _try(scan, new_view, detector.detect)
+        new = detect_in_view(scan, new_view, detector.detect)
         if new is None or isinstance(new, str):
             break
         view, xy, points, valid = (new_view, *new)

@@ -29,51 +29,34 @@ import threading
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
+import cv2
 import numpy as np
 
-from scanrig.core.errors import StageError
-from scanrig.core.fileio import to_uint8
+from ..core import (
+    INNER_EYE_CORNERS,
+    INNER_LIPS,
+    JAW,
+    LEFT_BROW,
+    LEFT_EYE,
+    N_LANDMARKS,
+    NOSE_BOTTOM,
+    NOSE_BRIDGE,
+    NOSE_TIP,
+    OUTER_EYE_CORNERS,
+    OUTER_LIPS,
+    RIGHT_BROW,
+    RIGHT_EYE,
+    StageError,
+    to_uint8,
+)
 
 __all__ = [
-    "INNER_EYE_CORNERS",
-    "INNER_LIPS",
-    "JAW",
-    "LEFT_BROW",
-    "LEFT_EYE",
-    "MOUTH_CORNERS",
-    "NOSE_BOTTOM",
-    "NOSE_BRIDGE",
-    "NOSE_TIP",
-    "N_LANDMARKS",
-    "OUTER_EYE_CORNERS",
-    "OUTER_LIPS",
-    "RIGHT_BROW",
-    "RIGHT_EYE",
     "DlibDetector",
     "LandmarkDetector",
     "draw_landmarks",
     "predictor_model_path",
     "shape_plausibility",
 ]
-
-#: Number of landmarks (iBUG / dlib 68-point layout).
-N_LANDMARKS = 68
-#: Index groups of the 68-point layout (subject's right / left).
-JAW = tuple(range(0, 17))
-RIGHT_BROW = tuple(range(17, 22))
-LEFT_BROW = tuple(range(22, 27))
-NOSE_BRIDGE = tuple(range(27, 31))
-NOSE_BOTTOM = tuple(range(31, 36))
-RIGHT_EYE = tuple(range(36, 42))
-LEFT_EYE = tuple(range(42, 48))
-OUTER_LIPS = tuple(range(48, 60))
-INNER_LIPS = tuple(range(60, 68))
-NOSE_TIP = 30
-#: Outer eye corners (exocanthion) right, left and inner corners (endocanthion).
-OUTER_EYE_CORNERS = (36, 45)
-INNER_EYE_CORNERS = (39, 42)
-MOUTH_CORNERS = (48, 54)
-
 
 # --------------------------------------------------------------------------------------
 # Detector interface
@@ -144,7 +127,7 @@ def _dlib_models(predictor_path: Path) -> tuple:
     key = str(predictor_path)
     with _DLIB_LOCK:
         if key not in _DLIB_MODELS:
-            import dlib
+            import dlib  # heavy: dlib loads its models on first use
 
             _DLIB_MODELS[key] = (dlib.get_frontal_face_detector(), dlib.shape_predictor(key))
         return _DLIB_MODELS[key]
@@ -217,7 +200,7 @@ class DlibDetector:
             ((left, top, right, bottom) px), ``score`` (HOG detector score),
             ``plausibility`` (see :func:`shape_plausibility`).
         """
-        import dlib
+        import dlib  # heavy: dlib loads its models on first use
 
         image = np.ascontiguousarray(_as_rgb_uint8(image))
         detector, predictor = self._models()
@@ -228,7 +211,6 @@ class DlibDetector:
             big = None
             s = self.refine_scale
             if s > 1:
-                import cv2
 
                 big = np.ascontiguousarray(cv2.resize(image, (image.shape[1] * s, image.shape[0] * s),
                                                       interpolation=cv2.INTER_LINEAR))
@@ -323,7 +305,6 @@ def draw_landmarks(image: np.ndarray, points2d: np.ndarray, valid: np.ndarray | 
         RGB copy with contours (cyan) and points (green, eye corners used for
         the unit in magenta).
     """
-    import cv2
 
     out = np.ascontiguousarray(_as_rgb_uint8(image)).copy()
     pts = np.asarray(points2d, dtype=np.float64)

@@ -25,11 +25,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
-from scanrig.core.fileio import to_uint8
-from scanrig.core.raster import GBuffer, rasterize
-from scanrig.scans import Scan, uv_to_pixels
+from ..core import GBuffer, rasterize, to_uint8
+from ..scans import Scan, uv_to_pixels
 
 __all__ = [
     "FACE_FILL",
@@ -184,7 +184,6 @@ def _shade(scan: Scan, gbuffer: GBuffer) -> np.ndarray:
     :func:`scanrig.raster.interpolate`) and samples the texture with (H, W)
     maps in one cv2.remap (a flattened (H*W, 1) map fails beyond 32767 pixels).
     """
-    import cv2
 
     if scan.has_texture:
         th, tw = scan.texture.shape[:2]
@@ -210,7 +209,7 @@ def _interp_kernel():
     """Per-pixel barycentric interpolation of vertex attributes (numba, compiled once, cached on disk)."""
     global _INTERP
     if _INTERP is None:
-        import numba
+        import numba  # heavy: numba compiles on first use
 
         @numba.njit(cache=True, nogil=True)
         def kernel(face, bary, faces, attributes, out):

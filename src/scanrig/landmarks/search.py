@@ -2,11 +2,11 @@
 
 :func:`scanrig.landmarks.detect_landmarks` calls :func:`_search` for the
 first view with an accepted face, then refines the view along
-:func:`_face_frame` of the 3D landmarks, re-detecting with :func:`_try`.  The
+:func:`_face_frame` of the 3D landmarks, re-detecting with :func:`detect_in_view`.  The
 schedule of views, the test that accepts a detection (enough landmarks on the
 surface, the face seen from the front) and the face frame are one topic, kept
 apart from the stage module so it stays short; the names are re-exported by
-:mod:`scanrig.landmarks` (``landmarks._try`` is used by the tests).
+:mod:`scanrig.landmarks` (``landmarks.detect_in_view`` is used by the tests).
 
 Which way is frontal
 --------------------
@@ -34,15 +34,16 @@ import math
 
 import numpy as np
 
-from scanrig.landmarks.detectors import (
+from ..core import (
     INNER_EYE_CORNERS,
     MOUTH_CORNERS,
     N_LANDMARKS,
     NOSE_TIP,
     OUTER_EYE_CORNERS,
-    LandmarkDetector,
 )
-from scanrig.landmarks.frontal import (
+from ..scans import Scan
+from .detectors import LandmarkDetector
+from .frontal import (
     FrontalView,
     _unit,
     _up_candidates,
@@ -51,7 +52,6 @@ from scanrig.landmarks.frontal import (
     mean_normal,
     render_frontal,
 )
-from scanrig.scans import Scan
 
 __all__ = ["MIN_VALID", "REFINE_ANGLE_DEG"]
 
@@ -96,7 +96,7 @@ def _search(scan: Scan, detector: LandmarkDetector, size: int):
                 if ui < 4:
                     views[ui] = view
             tried += 1
-            result = _try(scan, view, fn)
+            result = detect_in_view(scan, view, fn)
             if isinstance(result, str):
                 rejected += 1
             elif result is not None:
@@ -104,7 +104,7 @@ def _search(scan: Scan, detector: LandmarkDetector, size: int):
     return None, tried, rejected
 
 
-def _try(scan: Scan, view: FrontalView, detect):
+def detect_in_view(scan: Scan, view: FrontalView, detect):
     """Detect in one view: (xy, points, valid), None (no face) or "rejected"."""
     xy = detect(view.image)
     if xy is None:

@@ -47,51 +47,14 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from scanrig.masks.regions import (
-    MIDLINE_LANDMARKS,
-    REGIONS,
-    FaceFrame2D,
-    make_region_masks,
-    region_values,
-)
-from scanrig.masks.symmetry import (
-    ARKIT_BILATERAL,
-    ARKIT_CENTRAL,
-    Midline,
-    auto_split,
-    should_split,
-    side_weight_image,
-    split_left_right,
-    split_names,
-    split_texture,
-    symmetry,
-)
+from ..core import InputError, write_bytes
+from ..scans import sample_texture, uv_to_pixels
 
 __all__ = [
-    "ARKIT_BILATERAL",
-    "ARKIT_CENTRAL",
-    "MIDLINE_LANDMARKS",
-    "MIN_SHARE",
-    "REGIONS",
-    "FaceFrame2D",
-    "MaskSet",
-    "Midline",
-    "assign_masks",
-    "auto_split",
-    "load_masks",
-    "load_overrides",
-    "make_region_masks",
-    "region_values",
-    "sample_image",
-    "should_split",
-    "side_weight_image",
-    "split_left_right",
-    "split_names",
-    "split_texture",
-    "symmetry",
-    "vertex_masks",
+    "MIN_SHARE", "MaskSet", "assign_masks", "load_masks", "load_overrides", "sample_image", "vertex_masks",
     "write_masks",
 ]
 
@@ -104,7 +67,6 @@ MIN_PEAK = 0.5
 
 def sample_image(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Bilinear lookup of a (S, S) or (S, S, C) image at OBJ-convention UVs (N, 2)."""
-    from scanrig.scans import sample_texture, uv_to_pixels
 
     img = np.asarray(image, dtype=np.float32)
     squeeze = img.ndim == 2
@@ -148,7 +110,6 @@ class MaskSet:
         m = np.tensordot(self.assignment[k], self.images, axes=(0, 0))
         m = np.clip(m, 0.0, 1.0).astype(np.float32)
         if size is not None and size != m.shape[0]:
-            import cv2
 
             m = cv2.resize(m, (size, size), interpolation=cv2.INTER_LINEAR)
         return m
@@ -269,9 +230,6 @@ def write_masks(rig_dir: str | Path, names: list[str], masks: MaskSet) -> dict:
         The ``rig.json["masks"]`` entry (see the module docstring); the caller
         stores it in the manifest.
     """
-    import cv2
-
-    from scanrig.core.fileio import write_bytes
 
     rig_dir = Path(rig_dir)
     files = {}
@@ -305,9 +263,6 @@ def load_masks(rig_dir: str | Path, manifest: dict, names: list[str], uv: np.nda
     scanrig.errors.InputError
         If the entry is malformed or a mask image is missing or unreadable.
     """
-    import cv2
-
-    from scanrig.core.errors import InputError
 
     entry = manifest.get("masks")
     if not entry:
@@ -354,7 +309,6 @@ def load_masks(rig_dir: str | Path, manifest: dict, names: list[str], uv: np.nda
 
 def load_overrides(path: str | Path) -> dict[str, list[str]]:
     """Read a mask override file: JSON ``{"expression": ["eye_L", ...] | "all", ...}``."""
-    from scanrig.core.errors import InputError
 
     path = Path(path)
     try:

@@ -22,6 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core import BROWS
+from ..scans import uv_to_pixels
+
 __all__ = ["MIDLINE_LANDMARKS", "REGIONS", "FaceFrame2D", "make_region_masks", "region_values"]
 
 #: Region names, in the order of :attr:`MaskSet.regions` (and of the RGBA channels the viewer packs).
@@ -89,7 +92,7 @@ class FaceFrame2D:
             raise ValueError("landmarks: the two eye centres coincide")
         axis = (el - er) / iod
         up = np.array([axis[1], -axis[0]])  # image y grows downwards: +90 degrees on screen
-        brows = np.concatenate([np.arange(17, 27)[ok[17:27]]])
+        brows = np.array(BROWS)[ok[list(BROWS)]]
         mc = 0.5 * (er + el)
         if len(brows):
             if float(np.mean((pts[brows] - mc) @ up)) < 0:
@@ -173,7 +176,6 @@ def make_region_masks(landmarks_uv: np.ndarray, valid: np.ndarray | None = None,
     ValueError
         If the eyes cannot be located from the valid landmarks.
     """
-    from scanrig.scans import uv_to_pixels
 
     lm = np.asarray(landmarks_uv, dtype=np.float64).reshape(68, 2)
     xy_lm = uv_to_pixels(lm, size, size)

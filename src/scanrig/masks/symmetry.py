@@ -17,8 +17,12 @@ import re
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from scanrig.masks.regions import MIDLINE_LANDMARKS, _smoothstep
+from ..core import interpolate, rasterize
+from ..extract import fill_invalid
+from ..scans import uv_to_pixels
+from .regions import MIDLINE_LANDMARKS, _smoothstep
 
 __all__ = ["ARKIT_BILATERAL", "ARKIT_CENTRAL", "Midline", "auto_split", "should_split", "side_weight_image",
            "split_left_right", "split_names", "split_texture", "symmetry"]
@@ -95,9 +99,6 @@ def side_weight_image(midline: Midline, neutral: np.ndarray, faces: np.ndarray, 
     Rasterised through the artist UVs (works for any UV layout); texels outside
     every triangle take the nearest covered texel's value.
     """
-    from scanrig.extract import fill_invalid
-    from scanrig.core.raster import interpolate, rasterize
-    from scanrig.scans import uv_to_pixels
 
     w = midline.left_weight(neutral).astype(np.float64)
     xy = uv_to_pixels(np.asarray(uv, np.float64), size, size)
@@ -142,7 +143,6 @@ def symmetry(neutral: np.ndarray, shape: np.ndarray, midline: Midline) -> dict:
         ``central``: share of the displacement energy within twice the
         midline's transition half-width (about 16 mm) of the midline; ``left``: share of the energy on the subject's left.
     """
-    from scipy.spatial import cKDTree
 
     neutral = np.asarray(neutral, dtype=np.float64)
     delta = np.asarray(shape, dtype=np.float64) - neutral

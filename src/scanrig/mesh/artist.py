@@ -27,10 +27,11 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from scanrig.core.errors import InputError
-from scanrig.mesh.grid import (
+from ..core import InputError, read_obj, sample_map, sample_map_valid
+from .grid import (
     _compact,
     _decimate_on_grid,
     _drop_long_triangles,
@@ -40,8 +41,6 @@ from scanrig.mesh.grid import (
     _signed_areas,
     _untangle,
 )
-from scanrig.core.mapsample import sample_map, sample_map_valid
-from scanrig.core.obj_io import read_obj
 
 __all__ = ["ArtistMesh", "face_region", "load_artist_mesh", "make_artist_mesh", "map_uv"]
 
@@ -112,7 +111,6 @@ def map_uv(map_xy: np.ndarray, map_shape: tuple[int, int]) -> np.ndarray:
 # ---------------------------------------------------------------------------
 
 def _largest_component(mask: np.ndarray) -> np.ndarray:
-    import cv2
 
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=4)
     if n <= 1:
@@ -124,7 +122,6 @@ def _largest_component(mask: np.ndarray) -> np.ndarray:
 def _clean_mask(mask: np.ndarray, radius: int) -> np.ndarray:
     """Morphological opening (removes slivers thinner than ~2*radius), then the
     largest 4-connected component."""
-    import cv2
 
     mask = mask.astype(np.uint8)
     if radius > 0:
@@ -159,7 +156,6 @@ def face_region(neutral_maps, landmarks_xy: np.ndarray, valid: np.ndarray | None
     -------
     (H, W) bool
     """
-    import cv2
 
     valid = np.asarray(neutral_maps.valid if valid is None else valid, dtype=bool)
     h, w = valid.shape
@@ -236,7 +232,6 @@ def make_artist_mesh(neutral_maps, *, region: np.ndarray | None = None, target_v
     verts, pix, faces = _grid_mesh(position, region, stride)
     exempt = None
     if bridge is not None and np.any(bridge):
-        import cv2
 
         # a grid triangle may span a sliver without a vertex in it: grow the bridge by a grid step
         k = 2 * stride + 1

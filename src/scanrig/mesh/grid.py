@@ -19,8 +19,10 @@ Faces are (F, 3) int64 vertex indices; map positions are pixels
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 
-from scanrig.core.mapsample import sample_map_valid
+from ..core import sample_map_valid
 
 
 def _grid_mesh(position: np.ndarray, region: np.ndarray, stride: int):
@@ -84,8 +86,6 @@ def _drop_long_triangles(verts: np.ndarray, faces: np.ndarray, k: float,
 
 def _largest_mesh_component(n_vertices: int, faces: np.ndarray) -> np.ndarray:
     """Faces of the largest edge-connected component."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
 
     if len(faces) == 0:
         return faces
@@ -132,7 +132,7 @@ def _decimate_on_grid(verts: np.ndarray, pix: np.ndarray, faces: np.ndarray, tar
     involved are tried (:func:`_repair_folds`).  Returns (kept input-vertex
     indices, faces into them).
     """
-    import fast_simplification
+    import fast_simplification  # heavy: only when decimating
 
     n = len(verts)
     if n <= target:
@@ -187,7 +187,6 @@ def _repair_folds(pix: np.ndarray, faces: np.ndarray, rep: np.ndarray, members, 
     ``members = (order, begin, end)``: the candidates of output vertex ``k``
     are ``order[begin[k]:end[k]]`` (best first).  Returns the new ``rep``.
     """
-    import scipy.sparse as sp
 
     order, begin, end = members
     rep = rep.copy()
@@ -238,7 +237,6 @@ def _untangle(map_xy: np.ndarray, faces: np.ndarray, valid: np.ndarray, iteratio
     bad = sign * areas <= min_area
     if not bad.any():
         return moved
-    import scipy.sparse as sp
 
     nf = len(faces)
     inc = sp.csr_matrix((np.ones(3 * nf, bool), (faces.ravel(), np.repeat(np.arange(nf), 3))),

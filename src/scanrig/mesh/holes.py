@@ -12,9 +12,14 @@ Convention: map pixels ``(x, y) = (col, row)``, pixel centres at integers.
 
 from __future__ import annotations
 
-import numpy as np
+import dataclasses
 
-from scanrig.mesh.artist import face_region
+import cv2
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import spsolve
+
+from .artist import face_region
 
 __all__ = ["fill_neutral_holes"]
 
@@ -46,9 +51,6 @@ def fill_neutral_holes(maps, landmarks_xy: np.ndarray, *, max_area_fraction: flo
     FaceMaps, (H, W) bool
         The filled maps (a copy; ``maps`` untouched) and the filled pixels.
     """
-    import dataclasses
-
-    import cv2
 
     valid = np.asarray(maps.valid, bool)
     outline = face_region(maps, landmarks_xy, valid=np.ones_like(valid), sliver_px=1)
@@ -78,8 +80,6 @@ def _laplace_fill(image: np.ndarray, holes: np.ndarray) -> np.ndarray:
     One sparse solve of the 4-neighbour Laplace equation over the hole pixels
     (a few thousand for a face), float32 copy.
     """
-    import scipy.sparse as sp
-    from scipy.sparse.linalg import spsolve
 
     out = np.array(image, dtype=np.float32)
     h, w = holes.shape

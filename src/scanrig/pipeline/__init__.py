@@ -1,0 +1,15 @@
+"""The build: stages 2-8 composed, cached and written as one consistent rig folder.
+
+* :mod:`.build`: :func:`build` (orchestration, threads, progress);
+* :mod:`.results`: what the stages give for the neutral and each expression, and their cache records;
+* :mod:`.cache`: the content-addressed cache;
+* :mod:`.outputs`: the staging folder, then renames (never a half-written rig);
+* :mod:`.report`: the HTML quality report.
+"""
+
+from .report import status
+from .build import build, expression_scale
+
+__all__ = [
+    "build", "expression_scale", "status",
+]

@@ -25,20 +25,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from scanrig.align import rigid as align
-from scanrig.align import refine as align_refine
-from scanrig.correspond import correspondence as correspond
-from scanrig import extract
-from scanrig.landmarks import detect as landmarks
-from scanrig.masks import maskset as masks
-from scanrig.pipeline import results
-from scanrig import unwrap
-from scanrig.pipeline.cache import Cache, digest_files, make_key, scan_inputs
-from scanrig.core.errors import InputError
-from scanrig.pipeline.results import ExpressionResult, NeutralStage
-from scanrig.rig import Rig
-from scanrig.scans import Scan, find_scans, load_scan
+from .. import align, correspond, extract, landmarks, masks, mesh, unwrap
+from .._version import __version__
+from ..core import InputError, transform_points
+from ..rig import Rig
+from ..scans import Scan, find_scans, load_scan
+from . import results
+from .cache import Cache, digest_files, make_key, scan_inputs
+from .outputs import write_outputs
+from .results import ExpressionResult, NeutralStage
 
 #: Called as ``progress(description, done, total)`` while the build runs.
 ProgressCallback = Callable[[str, int, int], None]
@@ -105,7 +102,6 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
     Rig
         Also written to ``out_dir`` (see README: output layout).
     """
-    from scanrig.pipeline.outputs import write_outputs
 
     opts = BuildOptions(neutral=neutral, resolution=int(resolution),
                         artist_mesh=Path(artist_mesh) if artist_mesh else None, vertices=int(vertices),
@@ -168,7 +164,7 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
     reference = align.prepare_neutral(neutral_stage.maps.position[neutral_stage.maps.valid], None,
                                       neutral_stage.landmarks_mm, neutral_stage.landmarks_valid,
                                       path=paths[opts.neutral])
-    regions = align_refine.correspondence_regions(neutral_stage.maps, neutral_stage.landmarks_mm,
+    regions = align.correspondence_regions(neutral_stage.maps, neutral_stage.landmarks_mm,
                                            neutral_stage.landmarks_valid)
     by_name: dict[str, ExpressionResult] = {}
     for n, entry in cached_expr.items():
@@ -230,7 +226,6 @@ def _landmark_vertices(map_xy: np.ndarray, landmarks_xy: np.ndarray, valid: np.n
                        *, max_px: float = 12.0) -> np.ndarray:
     """(68,) int64: the artist vertex nearest (in the neutral map) to each valid
     landmark, -1 where the landmark is invalid or no vertex is within ``max_px``."""
-    from scipy.spatial import cKDTree
 
     out = np.full(68, -1, np.int64)
     dist, idx = cKDTree(map_xy).query(np.nan_to_num(landmarks_xy))
@@ -281,14 +276,14 @@ def _process_neutral(scan: Scan, opts: BuildOptions, detector) -> NeutralStage:
     lm_xy, _ = cyl.to_map(np.where(lm.valid[:, None], points_mm, 0.0))
     t = time.perf_counter()
     all_xy = _complete_landmarks(lm.image_points, lm_xy, lm.valid)
-    region = extract.face_region(maps, all_xy)
+    region = mesh.face_region(maps, all_xy)
     if opts.artist_mesh is not None:
         mesh_maps = maps
-        artist = extract.load_artist_mesh(opts.artist_mesh, cylinder=cyl, neutral_maps=maps, mm_per_unit=s)
+        artist = mesh.load_artist_mesh(opts.artist_mesh, cylinder=cyl, neutral_maps=maps, mm_per_unit=s)
     else:
         # the generated mesh spans the scan's small holes (eyeballs, slivers); see fill_neutral_holes
-        mesh_maps, holes = extract.fill_neutral_holes(maps, all_xy)
-        artist = extract.make_artist_mesh(mesh_maps, region=extract.face_region(mesh_maps, all_xy),
+        mesh_maps, holes = mesh.fill_neutral_holes(maps, all_xy)
+        artist = mesh.make_artist_mesh(mesh_maps, region=mesh.face_region(mesh_maps, all_xy),
                                           target_vertices=opts.vertices, bridge=holes)
     size = opts.texture_size or opts.resolution
     texture = extract.bake_texture(artist, mesh_maps.color, size=size, valid=mesh_maps.valid)
@@ -307,7 +302,7 @@ def _process_expression(scan: Scan, neutral: NeutralStage, reference: align.Neut
     timings = {}
     t = time.perf_counter()
     lm = _detect(scan, detector)
-    s = _expression_scale(landmarks.mm_per_unit(lm), neutral.mm_per_unit)
+    s = expression_scale(landmarks.mm_per_unit(lm), neutral.mm_per_unit)
     timings["landmarks_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -316,8 +311,8 @@ def _process_expression(scan: Scan, neutral: NeutralStage, reference: align.Neut
     cyl = neutral.cylinder
     alignment = align.align_to_neutral(vertices_mm, scan.faces, points_mm, lm.valid, None, None, None, None,
                                        path=scan.path, reference=reference)
-    aligned = align.apply(alignment.matrix, vertices_mm)
-    aligned_points = align.apply(alignment.matrix, np.where(lm.valid[:, None], points_mm, 0.0))
+    aligned = transform_points(alignment.matrix, vertices_mm)
+    aligned_points = transform_points(alignment.matrix, np.where(lm.valid[:, None], points_mm, 0.0))
     timings["align_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -334,10 +329,10 @@ def _process_expression(scan: Scan, neutral: NeutralStage, reference: align.Neut
     # rigid refinement from the texture correspondence (ICP on the forehead is blind to yaw, roll, slide)
     t = time.perf_counter()
     if regions is None:
-        regions = align_refine.correspondence_regions(neutral.maps, neutral.landmarks_mm, neutral.landmarks_valid)
-    delta, refine = align_refine.refine_with_correspondence(neutral.maps, corr.warped, regions[0], depth_region=regions[1],
+        regions = align.correspondence_regions(neutral.maps, neutral.landmarks_mm, neutral.landmarks_valid)
+    delta, refine = align.refine_with_correspondence(neutral.maps, corr.warped, regions[0], depth_region=regions[1],
                                                      confidence=corr.confidence, cylinder=cyl)
-    corr.warped = align_refine.transform_maps(delta, corr.warped)  # the alignment is now delta @ alignment.matrix
+    corr.warped = align.transform_maps(delta, corr.warped)  # the alignment is now delta @ alignment.matrix
     timings["refine_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -394,7 +389,7 @@ def _complete_landmarks(image_points: np.ndarray, map_xy: np.ndarray, valid: np.
     return out
 
 
-def _expression_scale(estimate: float, neutral_scale: float) -> float:
+def expression_scale(estimate: float, neutral_scale: float) -> float:
     """Millimetres per unit of an expression scan.
 
     A snapped unit (m, cm, mm, in) is exact and used as is; an unknown unit's
@@ -424,7 +419,6 @@ def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
 
 def _manifest(rig: Rig, neutral: NeutralStage, results: list[ExpressionResult], load_time: float,
               opts: BuildOptions) -> dict:
-    from scanrig import __version__
 
     stage_names = ("landmarks_s", "align_s", "unwrap_s", "correspond_s", "extract_s")
     per_expr = {r.name: {k: round(v, 4) for k, v in r.timings.items()} for r in results if not r.cached}

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from scanrig import __version__
-from scanrig.core.fileio import atomic_path
+from .._version import __version__
+from ..core import atomic_path
 
 
 def scan_inputs(scan_path: Path) -> list[Path]:

@@ -24,11 +24,10 @@ import os
 import shutil
 from pathlib import Path
 
-from scanrig.export import exporters as export
-from scanrig.masks import maskset as masks
-from scanrig import unwrap
-from scanrig.core.fileio import write_text
-from scanrig.rig import Rig
+from .. import export, masks, unwrap
+from ..core import write_text
+from ..rig import Rig
+from .report import write_report
 
 
 def write_outputs(out_dir: Path, rig: Rig, neutral, results) -> None:
@@ -43,7 +42,6 @@ def write_outputs(out_dir: Path, rig: Rig, neutral, results) -> None:
         In ``rig.names`` order; ``warped`` is None for cached results, whose
         map is already in ``out_dir/maps``.
     """
-    from scanrig.pipeline.report import write_report
 
     out_dir.mkdir(parents=True, exist_ok=True)
     staging = out_dir / ".staging"

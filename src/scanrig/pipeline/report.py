@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from scanrig.core.fileio import to_uint8, write_text
+from ..core import to_uint8, write_text
 
 #: (name, key in quality, "check" limit, "bad" limit, True when larger is worse).  The limits
 #: were set on the virtual subject, whose rigs are within 0.3-0.6 mm of the truth: an

@@ -11,9 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from scanrig import extract
-from scanrig import unwrap
-from scanrig.pipeline.cache import Cache
+from .. import mesh, unwrap
+from .cache import Cache
 
 
 @dataclass
@@ -29,7 +28,7 @@ class NeutralStage:
     landmarks_xy: np.ndarray  # (68, 2) neutral map pixels
     landmarks_valid: np.ndarray  # (68,) bool
     frontal: np.ndarray  # (h, w, 3) uint8 frontal render with landmarks drawn (report)
-    artist: extract.ArtistMesh
+    artist: mesh.ArtistMesh
     region: np.ndarray  # (H, W) bool face region of the neutral map
     texture: np.ndarray  # (S, S, 3) float32 neutral texture in the artist layout
     texture_region: np.ndarray  # (S, S) bool face region in the texture layout
@@ -76,7 +75,7 @@ def neutral_from_cache(d: dict) -> NeutralStage:
     meta = d["meta"]
     maps = unwrap.FaceMaps(position=d["maps_position"], color=d["maps_color"], normal=d["maps_normal"],
                            valid=d["maps_valid"])
-    artist = extract.ArtistMesh(vertices=d["artist_vertices"], faces=d["artist_faces"], map_xy=d["artist_map_xy"],
+    artist = mesh.ArtistMesh(vertices=d["artist_vertices"], faces=d["artist_faces"], map_xy=d["artist_map_xy"],
                                 uv=d["artist_uv"], own_layout=meta["own_layout"], map_shape=tuple(meta["map_shape"]),
                                 **{k: d.get(f"artist_{k}") for k in _OPTIONAL_ARTIST})
     return NeutralStage(scan_name=meta["scan_name"], mm_per_unit=meta["mm_per_unit"],

@@ -30,10 +30,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scanrig.core.errors import StageError
-from scanrig.puppet.render import face_axes, render_rig
-from scanrig.rig import Rig
-from scanrig.puppet.tracking import LandmarkTracker
+from ..core import StageError
+from ..rig import Rig
+from .render import face_axes, render_rig
+from .tracking import LandmarkTracker
 
 __all__ = ["LandmarkCalibration", "calibrate_landmarks", "calibration_weights"]
 

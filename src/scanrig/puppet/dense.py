@@ -28,11 +28,11 @@ import math
 import cv2
 import numpy as np
 
-from scanrig.correspond.flow import dense_flow, normalised_grey
-from scanrig.core.raster import rasterize
-from scanrig.align.rigid import rotation_from_vector
-from scanrig.rig import Rig
-from scanrig.scans import sample_texture, uv_to_pixels
+from ..core import rasterize, rotation_from_vector
+from ..correspond import dense_flow, normalised_grey
+from ..rig import Rig
+from ..scans import sample_texture, uv_to_pixels
+from .pose import box_qp, pose_jacobian
 
 __all__ = ["DenseRefiner"]
 
@@ -134,8 +134,6 @@ class DenseRefiner:
         ``frame_gray`` (H, W) uint8; ``landmarks`` (68, 2) the frame's
         (smoothed) landmarks in pixels, as given to the solver.
         """
-        from scanrig.puppet.solver import box_qp
-
         s = self.solver
         pose, w_cur = s.pose, s.w_obs.copy()
         if pose is None or len(w_cur) == 0:
@@ -213,8 +211,6 @@ class DenseRefiner:
     @staticmethod
     def _jacobian(pose, pts: np.ndarray, dpts: np.ndarray):
         """d proj / d (rotation, log scale, translation) (2n, 6) and d proj / d w (2n, Ko)."""
-        from scanrig.puppet.solver import pose_jacobian
-
         _, jp, jx = pose_jacobian(pose, pts, perspective=False)
         jw = np.einsum("nij,knj->nik", jx, dpts)  # (n, 2, Ko)
         return jp.reshape(-1, 6), jw.reshape(-1, dpts.shape[0])

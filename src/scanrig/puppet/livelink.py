@@ -17,8 +17,10 @@ import struct
 import threading
 import time
 from dataclasses import dataclass
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
-from scanrig.puppet.weight_files import _META_COLUMNS
+from ..viewer import websocket
+from .weight_files import _META_COLUMNS
 
 __all__ = [
     "LIVE_LINK_NAMES",
@@ -146,7 +148,6 @@ class LiveListener:
     """
 
     def __init__(self, port: int, *, host: str = "127.0.0.1"):
-        from http.server import ThreadingHTTPServer
 
         self.host = host
         self.frames: queue.Queue[LiveFrame] = queue.Queue(maxsize=10000)
@@ -214,9 +215,6 @@ class LiveListener:
 
 
 def _ws_handler(listener: LiveListener):
-    from http.server import BaseHTTPRequestHandler
-
-    from scanrig.viewer import websocket
 
     class Handler(BaseHTTPRequestHandler):
         protocol_version = "HTTP/1.1"

@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from scanrig.align.rigid import rotation_from_vector
-from scanrig.rig import Rig
+from ..core import interpolate, rasterize, rotation_from_vector, to_uint8
+from ..rig import Rig, face_view
+from ..scans import sample_texture, uv_to_pixels
 
 __all__ = ["face_axes", "head_rotation", "render_rig"]
 
@@ -29,8 +30,7 @@ def head_rotation(yaw: float = 0.0, pitch: float = 0.0, roll: float = 0.0) -> np
 
 def face_axes(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(centre, right, up, forward) of the rig's face in its own frame (see
-    :func:`scanrig.viewer.server.face_view`), in rig units."""
-    from scanrig.viewer.server import face_view
+    :func:`scanrig.rig.face_view`), in rig units."""
 
     v = face_view(rig)
     k = 1000.0 / rig.mm_per_unit
@@ -47,9 +47,6 @@ def render_rig(rig: Rig, weights, *, size: tuple[int, int] = (640, 480), yaw: fl
     inter-ocular distances) as a fraction of the image width, ``distance_iod``
     the camera distance in inter-ocular distances (10: about 63 cm).
     """
-    from scanrig.core.fileio import to_uint8
-    from scanrig.core.raster import interpolate, rasterize
-    from scanrig.scans import sample_texture, uv_to_pixels
 
     w_img, h_img = size
     verts = rig.evaluate(weights, masks=masks).astype(np.float64)

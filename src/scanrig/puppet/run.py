@@ -42,47 +42,26 @@ records its weights (:func:`run_puppet`, :func:`puppet`).
 
 from __future__ import annotations
 
+import json
+import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from scanrig.core.errors import InputError
-from scanrig.puppet.render import face_axes, render_rig
-from scanrig.puppet.solver import (
-    LANDMARK_WEIGHTS,
-    FrameResult,
-    LandmarkCalibration,
-    Pose,
-    PoseExpressionSolver,
-    VideoPuppeteer,
-    box_qp,
-    calibrate_landmarks,
-)
-from scanrig.rig import Rig
-from scanrig.puppet.tracking import LandmarkTracker, OneEuroFilter
+from ..core import InputError
+from ..export import glb_bytes
+from ..rig import Rig
+from ..viewer import ViewerServer, websocket
+from .livelink import LiveListener
+from .weight_files import read_weights
+from .weights import NameMap, Recorder, load_mapping, map_dict
+from .solver import VideoPuppeteer
 
-__all__ = [
-    "LANDMARK_WEIGHTS",
-    "FrameResult",
-    "LandmarkCalibration",
-    "LandmarkTracker",
-    "OneEuroFilter",
-    "Pose",
-    "PoseExpressionSolver",
-    "PuppetResult",
-    "VideoPuppeteer",
-    "box_qp",
-    "calibrate_landmarks",
-    "face_axes",
-    "puppet",
-    "recording_glb",
-    "render_rig",
-    "run_puppet",
-    "sys_stdin_interactive",
-]
+__all__ = ["PuppetResult", "puppet", "recording_glb", "run_puppet", "sys_stdin_interactive"]
 
 
 # -------------------------------------------------------------------------------------------------
@@ -106,7 +85,6 @@ class PuppetResult:
 
 
 def _video_frames(cap, fps: float) -> Iterator[tuple[int, float, np.ndarray]]:
-    import cv2
 
     i = 0
     while True:
@@ -165,7 +143,6 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
     stop : callable, optional
         Polled; return True to end the run.
     """
-    from scanrig.puppet import weights as weights_io
 
     sources = [s for s in (video, camera, weights, listen) if s is not None]
     if len(sources) != 1:
@@ -174,8 +151,8 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
     from_video = video is not None or camera is not None
     rig = Rig.load(rig_dir, textures=record is not None or (from_video and (calibrate or dense)))
     names = list(rig.names)
-    recorder = weights_io.Recorder(names) if record is not None else None
-    map_table = weights_io.load_mapping(mapping) if mapping is not None else None
+    recorder = Recorder(names) if record is not None else None
+    map_table = load_mapping(mapping) if mapping is not None else None
     realtime = (viewer is not None) if realtime is None else realtime
     result = PuppetResult(names=names, times=np.zeros(0), weights=np.zeros((0, len(names))), frames=0,
                           seconds=0.0, fps=0.0)
@@ -198,7 +175,6 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
 
     start = time.perf_counter()
     if video is not None or camera is not None:
-        import cv2
 
         if video is not None:
             if not Path(video).is_file():
@@ -233,8 +209,8 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
         result.detections = puppeteer.tracker.detections
         result.frames_without_face = puppeteer.lost
     elif weights is not None:
-        track = weights_io.read_weights(weights, fps=fps)
-        nm = weights_io.NameMap(track.names, names, map_table)
+        track = read_weights(weights, fps=fps)
+        nm = NameMap(track.names, names, map_table)
         if not (nm.matrix != 0).any():
             raise InputError(weights, f"none of its columns ({', '.join(track.names[:8])}...) names an expression "
                              f"of the rig ({', '.join(names)}); give a --mapping file")
@@ -250,7 +226,7 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
                     time.sleep(lag)
         busy = time.perf_counter() - wall0
     else:
-        listener = weights_io.LiveListener(int(listen), host=listen_host)
+        listener = LiveListener(int(listen), host=listen_host)
         print(f"scanrig puppet: listening on {listen_host} UDP {listener.udp_port}, "
               f"WebSocket ws://{listen_host}:{listener.ws_port}/", flush=True)
         cache: dict = {}
@@ -269,7 +245,7 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
                     break
                 t0 = time.perf_counter()
                 if fr.weights is not None:
-                    w = weights_io.map_dict(fr.weights, names, map_table, cache)
+                    w = map_dict(fr.weights, names, map_table, cache)
                 else:
                     v = np.zeros(len(names), np.float32)
                     vals = np.asarray(fr.values[:len(names)], np.float32)
@@ -296,7 +272,6 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
 def recording_glb(rig_dir: Path, rig: Rig, *, masks: bool = True) -> bytes:
     """The GLB a recording animates: the rig with its masks baked into the targets and textures
     (so any glTF player shows what the viewer showed), or ``rig.glb`` itself for an unmasked rig."""
-    from scanrig.export.exporters import glb_bytes
 
     if rig.masks is None or not masks:
         return (Path(rig_dir) / "rig.glb").read_bytes()
@@ -315,8 +290,6 @@ def puppet(rig_dir: Path, *, video: Path | None = None, camera: int | None = Non
     """What ``scanrig puppet`` runs (see :func:`register`): a viewer (own, or ``viewer_url``), then
     :func:`run_puppet`, then a one-line summary."""
     import webbrowser
-
-    from scanrig.viewer import ViewerServer
 
     server = None
     remote = None
@@ -363,7 +336,6 @@ def puppet(rig_dir: Path, *, video: Path | None = None, camera: int | None = Non
 
 
 def sys_stdin_interactive() -> bool:
-    import sys
 
     return sys.stdin is not None and sys.stdin.isatty()
 
@@ -372,7 +344,6 @@ class _RemoteViewer:
     """Publishes weights to an already open ``scanrig view`` over its WebSocket."""
 
     def __init__(self, url: str):
-        from scanrig.viewer import websocket
 
         url = url.rstrip("/")
         if url.startswith("http://"):
@@ -382,7 +353,6 @@ class _RemoteViewer:
         self.ws = websocket.connect(url)
 
     def publish_weights(self, w, *, time=None, frame=None) -> None:
-        import json
 
         msg = {"type": "weights", "values": [round(float(v), 5) for v in np.asarray(w).reshape(-1)]}
         if time is not None:

@@ -18,132 +18,20 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
-from scanrig.puppet.calibration import LandmarkCalibration, calibrate_landmarks
-from scanrig.core.errors import InputError
-from scanrig.puppet.dense import DenseRefiner
-from scanrig.align.rigid import rotation_from_vector
-from scanrig.puppet.render import face_axes
-from scanrig.rig import Rig
-from scanrig.puppet.tracking import LandmarkTracker, OneEuroFilter
+from ..core import InputError, rotation_from_vector
+from ..rig import Rig
+from .calibration import LandmarkCalibration, calibrate_landmarks
+from .dense import DenseRefiner
+from .pose import Pose, box_qp, pose_jacobian
+from .render import face_axes
+from .tracking import LandmarkTracker, OneEuroFilter
 
-__all__ = [
-    "LANDMARK_WEIGHTS",
-    "FrameResult",
-    "LandmarkCalibration",
-    "Pose",
-    "PoseExpressionSolver",
-    "VideoPuppeteer",
-    "box_qp",
-    "calibrate_landmarks",
-    "pose_jacobian",
-]
-
-
-def box_qp(h: np.ndarray, g: np.ndarray, x0: np.ndarray | None = None, *, max_iter: int = 50) -> np.ndarray:
-    """``argmin 1/2 x'Hx - g'x`` subject to ``0 <= x <= 1`` (H symmetric positive definite).
-
-    A primal active-set method: solve on the free variables, clamp the ones
-    that leave the box, release the clamped ones whose gradient points inside;
-    exact in a few iterations for the few dozen variables of a rig.
-    """
-    n = len(g)
-    lo = np.zeros(n, bool)
-    hi = np.zeros(n, bool)
-    if x0 is not None:
-        lo, hi = x0 <= 0.0, x0 >= 1.0
-    x = np.zeros(n)
-    for _ in range(max_iter):
-        free = ~(lo | hi)
-        x = np.where(hi, 1.0, 0.0)
-        if free.any():
-            rhs = g[free] - h[np.ix_(free, hi)].sum(axis=1)
-            try:
-                x[free] = np.linalg.solve(h[np.ix_(free, free)], rhs)
-            except np.linalg.LinAlgError:
-                x[free] = np.linalg.lstsq(h[np.ix_(free, free)], rhs, rcond=None)[0]
-        below, above = free & (x < 0), free & (x > 1)
-        if below.any() or above.any():
-            # clamp the worst violator only and re-solve (keeps the method monotone)
-            viol = np.where(below, -x, 0) + np.where(above, x - 1, 0)
-            j = int(np.argmax(viol))
-            (lo if below[j] else hi)[j] = True
-            continue
-        grad = h @ x - g
-        rel_lo = lo & (grad < -1e-12)
-        rel_hi = hi & (grad > 1e-12)
-        if not (rel_lo.any() or rel_hi.any()):
-            return x
-        j = int(np.argmax(np.where(rel_lo, -grad, 0) + np.where(rel_hi, grad, 0)))
-        lo[j] = hi[j] = False
-    return np.clip(x, 0.0, 1.0)
-
-
-@dataclass
-class Pose:
-    """Head pose seen through a camera of unknown focal length.
-
-    Image point of a rig point ``X``: ``y = rotation @ (X - origin)``, then
-    ``scale * y[:2] / (1 + kappa * y[2]) + translation``.  ``rotation`` maps rig
-    coordinates to camera axes (x right, y down, z away from the camera);
-    ``kappa`` is one over the camera distance (0: weak perspective).
-    """
-
-    rotation: np.ndarray
-    scale: float
-    translation: np.ndarray
-    kappa: float = 0.0
-    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
-
-    def project(self, points: np.ndarray) -> np.ndarray:
-        y = (np.asarray(points, np.float64) - self.origin) @ self.rotation.T
-        return self.scale * y[:, :2] / (1.0 + self.kappa * y[:, 2:3]) + self.translation
-
-    def angles_deg(self) -> tuple[float, float, float]:
-        """(yaw, pitch, roll) of the head relative to facing the camera, degrees (approximate)."""
-        r = self.rotation @ np.diag([1.0, -1.0, -1.0])
-        yaw = math.degrees(math.asin(max(-1.0, min(1.0, -r[2, 0]))))
-        pitch = math.degrees(math.atan2(r[2, 1], r[2, 2]))
-        roll = math.degrees(math.atan2(r[1, 0], r[0, 0]))
-        return yaw, pitch, roll
-
-
-def pose_jacobian(pose: Pose, points: np.ndarray, *, perspective: bool = True):
-    """Projections of rig points and their derivatives, for Gauss-Newton steps on a :class:`Pose`.
-
-    Returns
-    -------
-    proj : (n, 2) float64
-        ``pose.project(points)``, pixels.
-    j_pose : (n, 2, 6) or (n, 2, 7) float64
-        d proj / d (rotation increment (3, left-multiplied, radians), log
-        scale, translation x, y[, kappa]).
-    j_points : (n, 2, 3) float64
-        d proj / d point (rig units).
-    """
-    y = (np.asarray(points, np.float64) - pose.origin) @ pose.rotation.T
-    d = 1.0 + pose.kappa * y[:, 2]
-    s = pose.scale
-    proj = s * y[:, :2] / d[:, None] + pose.translation
-    dpdy = np.zeros((len(y), 2, 3))
-    dpdy[:, 0, 0] = dpdy[:, 1, 1] = s / d
-    dpdy[:, 0, 2] = -s * pose.kappa * y[:, 0] / d ** 2
-    dpdy[:, 1, 2] = -s * pose.kappa * y[:, 1] / d ** 2
-    dydw = np.zeros((len(y), 3, 3))
-    dydw[:, 0, 1], dydw[:, 0, 2] = y[:, 2], -y[:, 1]
-    dydw[:, 1, 0], dydw[:, 1, 2] = -y[:, 2], y[:, 0]
-    dydw[:, 2, 0], dydw[:, 2, 1] = y[:, 1], -y[:, 0]
-    j = np.zeros((len(y), 2, 7 if perspective else 6))
-    j[:, :, :3] = dpdy @ dydw
-    j[:, :, 3] = s * y[:, :2] / d[:, None]
-    j[:, 0, 4] = 1.0
-    j[:, 1, 5] = 1.0
-    if perspective:
-        j[:, :, 6] = -s * y[:, :2] * (y[:, 2] / d ** 2)[:, None]
-    return proj, j, dpdy @ pose.rotation
+__all__ = ["LANDMARK_WEIGHTS", "FrameResult", "PoseExpressionSolver", "VideoPuppeteer"]
 
 
 #: Per-landmark confidence.  The jaw contour (0-16) is a silhouette that slides over the face as
@@ -347,7 +235,6 @@ class VideoPuppeteer:
             anchor[self.solver.valid] = self.solver.pose.project(self.solver.L0)
             if not np.isfinite(anchor[36:48]).all():
                 anchor = None
-        import cv2
 
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
         pts, detected = self.tracker(gray, anchor)

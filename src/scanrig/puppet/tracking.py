@@ -12,7 +12,10 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
+
+from ..landmarks import predictor_model_path, shape_plausibility
 
 __all__ = ["LandmarkTracker", "OneEuroFilter"]
 
@@ -41,9 +44,7 @@ class LandmarkTracker:
 
     def _load(self):
         if self._models is None:
-            import dlib
-
-            from scanrig.landmarks.detect import predictor_model_path
+            import dlib  # heavy: dlib loads its models on first use
 
             self._models = (dlib.get_frontal_face_detector(), dlib.shape_predictor(str(predictor_model_path())))
         return self._models
@@ -55,8 +56,7 @@ class LandmarkTracker:
         return c, max(iod, 1.0)
 
     def _predict(self, gray: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray:
-        import cv2
-        import dlib
+        import dlib  # heavy: dlib loads its models on first use
 
         _, predictor = self._load()
         h, w = gray.shape
@@ -77,7 +77,6 @@ class LandmarkTracker:
         return (pts + 0.5) / s - 0.5 + [x0, y0]
 
     def _detect(self, gray: np.ndarray) -> np.ndarray | None:
-        from scanrig.landmarks.detect import shape_plausibility
 
         detector, _ = self._load()
         self.detections += 1
@@ -118,9 +117,6 @@ class LandmarkTracker:
             Pixel coordinates (or None: no face), and whether the face
             detector ran on this frame.
         """
-        import cv2
-
-        from scanrig.landmarks.detect import shape_plausibility
 
         self.frames += 1
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)

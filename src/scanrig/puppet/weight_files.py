@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scanrig.core.errors import InputError
+from ..core import InputError
 
 __all__ = ["WeightTrack", "read_weights"]
 

@@ -42,33 +42,10 @@ from pathlib import Path
 
 import numpy as np
 
-from scanrig.core.errors import InputError
-from scanrig.puppet.livelink import (
-    LIVE_LINK_NAMES,
-    LiveFrame,
-    LiveListener,
-    live_link_packet,
-    parse_json_message,
-    parse_live_link,
-)
-from scanrig.rig import canonical_name
-from scanrig.puppet.weight_files import WeightTrack, read_weights
+from ..core import InputError, write_bytes, write_text
+from ..rig import canonical_name
 
-__all__ = [
-    "LIVE_LINK_NAMES",
-    "LiveFrame",
-    "LiveListener",
-    "NameMap",
-    "Recorder",
-    "WeightTrack",
-    "add_weights_animation",
-    "live_link_packet",
-    "load_mapping",
-    "map_dict",
-    "parse_json_message",
-    "parse_live_link",
-    "read_weights",
-]
+__all__ = ["NameMap", "Recorder", "add_weights_animation", "load_mapping", "map_dict"]
 
 
 # --------------------------------------------------------------------------------------
@@ -224,7 +201,6 @@ class Recorder:
         return np.stack(self.rows) if self.rows else np.zeros((0, len(self.names)), np.float32)
 
     def write_csv(self, path: str | Path) -> None:
-        from scanrig.core.fileio import write_text
 
         lines = [",".join(["frame", "time", *self.names])]
         for i, (t, row) in enumerate(zip(self.times, self.rows)):
@@ -233,7 +209,6 @@ class Recorder:
 
     def write(self, out: str | Path, rig_glb: bytes) -> tuple[Path, Path]:
         """Write ``OUT.csv`` and ``OUT.glb`` (``out`` with or without a suffix)."""
-        from scanrig.core.fileio import write_bytes
 
         out = Path(out)
         if out.suffix.lower() in (".glb", ".csv"):
@@ -272,7 +247,7 @@ def add_weights_animation(glb: bytes, times, weights, *, names: list[str] | None
         AnimationChannelTarget,
         AnimationSampler,
         BufferView,
-    )
+    )  # heavy: pygltflib, only when writing glTF
 
     g = GLTF2.load_from_bytes(glb)
     node_idx = mesh_idx = None

@@ -11,14 +11,26 @@ A raw-frame sensor (``synth/sensor.py``) can build on :func:`pose_subject`,
 :func:`surface_color` and :func:`random_pose`.
 """
 
-from scanrig.synth.scanner import (MM_PER_UNIT, SENSORS, SensorModel, SynthScan, get_sensor, pose_subject, random_pose,
-                      rotation_matrix, scan_expression, scan_subject, surface_color)
-from scanrig.synth.subject import CORE_EXPRESSIONS, Subject, resolve_expression_name, vertex_normals
-from scanrig.synth.writer import SynthResult, get_subject, synthesize, write_scan, write_subject
+from .scanner import (
+    MM_PER_UNIT,
+    SENSORS,
+    SensorModel,
+    SynthScan,
+    get_sensor,
+    pose_subject,
+    random_pose,
+    rotation_matrix,
+    scan_expression,
+    scan_subject,
+    surface_color,
+)
+from .subject import CORE_EXPRESSIONS, Subject, resolve_expression_name
+from .writer import SynthResult, get_subject, synthesize, write_scan, write_subject
+from .sensor import write_session
 
 __all__ = [
     "CORE_EXPRESSIONS", "MM_PER_UNIT", "SENSORS", "SensorModel", "Subject", "SynthResult", "SynthScan",
     "get_sensor", "get_subject", "pose_subject", "random_pose", "resolve_expression_name", "rotation_matrix",
-    "scan_expression", "scan_subject", "surface_color", "synthesize", "vertex_normals", "write_scan",
-    "write_subject",
+    "scan_expression", "scan_subject", "surface_color", "synthesize", "write_scan",
+    "write_session", "write_subject",
 ]

@@ -21,9 +21,13 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
+from scipy.spatial import Delaunay
 
-from scanrig.core.raster import interpolate, rasterize
+from ..core import interpolate, rasterize
+from ..landmarks import predictor_model_path
+from ..scans import sample_texture, uv_to_pixels
 
 #: Canonical height (mm) of the eye line, and interpupillary distance (mm) used
 #: to scale the photo (adult female mean is ~62 mm).
@@ -37,7 +41,7 @@ IPD_MM = 62.0
 def astronaut() -> np.ndarray:
     """The astronaut portrait (Eileen Collins, NASA, public domain) as RGB
     float32 in [0, 1], shape (512, 512, 3)."""
-    import skimage.data
+    import skimage.data  # heavy: scikit-image, only for the built-in albedo
 
     img = skimage.data.astronaut().astype(np.float32) / 255.0
     img.flags.writeable = False
@@ -46,9 +50,7 @@ def astronaut() -> np.ndarray:
 
 @functools.lru_cache(maxsize=1)
 def _dlib_models():
-    import dlib
-
-    from scanrig.landmarks.detectors import predictor_model_path
+    import dlib  # heavy: dlib loads its models on first use
 
     return dlib.get_frontal_face_detector(), dlib.shape_predictor(str(predictor_model_path()))
 
@@ -105,7 +107,6 @@ def piecewise_affine_map(src_pts: np.ndarray, dst_pts: np.ndarray, triangles: np
 def nearest_fill(image: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Copy into every invalid pixel the value of the nearest valid one (fast
     texture padding against bilinear bleeding across chart borders)."""
-    import cv2
 
     if valid.all() or not valid.any():
         return image
@@ -124,7 +125,6 @@ def nearest_fill(image: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
 def warp_image(image: np.ndarray, map_xy: np.ndarray) -> np.ndarray:
     """``image`` resampled at ``map_xy`` (H, W, 2) source pixel coordinates (bilinear)."""
-    import cv2
 
     return cv2.remap(np.ascontiguousarray(image, dtype=np.float32), np.ascontiguousarray(map_xy[..., 0]),
                      np.ascontiguousarray(map_xy[..., 1]), interpolation=cv2.INTER_LINEAR,
@@ -151,7 +151,6 @@ def push_pull_fill(image: np.ndarray, weight: np.ndarray, *, gain: float = 4.0) 
     pulled back up, each level keeping its own colour where it has weight and
     taking the coarser level's elsewhere.  ``weight`` (H, W) in [0, 1].
     """
-    import cv2
 
     img = np.asarray(image, dtype=np.float32)
     squeeze = img.ndim == 2
@@ -217,7 +216,6 @@ class FrontalPhoto:
     def face_mask(self, *, forehead_mm: float = 34.0, feather_mm: float = 4.0) -> np.ndarray:
         """(H, W) float32 in [0, 1]: where the photo shows the face (jaw
         contour, up over the forehead to the fringe), feathered."""
-        import cv2
 
         lm = self.landmarks
         up = forehead_mm / self.mm_per_px
@@ -290,7 +288,6 @@ def neutral_photo() -> FrontalPhoto:
     anchors = _anchors(mid, face_r, w, h)
     src_all = np.concatenate([lm, anchors])
     dst_all = np.concatenate([dst, (anchors - mid) @ rot.T + mid])
-    from scipy.spatial import Delaunay
 
     tris = Delaunay(src_all).simplices  # well conditioned on the open-mouth photo
     map_xy, covered = piecewise_affine_map(src_all, dst_all, tris, w, h)
@@ -305,7 +302,6 @@ def neutral_photo() -> FrontalPhoto:
 def _close_lips(img: np.ndarray, lm: np.ndarray) -> np.ndarray:
     """Recolour what is left of the teeth inside the (closed) lips with lip
     colour and draw a soft lip line, so the neutral shows closed lips."""
-    import cv2
 
     h, w = img.shape[:2]
     poly = np.rint(lm[48:60] * 8).astype(np.int32)
@@ -360,7 +356,6 @@ def align_photo(photo: FrontalPhoto, landmarks_mm: np.ndarray) -> FrontalPhoto:
     h, w = photo.image.shape[:2]
     mid = dst[36:48].mean(0)
     anchors = _anchors(mid, 1.6 * float(np.linalg.norm(dst[8] - dst[27])), w, h)
-    from scipy.spatial import Delaunay
 
     orig = np.asarray(astronaut_landmarks(), np.float64)
     src_all = np.concatenate([src, anchors])
@@ -378,7 +373,6 @@ def align_photo(photo: FrontalPhoto, landmarks_mm: np.ndarray) -> FrontalPhoto:
 def _value_noise(shape: tuple[int, int], rng: np.random.Generator, scales: tuple[float, ...],
                  amps: tuple[float, ...], aniso: float = 1.0) -> np.ndarray:
     """Sum of Gaussian-filtered white noise fields (unit variance each, times amp)."""
-    import cv2
 
     out = np.zeros(shape, np.float32)
     for s, a in zip(scales, amps):
@@ -429,8 +423,6 @@ def bake_albedo(texel_pos: np.ndarray, texel_nrm: np.ndarray, texel_valid: np.nd
     (H, W, 3) float32 in [0, 1]; invalid texels are filled by push-pull so
     bilinear lookups near chart borders do not bleed.
     """
-    from scanrig.scans import sample_texture
-    import cv2
 
     h, w = texel_valid.shape
     pos = texel_pos[texel_valid].astype(np.float64)
@@ -491,7 +483,6 @@ def rasterize_uv(uv: np.ndarray, faces: np.ndarray, size: tuple[int, int], attri
                  face_mask: np.ndarray | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
     """Rasterise a mesh in its UV layout (OBJ convention) at ``size`` = (W, H);
     returns the covered mask and each per-vertex attribute interpolated per texel."""
-    from scanrig.scans import uv_to_pixels
 
     w, h = size
     xy = uv_to_pixels(uv, w, h)

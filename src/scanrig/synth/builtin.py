@@ -43,8 +43,10 @@ import time
 import numpy as np
 from scipy.interpolate import PchipInterpolator
 
-from scanrig.synth import albedo as alb
-from scanrig.synth.subject import Subject, freeze, vertex_normals
+from ..core import vertex_normals
+from ..scans import sample_texture
+from . import albedo as alb
+from .subject import Subject, freeze
 
 EYE = alb.EYE_LEVEL_MM
 
@@ -636,7 +638,6 @@ def _is_eyeball(faces, ctx):
 
 def _paint_patches(tex: np.ndarray, photo, eye_box) -> None:
     """Eye patch (photo eyes), mouth interior and socket gradients in the bottom strip."""
-    from scanrig.scans import sample_texture
 
     S = tex.shape[0]
     h = S // 8

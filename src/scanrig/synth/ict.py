@@ -27,13 +27,14 @@ from __future__ import annotations
 
 import functools
 import os
+import time
 from pathlib import Path
 
 import numpy as np
 
-from scanrig.core.errors import InputError
-from scanrig.synth import albedo as alb
-from scanrig.synth.subject import Subject, freeze, vertex_normals
+from ..core import InputError, vertex_normals
+from . import albedo as alb
+from .subject import Subject, freeze
 
 NPZ_NAME = "ict_facekit.npz"
 _DROP_MATERIALS = {"M_LacrimalFluid", "M_EyeBlend", "M_EyeOcclusion", "M_EyeLashes"}
@@ -107,7 +108,6 @@ def load_ict(ict_dir: str | Path | None = None, *, identity_seed: int | None = 0
     InputError
         When ``ict_facekit.npz`` is missing or unreadable (names the path).
     """
-    import time
 
     t0 = time.perf_counter()
     path = ict_npz_path(ict_dir)

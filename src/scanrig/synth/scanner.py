@@ -34,11 +34,14 @@ import zlib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
+from scipy import ndimage
 
-from scanrig.core.raster import rasterize
-from scanrig.synth import albedo as alb
-from scanrig.synth.subject import Subject, vertex_normals
+from ..core import rasterize, vertex_normals
+from ..scans import Scan, sample_texture, uv_to_pixels
+from . import albedo as alb
+from .subject import Subject
 
 #: Millimetres per scan unit.
 MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
@@ -149,7 +152,6 @@ def surface_color(subject: Subject, triangle: np.ndarray, bary: np.ndarray, *, n
     a Lambert shading of the (posed, world-frame) unit ``normals`` when
     ``lighting``.  The colour function shared by the fused scanner and a
     frame-based sensor."""
-    from scanrig.scans import sample_texture, uv_to_pixels
 
     tri = np.asarray(subject.faces)[np.asarray(triangle)]
     b = np.asarray(bary, dtype=np.float64)
@@ -194,7 +196,6 @@ class SynthScan:
 
     def to_scan(self, path: str | Path | None = None):
         """As a :class:`scanrig.scans.Scan` (what ``load_scan`` would return for its OBJ)."""
-        from scanrig.scans import Scan
 
         return Scan(name=self.name, path=Path(path) if path else Path(f"{self.name}.obj"),
                     vertices=np.asarray(self.vertices, np.float64), faces=np.asarray(self.faces, np.int64),
@@ -212,7 +213,6 @@ def scan_rng(seed: int, subject_name: str, expression: str) -> np.random.Generat
 
 
 def _smooth_noise(rng, shape, sigma_px):
-    import cv2
 
     n = rng.standard_normal(shape).astype(np.float32)
     if sigma_px > 0.3:
@@ -224,7 +224,6 @@ def _smooth_noise(rng, shape, sigma_px):
 def scan_expression(subject: Subject, expression: str, *, sensor: str | SensorModel = "structure", seed: int = 0,
                     unit: str = "mm", lighting: bool = False, noise: bool = True) -> SynthScan:
     """Fused textured scan of one expression (see the module docstring)."""
-    import cv2
 
     timings = {}
     t0 = time.perf_counter()
@@ -331,7 +330,6 @@ def scan_expression(subject: Subject, expression: str, *, sensor: str | SensorMo
     cell_ok = np.zeros((H, W), bool)
     cell_ok[rows[~drop], cols[~drop]] = True
     if noisy:
-        from scipy import ndimage
 
         lab, nlab = ndimage.label(cell_ok)
         if nlab > 1:

@@ -42,16 +42,28 @@ The background is a textured wall 1.1 m behind the face.
 
 from __future__ import annotations
 
+import io
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from scanrig.core.fileio import write_bytes, write_png, write_text
-from scanrig.core.raster import rasterize
-from scanrig.synth.subject import Subject, vertex_normals
+from ..core import (
+    MOUTH_CORNERS,
+    OUTER_EYE_CORNERS,
+    rasterize,
+    read_image,
+    vertex_normals,
+    write_bytes,
+    write_png,
+    write_text,
+)
+from ..scans import sample_texture, uv_to_pixels
+from .subject import Subject
+from .writer import get_subject
 
 #: Frames per second of the virtual recording.
 FPS = 30.0
@@ -144,7 +156,6 @@ class FramesTruth:
 def sample_image(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Bilinear lookup of an (H, W, C) or (H, W) image at pixel coordinates ``xy`` (N, 2),
     border clamped: :func:`scanrig.scans.sample_texture` for a flat list of points."""
-    from scanrig.scans import sample_texture
 
     xy = np.asarray(xy, dtype=np.float32).reshape(-1, 2)
     image = np.asarray(image, dtype=np.float32)
@@ -226,7 +237,6 @@ def head_trajectory(n_frames: int, *, face_center: np.ndarray, pivot: np.ndarray
 
 def _wall_texture(rng: np.random.Generator, size: int = 512) -> np.ndarray:
     """A pale, mottled wall with a few darker shapes (posters, a door frame)."""
-    import cv2
 
     tint = rng.uniform(0.55, 0.8, 3).astype(np.float32)
     base = cv2.resize(rng.uniform(-1, 1, (size // 32, size // 32)).astype(np.float32), (size, size),
@@ -287,7 +297,6 @@ def render_view(vertices_cam: np.ndarray, faces: np.ndarray, uv_px: np.ndarray, 
 def distortion_field(sensor: SensorModel, rng: np.random.Generator) -> np.ndarray:
     """(H, W) float32 fixed-pattern depth error (mm at ``sigma_at_m``): smooth over the image (a few
     bumps across it), RMS ``systematic_mm``, the same in every frame of a recording."""
-    import cv2
 
     base = rng.standard_normal((4, 5)).astype(np.float32)
     f = cv2.resize(base, (sensor.width, sensor.height), interpolation=cv2.INTER_CUBIC)
@@ -301,7 +310,6 @@ def degrade(color: np.ndarray, depth_mm: np.ndarray, cos: np.ndarray, head: np.n
 
     ``distortion`` (:func:`distortion_field`) is added scaled by (z / sigma_at_m)^2.
     """
-    import cv2
 
     h, w = depth_mm.shape
     d = depth_mm.astype(np.float32)
@@ -355,7 +363,6 @@ def degrade(color: np.ndarray, depth_mm: np.ndarray, cos: np.ndarray, head: np.n
 
 
 def _png(image: np.ndarray) -> bytes:
-    import cv2
 
     if image.ndim == 3:
         image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
@@ -382,8 +389,8 @@ def render_mesh_frames(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, 
     faces = np.asarray(faces, dtype=np.int64)
     albedo = np.asarray(albedo, dtype=np.float32)
     lm = np.asarray(landmarks, dtype=np.float64)
-    face_center = lm[[36, 45, 48, 54]].mean(0)
-    eyes = lm[[36, 45]].mean(0)
+    face_center = lm[list(OUTER_EYE_CORNERS + MOUTH_CORNERS)].mean(0)
+    eyes = lm[list(OUTER_EYE_CORNERS)].mean(0)
     pivot = eyes + np.array([0.0, -105.0, -85.0])
     poses, wrong = head_trajectory(n_frames, face_center=face_center, pivot=pivot,
                                    distance_mm=sensor.distance_m * 1000.0, yaw_deg=yaw_deg, pitch_deg=pitch_deg,
@@ -392,7 +399,6 @@ def render_mesh_frames(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, 
     wall = wall_view(sensor, sensor.distance_m * 1000.0 + 1100.0, _wall_texture(rng))
     distortion = distortion_field(sensor, rng) if sensor.systematic_mm > 0 else None
     normals = vertex_normals(vertices, faces)
-    from scanrig.scans import uv_to_pixels
 
     uv_px = uv_to_pixels(uv, albedo.shape[1], albedo.shape[0])
     names = [f"{i:06d}.png" for i in range(n_frames)]
@@ -449,7 +455,6 @@ def render_frames(subject: Subject, expression: str, out_frames_dir: str | Path,
 
 
 def _write_truth(out: Path, truth: FramesTruth, info: dict) -> None:
-    import io
 
     doc = {
         "what": "ground truth of a virtual RGB-D recording (scanrig.synth.sensor)",
@@ -471,7 +476,6 @@ def _write_truth(out: Path, truth: FramesTruth, info: dict) -> None:
 
 def load_truth(frames_dir: str | Path) -> FramesTruth:
     """Read the ground truth written beside a virtual recording."""
-    from scanrig.core.fileio import read_image
 
     frames_dir = Path(frames_dir)
     doc = json.loads((frames_dir / "groundtruth.json").read_text())
@@ -520,6 +524,5 @@ def write_session(out_dir: str | Path, subject: Subject | str = "builtin", expre
 
 
 def _load_subject(name: str, *, seed: int, ict_dir) -> Subject:
-    from scanrig.synth.writer import get_subject
 
     return get_subject(name, ict_dir=ict_dir)

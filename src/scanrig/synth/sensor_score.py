@@ -10,10 +10,11 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from scanrig.core.raster import rasterize
-from scanrig.synth.sensor import FramesTruth, sample_image
-from scanrig.synth.subject import vertex_normals
+from ..core import interpolate, rasterize, vertex_normals
+from ..scans import uv_to_pixels
+from .sensor import FramesTruth, sample_image
 
 
 def surface_error(points_cam: np.ndarray, truth: FramesTruth, frame: int, *, max_mm: float = 10.0) -> dict:
@@ -40,7 +41,6 @@ def surface_error(points_cam: np.ndarray, truth: FramesTruth, frame: int, *, max
     the best rigid motion of the scan (its shape error alone, without the
     error of where it sits in the camera frame).
     """
-    from scipy.spatial import cKDTree
 
     pose = truth.poses[frame]
     p = (np.asarray(points_cam, dtype=np.float64) - pose[:3, 3]) @ pose[:3, :3]  # to the subject frame
@@ -79,7 +79,6 @@ def _signed(p, v, nrm, idx_v, tree, face_skin):
 
 
 def _distances(p, v, nrm, idx_v, tree, face_skin, max_mm) -> dict:
-    from scipy.spatial import cKDTree
 
     _, nn = tree.query(p, k=4)
     cand = idx_v[nn]  # (N, 4)
@@ -126,8 +125,6 @@ def albedo_in_layout(truth: FramesTruth, frame: int, layout: Callable[[np.ndarra
     -------
     albedo (H, W, 3) float32 and the face-skin mask (H, W) bool of the texels covered.
     """
-    from scanrig.core.raster import interpolate
-    from scanrig.scans import uv_to_pixels
 
     w, h = size
     xy, depth = layout(truth.camera_points(frame))

@@ -15,15 +15,18 @@ from __future__ import annotations
 
 import json
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from scanrig.core.fileio import atomic_path, write_png, write_text
-from scanrig.scans import write_textured_obj
-from scanrig.synth.scanner import SynthScan, get_sensor, mm_per_unit, scan_expression
-from scanrig.synth.subject import Subject
+from ..core import atomic_path, write_png, write_text
+from ..scans import write_textured_obj
+from .builtin import builtin_subject
+from .ict import ict_npz_path, ict_subject
+from .scanner import SynthScan, get_sensor, mm_per_unit, scan_expression
+from .subject import Subject
 
 
 @dataclass
@@ -46,11 +49,9 @@ def get_subject(subject: str | Subject = "builtin", *, ict_dir=None) -> Subject:
     if isinstance(subject, Subject):
         return subject
     if subject == "builtin":
-        from scanrig.synth.builtin import builtin_subject
 
         return builtin_subject()
     if subject == "ict":
-        from scanrig.synth.ict import ict_npz_path, ict_subject
 
         return ict_subject(str(ict_npz_path(ict_dir).parent))
     raise ValueError(f"unknown subject {subject!r}; choose 'builtin' or 'ict'")
@@ -59,7 +60,6 @@ def get_subject(subject: str | Subject = "builtin", *, ict_dir=None) -> Subject:
 def _save_npz(path: Path, *, compress: bool = False, **arrays) -> None:
     """Atomic ``.npz``; ``compress`` uses zlib level 1 (float64 ground truth hardly
     compresses, so scans' files are stored; ``np.load`` reads both)."""
-    import zipfile
 
     mode = dict(compression=zipfile.ZIP_DEFLATED, compresslevel=1) if compress else dict(
         compression=zipfile.ZIP_STORED)

@@ -7,7 +7,8 @@ on the GPU, sliders, live weights, WebXR).
 
 from __future__ import annotations
 
-from scanrig.viewer.server import RigSource, ViewerServer, find_three
+from .server import RigSource, ViewerServer, find_three
+import time
 
 __all__ = ["RigSource", "ViewerServer", "find_three", "view"]
 
@@ -35,7 +36,6 @@ def view(rig_dir, *, host: str = "127.0.0.1", port: int = 0, scans=None, open_br
     ViewerServer
         The (stopped, when ``block``) server.
     """
-    import time
     import webbrowser
 
     server = ViewerServer(rig_dir, host=host, port=port, scans_dir=scans).start()

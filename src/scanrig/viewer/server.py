@@ -47,8 +47,10 @@ from urllib.parse import unquote, urlsplit
 
 import numpy as np
 
-from scanrig.core.errors import InputError
-from scanrig.viewer import websocket
+from ..core import InputError, png_bytes
+from ..rig import Rig, face_view
+from ..scans import find_scans, load_scan
+from . import websocket
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 _THREE_FILES = re.compile(r"build/three\.(module|core)(\.min)?\.js|examples/jsm/(?:[A-Za-z0-9_\-]+/)*[A-Za-z0-9_\-.]+\.js")
@@ -96,7 +98,6 @@ class RigSource:
             self.glb = path / "rig.glb"
             if not self.glb.is_file():
                 raise InputError(self.glb, "not found: the rig folder has no rig.glb (rebuild it with `scanrig build`)")
-            from scanrig.rig import Rig
 
             self.rig = Rig.load(path, textures=False)
             self.title = path.resolve().name
@@ -107,7 +108,6 @@ class RigSource:
             raise InputError(path, "not a rig folder nor a .glb file")
         self.scans: dict[str, Path] = {}
         if scans_dir is not None:
-            from scanrig.scans import find_scans
 
             self.scans = find_scans(scans_dir)
         self._scan_cache: dict[str, tuple[bytes, bytes | None]] = {}
@@ -159,8 +159,6 @@ class RigSource:
             return self._scan_cache[name]
 
     def _make_scan(self, name: str) -> tuple[bytes, bytes | None]:
-        from scanrig.export.exporters import png_bytes
-        from scanrig.scans import load_scan
 
         scan = load_scan(self.scans[name], name=name)
         verts = np.asarray(scan.vertices, np.float64)
@@ -191,35 +189,6 @@ class RigSource:
         blob = struct.pack("<I", len(head)) + head + b"".join(parts)
         png = png_bytes(scan.texture) if header["hasUV"] else None
         return blob, png
-
-
-def face_view(rig) -> dict:
-    """How to look at the face, in glb coordinates (metres): ``target`` (centre), ``right``
-    (the subject's right-to-left eye direction, i.e. screen right), ``up`` and ``forward``
-    (out of the face, towards the viewer), ``radius``.  From the landmark vertices when the
-    rig has them, else the file's axes (+y up, +z forward)."""
-    scale = rig.mm_per_unit / 1000.0
-    verts = np.asarray(rig.neutral, np.float64) * scale
-    lo, hi = verts.min(0), verts.max(0)
-    centre = 0.5 * (lo + hi)
-    radius = float(0.5 * np.linalg.norm(hi - lo))
-    right, up, fwd = np.eye(3)
-    lmv = rig.landmark_vertices
-    if lmv is not None and (lmv[36:48] >= 0).all() and (lmv[48:68] >= 0).sum() >= 4:
-        lm = verts[lmv.clip(0)]
-        er, el = lm[36:42].mean(0), lm[42:48].mean(0)
-        mouth = lm[48:68][lmv[48:68] >= 0].mean(0)
-        x = el - er
-        x /= np.linalg.norm(x)
-        y = 0.5 * (er + el) - mouth
-        y -= x * (x @ y)
-        if np.linalg.norm(y) > 1e-9:
-            y /= np.linalg.norm(y)
-            z = np.cross(x, y)
-            right, up, fwd = x, y, z
-            centre = 0.5 * (0.5 * (er + el) + mouth)
-    return {"target": centre.round(6).tolist(), "right": np.round(right, 6).tolist(),
-            "up": np.round(up, 6).tolist(), "forward": np.round(fwd, 6).tolist(), "radius": round(radius, 6)}
 
 
 class ViewerServer:

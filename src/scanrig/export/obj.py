@@ -1,0 +1,29 @@
+"""OBJ export: ``shapes/<name>.obj`` + ``.mtl`` and ``textures/<name>.png``.
+
+``shapes/<name>.obj`` + ``.mtl`` for ``"neutral"`` and every expression
+(identical vertex count, order and UVs; positions in rig units), each MTL
+naming ``../textures/<name>.png``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..rig import Rig
+from ..scans import write_textured_obj
+from .prepare import check_rig
+
+
+def write_shapes(out_dir: str | Path, rig: Rig) -> None:
+    """Write ``shapes/<name>.obj`` + ``.mtl`` and ``textures/<name>.png`` for the
+    neutral and every expression (identical vertex count and order, the
+    artist UVs, positions in rig units), each file atomically."""
+    check_rig(rig)
+    out_dir = Path(out_dir)
+    (out_dir / "shapes").mkdir(parents=True, exist_ok=True)
+    (out_dir / "textures").mkdir(parents=True, exist_ok=True)
+    items = [("neutral", rig.neutral, rig.neutral_texture)]
+    items += [(name, rig.shapes[i], rig.textures[i]) for i, name in enumerate(rig.names)]
+    for name, verts, texture in items:
+        write_textured_obj(out_dir / "shapes" / f"{name}.obj", verts, rig.faces, rig.uv, texture,
+                           texture_name=f"../textures/{name}.png")

@@ -1,0 +1,267 @@
+"""Puppeteering: weights files and live streams mapped by name, recordings (validated glTF +
+CSV, played in the viewer), and retargeting a video of the rig itself."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import socket
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from _synthrig import make_grid_rig, make_photo_rig
+from scanrig import puppet
+from scanrig.export import validate_glb
+from scanrig.puppet import box_qp, render_rig, run_puppet
+from scanrig.rig import Rig
+
+
+@pytest.fixture(scope="module")
+def grid_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("grid")
+    make_grid_rig(out, n=41, size=64, mask_size=64)
+    return out
+
+
+def test_box_qp_matches_a_reference_solver():
+    from scipy.optimize import lsq_linear
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        a = rng.normal(size=(40, 12))
+        b = rng.normal(size=40) * 3
+        ref = lsq_linear(a, b, bounds=(0, 1), method="bvls").x
+        got = box_qp(a.T @ a, a.T @ b)
+        np.testing.assert_allclose(got, ref, atol=1e-6)
+
+
+def test_weights_csv_mapped_by_name_and_recorded(grid_dir, tmp_path):
+    # a Live Link Face style CSV: Timecode, BlendShapeCount, capitalised ARKit names
+    src = tmp_path / "take.csv"
+    rows = ["Timecode,BlendShapeCount,EyeBlinkLeft,MouthSmileLeft,MouthSmileRight,JawOpen,HeadYaw"]
+    for i in range(30):
+        rows.append(f"00:00:01:{i:02d}.000,61,{i / 29:.4f},0.2,0.6,{1 - i / 29:.4f},0.1")
+    src.write_text("\n".join(rows) + "\n")
+    mapping = tmp_path / "map.json"
+    mapping.write_text(json.dumps({"HeadYaw": None}))
+    res = run_puppet(grid_dir, weights=src, record=tmp_path / "out", mapping=mapping)
+    rig_names = json.loads((grid_dir / "rig.json").read_text())["expressions"]
+    assert res.frames == 30
+    with open(tmp_path / "out.csv") as f:
+        table = list(csv.reader(f))
+    assert table[0] == ["frame", "time", *rig_names]
+    assert len(table) == 31
+    got = np.array([[float(x) for x in r[2:]] for r in table[1:]])
+    assert got.min() >= 0 and got.max() <= 1
+    col = {n: i for i, n in enumerate(rig_names)}
+    np.testing.assert_allclose(got[:, col["eyeBlink_L"]], np.arange(30) / 29, atol=1e-4)
+    np.testing.assert_allclose(got[:, col["jawOpen"]], 1 - np.arange(30) / 29, atol=1e-4)
+    # the rig has one unsplit mouthSmile: it gets the mean of the two sides
+    np.testing.assert_allclose(got[:, col["mouthSmile"]], 0.4, atol=1e-4)
+    times = np.array([float(r[1]) for r in table[1:]])
+    np.testing.assert_allclose(np.diff(times), 1 / 60, atol=1e-6)  # Live Link timecode frames at 60 fps
+    report = validate_glb(tmp_path / "out.glb")
+    assert report["issues"]["numErrors"] == 0, report["issues"]["messages"][:5]
+    from pygltflib import GLTF2
+
+    g = GLTF2().load(str(tmp_path / "out.glb"))
+    assert len(g.animations) == 1 and g.animations[0].channels[0].target.path == "weights"
+    assert g.accessors[g.animations[0].samplers[0].output].count == 30 * len(rig_names)
+
+
+def test_weights_json_and_mapping_file(grid_dir, tmp_path):
+    src = tmp_path / "w.json"
+    src.write_text(json.dumps({"fps": 10, "frames": [{"weights": {"smile": 0.5, "blink": 1.0}},
+                                                      {"weights": {"smile": 1.0}}]}))
+    m = tmp_path / "map.csv"
+    m.write_text("source,target,scale\nsmile,mouthSmile,1\nblink,eyeBlink_L,0.5\n")
+    res = run_puppet(grid_dir, weights=src, mapping=m)
+    names = res.names
+    np.testing.assert_allclose(res.times, [0, 0.1])
+    assert res.weights[0, names.index("mouthSmile")] == pytest.approx(0.5)
+    assert res.weights[0, names.index("eyeBlink_L")] == pytest.approx(0.5)
+    assert res.weights[1, names.index("eyeBlink_L")] == 0
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"smile": "noSuchExpression"}))
+    with pytest.raises(Exception, match="noSuchExpression"):
+        run_puppet(grid_dir, weights=src, mapping=bad)
+
+
+def test_unsplit_source_drives_both_halves():
+    nm = puppet.NameMap(["mouthSmile", "eyeBlinkLeft", "TongueOut"], ["mouthSmile_L", "mouthSmile_R", "eyeBlink_L"])
+    np.testing.assert_allclose(nm.apply([0.7, 0.2, 1.0]), [0.7, 0.7, 0.2])
+    assert nm.unused == ["TongueOut"]
+
+
+def test_live_link_packets_round_trip():
+    pkt = puppet.live_link_packet({"JawOpen": 0.25, "EyeBlinkRight": 0.75}, frame=120, fps=60)
+    subject, seconds, values = puppet.parse_live_link(pkt)
+    assert subject == "scanrig" and seconds == pytest.approx(2.0)
+    assert values["JawOpen"] == pytest.approx(0.25) and values["EyeBlinkRight"] == pytest.approx(0.75)
+    assert len(values) == 61
+    assert puppet.parse_live_link(b"{not a packet}") is None
+    assert puppet.parse_live_link(pkt[:-3]) is None
+
+
+def test_live_stream_udp_and_websocket(grid_dir, tmp_path):
+    from scanrig.viewer import websocket as ws
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    result = {}
+
+    def run():
+        result["res"] = run_puppet(grid_dir, listen=port, max_frames=4, record=tmp_path / "live", duration=20)
+
+    th = threading.Thread(target=run)
+    th.start()
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    deadline = time.time() + 10
+    client = None
+    while client is None and time.time() < deadline:
+        try:
+            client = ws.connect(f"ws://127.0.0.1:{port}/")
+        except OSError:
+            time.sleep(0.1)
+    assert client is not None, "the WebSocket side of --listen did not come up"
+    sender.sendto(puppet.live_link_packet({"JawOpen": 0.5}), ("127.0.0.1", port))
+    time.sleep(0.2)
+    sender.sendto(json.dumps({"weights": {"eyeBlink_L": 0.3}}).encode(), ("127.0.0.1", port))
+    time.sleep(0.2)
+    client.send_text(json.dumps({"type": "weights", "weights": {"mouthSmile": 0.9}}))
+    time.sleep(0.2)
+    client.send_text(json.dumps({"leaky": 1.0}))
+    th.join(timeout=30)
+    client.close()
+    sender.close()
+    res = result["res"]
+    n = res.names
+    assert res.frames == 4
+    assert res.weights[0, n.index("jawOpen")] == pytest.approx(0.5)
+    assert res.weights[1, n.index("eyeBlink_L")] == pytest.approx(0.3)
+    assert res.weights[2, n.index("mouthSmile")] == pytest.approx(0.9)
+    assert res.weights[3, n.index("leaky")] == pytest.approx(1.0)
+    assert (tmp_path / "live.csv").is_file() and (tmp_path / "live.glb").is_file()
+
+
+def test_recording_plays_in_the_viewer(grid_dir, tmp_path):
+    from _browser import launch, open_viewer, sync_playwright
+    from scanrig.viewer import ViewerServer
+
+    src = tmp_path / "w.json"
+    frames = [{"time": i / 10, "weights": {"jawOpen": i / 10}} for i in range(11)]
+    src.write_text(json.dumps({"frames": frames}))
+    run_puppet(grid_dir, weights=src, record=tmp_path / "rec")
+    with ViewerServer(tmp_path / "rec.glb") as srv, sync_playwright() as p:
+        browser = launch(p)
+        page, log = open_viewer(browser, srv.url)
+        info = page.evaluate("({anim: window.scanrig.hasAnimation, d: window.scanrig.clipDuration, n: window.scanrig.names})")
+        assert info["anim"] and info["d"] == pytest.approx(1.0, abs=1e-3)
+        k = info["n"].index("jawOpen")
+        page.evaluate("window.scanrig.seek(0.55)")
+        assert page.evaluate("window.scanrig.getWeights()")[k] == pytest.approx(0.55, abs=0.01)
+        assert log.errors == []
+        browser.close()
+
+
+@pytest.fixture(scope="module")
+def photo_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("photo")
+    make_photo_rig(out, n=90, size=384, mask_size=128)
+    return out
+
+
+def _virtual_take(rig: Rig, n: int, fps: float, seed: int = 1):
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / fps
+    w = np.zeros((n, len(rig.names)))
+    for k in range(len(rig.names)):
+        for _ in range(2):
+            c, width, amp = rng.uniform(0, n / fps), rng.uniform(0.5, 1.2), rng.uniform(0.5, 1.0)
+            w[:, k] += amp * 0.5 * (1 + np.cos(np.clip((t - c) / width, -1, 1) * np.pi)) * (np.abs(t - c) < width)
+    w = np.clip(w, 0, 1)
+    frames = []
+    for i in range(n):
+        frames.append(render_rig(rig, w[i], face_width=0.35, yaw=10 * np.sin(2 * np.pi * 0.25 * t[i]),
+                                 pitch=5 * np.sin(2 * np.pi * 0.17 * t[i] + 1), roll=3 * np.sin(2 * np.pi * 0.13 * t[i])))
+    return w, frames
+
+
+def _write_video(path, frames, fps):
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (640, 480))
+    for f in frames:
+        out.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    out.release()
+    return path
+
+
+def test_retargeting_a_video_of_the_rig_itself(photo_dir, tmp_path):
+    rig = Rig.load(photo_dir)
+    fps = 30.0
+    truth, frames = _virtual_take(rig, 60, fps)
+    video = _write_video(tmp_path / "take.mp4", frames, fps)
+    res = run_puppet(photo_dir, video=video)
+    assert res.frames == 60 and res.frames_without_face == 0
+    assert res.detections <= 3  # tracked, not detected, frame to frame
+    assert "cheekPuff" not in res.observable  # moves the cheeks out of the face plane only
+    obs = [rig.names.index(n) for n in res.observable]
+    err = np.abs(res.weights[:, obs] - truth[:, obs])
+    print(f"retargeting MAE {err.mean():.3f} over {res.observable}, {res.fps:.0f} frames/s")
+    assert err.mean() < 0.1  # the issue's target (the 300-frame benchmark: 0.05)
+    assert err.mean(axis=0).max() < 0.2  # no expression left behind
+    corr = [np.corrcoef(res.weights[:, k], truth[:, k])[0, 1] for k in obs]
+    assert min(corr) > 0.8
+    # the flow refinement is what gets there: landmarks alone follow blinks and puckers part-way
+    alone = run_puppet(photo_dir, video=video, dense=False)
+    err_alone = np.abs(alone.weights[:, obs] - truth[:, obs]).mean()
+    assert err.mean() < 0.8 * err_alone
+
+
+def _landmarks_as_rendered(rig: Rig, weights, *, yaw, pitch, roll, face_width=0.35, size=(640, 480)):
+    """Pixel positions of the rig's landmark vertices in :func:`render_rig`'s orthographic image."""
+    from scanrig.puppet import face_axes, head_rotation
+
+    centre, right, up, fwd = face_axes(rig)
+    rot = head_rotation(yaw, pitch, roll)
+    lmv = rig.landmark_vertices
+    iod = float(np.linalg.norm(rig.neutral[lmv[42:48]].mean(0) - rig.neutral[lmv[36:42]].mean(0)))
+    cam = (rig.evaluate(weights)[lmv] - centre) @ (rot @ np.stack([right, -up, -fwd])).T
+    f = face_width * size[0] / (2.5 * iod)
+    return f * cam[:, :2] + [0.5 * size[0] - 0.5, 0.5 * size[1] - 0.5]
+
+
+def test_dense_refinement_recovers_a_known_pose_and_expression(photo_dir):
+    """Render the rig with known weights and head pose, start the solve away from them, and let
+    the flow refinement alone bring it back (the landmarks' weight is ~0)."""
+    from scanrig.puppet import DenseRefiner, PoseExpressionSolver
+
+    rig = Rig.load(photo_dir)
+    truth = np.zeros(len(rig.names))
+    for name, w in (("jawOpen", 0.6), ("eyeBlink_L", 0.8), ("mouthSmile_R", 0.5), ("browInnerUp", 0.4)):
+        truth[rig.names.index(name)] = w
+    pose_deg = dict(yaw=6.0, pitch=-3.0, roll=2.0)
+    gray = cv2.cvtColor(render_rig(rig, truth, face_width=0.35, distance_iod=1e4, **pose_deg), cv2.COLOR_RGB2GRAY)
+    exact = _landmarks_as_rendered(rig, truth, **pose_deg)
+    reference = PoseExpressionSolver(rig, smoothing=0.0, damping=0.0, perspective=False)
+    for _ in range(3):
+        reference.solve(exact)  # exact landmarks of an uncalibrated rig: the true pose
+    solver = PoseExpressionSolver(rig, smoothing=0.0, damping=0.0, perspective=False,
+                                  landmark_weights=np.full(68, 1e-9))
+    obs = np.flatnonzero(solver.observable)
+    solver.pose = dataclasses.replace(reference.pose, translation=reference.pose.translation + [4.0, -3.0])
+    # 5 px off, no expression
+    start = np.abs(solver.w_obs - truth[obs]).max()
+    refiner = DenseRefiner(rig, solver)
+    for _ in range(6):
+        refiner.refine(gray, exact)
+        solver.w_prev = solver.w_obs.copy()
+    assert refiner.last_points > 500
+    assert start >= 0.8 and np.abs(solver.w_obs - truth[obs]).max() < 0.1
+    offset = solver.pose.project(reference.L0) - reference.pose.project(reference.L0)
+    assert np.sqrt((offset ** 2).sum(1).mean()) < 1.0  # px
