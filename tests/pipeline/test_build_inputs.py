@@ -1,11 +1,14 @@
 """`scanrig build` refuses bad inputs with a clear error and writes nothing."""
 
+import json
+
 import numpy as np
 import pytest
+import trimesh
 from typer.testing import CliRunner
 
 from scanrig.cli import app
-from scanrig.core import InputError
+from scanrig.core import InputError, StageError
 from scanrig.pipeline import build
 from scanrig.scans import write_textured_obj
 
@@ -67,8 +70,6 @@ def test_cli_prints_one_line_error_and_exits_2(tmp_path):
 
 
 def test_scan_without_a_face_says_how_to_give_landmarks_and_writes_nothing(tmp_path):
-    import trimesh
-
     scans = tmp_path / "scans"
     scans.mkdir()
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=90.0)
@@ -78,8 +79,6 @@ def test_scan_without_a_face_says_how_to_give_landmarks_and_writes_nothing(tmp_p
     tex = np.repeat(checker[..., None], 3, axis=2).astype(np.float32)
     write_textured_obj(scans / "neutral.obj", v, np.asarray(sphere.faces), uv, tex)
     _scan(scans, "smile")
-    from scanrig.core import StageError
-
     with pytest.raises(StageError, match=r"no face found.*neutral\.landmarks\.json") as info:
         build(scans, tmp_path / "rig")
     assert info.value.path == scans / "neutral.obj"
@@ -94,4 +93,19 @@ def test_two_scans_with_one_name_are_refused(tmp_path):
     (scans / "smile.ply").write_bytes(b"ply\n")
     with pytest.raises(InputError, match="two scans are named 'smile'"):
         build(scans, tmp_path / "rig")
+    assert not (tmp_path / "rig").exists()
+
+
+@pytest.mark.parametrize("overrides, problem", [({"smile": ["eye_X"]}, r"unknown region\(s\) \['eye_X'\]"),
+                                                ({"frown": "all"}, "'frown': no such expression"),
+                                                ({"smile": []}, "unknown region")])
+def test_bad_mask_override_is_refused_before_anything_is_computed(tmp_path, overrides, problem):
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    _scan(scans, "neutral")
+    _scan(scans, "smile")
+    (scans / "masks.json").write_text(json.dumps(overrides))
+    with pytest.raises(InputError, match=problem) as info:
+        build(scans, tmp_path / "rig")  # these scans have no face: a late check would fail elsewhere
+    assert info.value.path.name == "masks.json"
     assert not (tmp_path / "rig").exists()

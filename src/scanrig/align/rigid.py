@@ -520,8 +520,9 @@ def align_to_neutral(vertices_mm: np.ndarray, faces: np.ndarray | None, landmark
 
     Notes
     -----
-    About 40-60 ms for two 100k-vertex scans on one core (the test suite's
-    timing test prints it), ~25-35 ms with a prepared ``reference``.
+    About 40-60 ms for two 100k-vertex scans on one core, ~25-35 ms with a
+    prepared ``reference`` (``align_s`` in ``rig.json``'s per-expression
+    timings, reported by ``make bench``).
     """
     v_src = np.asarray(vertices_mm, dtype=np.float64)
     lm_src = np.asarray(landmarks_mm, dtype=np.float64).reshape(68, 3)

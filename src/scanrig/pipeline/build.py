@@ -129,6 +129,8 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
     edits = {name: _load_edits(path) for name, path in paths.items() if name != opts.neutral}
     overrides_path = scans_dir / "masks.json"
     overrides = masks.load_overrides(overrides_path) if overrides_path.is_file() else None
+    if overrides:
+        _check_overrides(overrides_path, overrides, [n for n in paths if n != opts.neutral])
     digests = {name: digest_files(scan_inputs(path)) for name, path in paths.items()}
     params = opts.key_params(artist_digest)
     cache = Cache(out_dir / ".cache", enabled=opts.use_cache)
@@ -193,6 +195,22 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
     rig.metadata["timings"]["total_s"] = round(time.perf_counter() - t_start, 3)
     report("done", total, total)
     return rig
+
+
+def _check_overrides(path: Path, overrides: dict, names: list[str]) -> None:
+    """Refuse a ``masks.json`` naming an unknown expression or region before anything is computed.
+
+    An expression may be named as scanned or as one half of its left/right split (``smile_L``).
+    """
+    known = set(names) | {f"{n}_{side}" for n in names for side in "LR"}
+    for name, wanted in overrides.items():
+        if name not in known:
+            raise InputError(path, f"mask override for {name!r}: no such expression (have: {', '.join(names)})")
+        regions = list(masks.REGIONS) if wanted == "all" or wanted == ["all"] else list(wanted)
+        bad = [r for r in regions if r not in masks.REGIONS]
+        if bad or not regions:
+            raise InputError(path, f"mask override for {name!r}: unknown region(s) {bad or regions} "
+                             f"(regions: {', '.join(masks.REGIONS)}, or 'all')")
 
 
 def _assemble(neutral: NeutralStage, results: list[ExpressionResult], opts: BuildOptions,
