@@ -38,13 +38,7 @@ def main() -> None:
 
     import numpy as np
 
-    from scanrig.capture import (
-        CaptureOptions,
-        LiveFusion,
-        capture,
-        capture_frames,
-        open_frames,
-    )
+    from scanrig.capture import CaptureOptions, LiveFusion, capture, capture_frames, open_frames
     from scanrig.landmarks import DlibDetector
     from scanrig.synth import builtin, sensor, sensor_score
 

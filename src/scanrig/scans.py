@@ -10,7 +10,7 @@ Convention
 UVs follow OBJ/glTF-agnostic "OBJ" convention: ``u`` to the right, ``v`` up,
 origin at the bottom-left of the texture image.  The pixel sampled for
 ``(u, v)`` is ``x = u * W - 0.5``, ``y = (1 - v) * H - 0.5`` (pixel centres at
-integers, see :mod:`scanrig.raster`).
+integers, see :mod:`scanrig.core.raster`).
 """
 
 from __future__ import annotations
@@ -19,10 +19,9 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from .core import InputError, atomic_path, interpolate, read_image, write_png
+from .core import InputError, atomic_path, interpolate, read_image, sample_texture, write_png
 
 #: File suffixes recognised as scans in a scans folder.
 SCAN_SUFFIXES = (".obj", ".ply", ".glb", ".gltf")
@@ -172,27 +171,6 @@ def uv_to_pixels(uv: np.ndarray, width: int, height: int) -> np.ndarray:
     """OBJ-convention UVs (N, 2) to texture pixel coordinates (N, 2) (x, y)."""
     uv = np.asarray(uv, dtype=np.float64)
     return np.stack([uv[:, 0] * width - 0.5, (1.0 - uv[:, 1]) * height - 0.5], axis=1)
-
-
-def sample_texture(texture: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Bilinearly sample an (H, W, C) image at pixel coordinates ``xy`` (..., 2).
-
-    Returns float32 of shape ``xy.shape[:-1] + (C,)``; coordinates outside the
-    image are clamped to its border.
-    """
-
-    xy = np.asarray(xy, dtype=np.float32)
-    points = xy.reshape(-1, 2)
-    # cv2.remap takes maps of at most 32767 columns: lay the points out in rows.
-    width = 4096
-    n = len(points)
-    padded = np.zeros((-(-n // width) * width, 2), np.float32)
-    padded[:n] = points
-    grid = padded.reshape(-1, width, 2)
-    out = cv2.remap(np.ascontiguousarray(texture, dtype=np.float32), grid[..., 0], grid[..., 1],
-                    interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    out = out.reshape(-1, texture.shape[2] if texture.ndim == 3 else 1)[:n]
-    return out.reshape(xy.shape[:-1] + (texture.shape[2],))
 
 
 def shade(scan: Scan, gbuffer) -> np.ndarray:

@@ -41,7 +41,6 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from .align import landmark_frame
@@ -55,7 +54,9 @@ from .core import (
     InputError,
     StageError,
     atomic_path,
+    lazy_kernels,
     rasterize,
+    sample_texture,
 )
 from .scans import Scan, uv_to_pixels
 
@@ -303,9 +304,7 @@ class FaceMaps:
         return tuple(self.valid.shape)
 
 
-_EXACT_KERNEL = None
-
-
+@lazy_kernels
 def _exact_kernel():
     """numba kernel: per covered pixel, intersect the pixel's ray with its triangle.
 
@@ -319,114 +318,106 @@ def _exact_kernel():
     15x faster than three ``raster.interpolate`` calls on a 1024x1024 map
     (its einsum and fancy indexing dominate otherwise).
     """
-    global _EXACT_KERNEL
-    if _EXACT_KERNEL is None:
-        import numba  # heavy: numba compiles on first use
+    import numba  # heavy: numba compiles on first use
 
-        @numba.njit(cache=True, nogil=True, error_model="numpy")
-        def kernel(face, bary, faces, vloc, vhead, vnorm, attr, sin_c, cos_c, h_r, pos, nrm, out):
-            height, width = face.shape
-            for row in range(height):
-                oy = h_r[row]
-                for col in range(width):
-                    fid = face[row, col]
-                    if fid < 0:
-                        continue
-                    i0, i1, i2 = faces[fid, 0], faces[fid, 1], faces[fid, 2]
-                    dx, dz = sin_c[col], cos_c[col]
-                    e1x = vloc[i1, 0] - vloc[i0, 0]
-                    e1y = vloc[i1, 1] - vloc[i0, 1]
-                    e1z = vloc[i1, 2] - vloc[i0, 2]
-                    e2x = vloc[i2, 0] - vloc[i0, 0]
-                    e2y = vloc[i2, 1] - vloc[i0, 1]
-                    e2z = vloc[i2, 2] - vloc[i0, 2]
-                    # Moller-Trumbore, ray origin (0, oy, 0), direction (dx, 0, dz)
-                    px = -dz * e2y
-                    py = dz * e2x - dx * e2z
-                    pz = dx * e2y
-                    det = e1x * px + e1y * py + e1z * pz
-                    scale = (abs(e1x) + abs(e1y) + abs(e1z)) * (abs(e2x) + abs(e2y) + abs(e2z))
-                    if abs(det) > 1e-12 * scale:
-                        inv = 1.0 / det
-                        tx = -vloc[i0, 0]
-                        ty = oy - vloc[i0, 1]
-                        tz = -vloc[i0, 2]
-                        u = (tx * px + ty * py + tz * pz) * inv
-                        qx = ty * e1z - tz * e1y
-                        qz = tx * e1y - ty * e1x
-                        v = (dx * qx + dz * qz) * inv  # the ray is horizontal (dy = 0): no q_y term
-                        w1, w2 = u, v
-                        w0 = 1.0 - u - v
-                    else:
-                        w0, w1, w2 = float(bary[row, col, 0]), float(bary[row, col, 1]), float(bary[row, col, 2])
-                    bary[row, col, 0] = w0
-                    bary[row, col, 1] = w1
-                    bary[row, col, 2] = w2
-                    for c in range(3):
-                        pos[row, col, c] = w0 * vhead[i0, c] + w1 * vhead[i1, c] + w2 * vhead[i2, c]
-                    nx = w0 * vnorm[i0, 0] + w1 * vnorm[i1, 0] + w2 * vnorm[i2, 0]
-                    ny = w0 * vnorm[i0, 1] + w1 * vnorm[i1, 1] + w2 * vnorm[i2, 1]
-                    nz = w0 * vnorm[i0, 2] + w1 * vnorm[i1, 2] + w2 * vnorm[i2, 2]
-                    for c in range(attr.shape[1]):
-                        out[row, col, c] = w0 * attr[i0, c] + w1 * attr[i1, c] + w2 * attr[i2, c]
-                    nn = math.sqrt(nx * nx + ny * ny + nz * nz)
-                    if nn > 0.0:
-                        nrm[row, col, 0] = nx / nn
-                        nrm[row, col, 1] = ny / nn
-                        nrm[row, col, 2] = nz / nn
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def kernel(face, bary, faces, vloc, vhead, vnorm, attr, sin_c, cos_c, h_r, pos, nrm, out):
+        height, width = face.shape
+        for row in range(height):
+            oy = h_r[row]
+            for col in range(width):
+                fid = face[row, col]
+                if fid < 0:
+                    continue
+                i0, i1, i2 = faces[fid, 0], faces[fid, 1], faces[fid, 2]
+                dx, dz = sin_c[col], cos_c[col]
+                e1x = vloc[i1, 0] - vloc[i0, 0]
+                e1y = vloc[i1, 1] - vloc[i0, 1]
+                e1z = vloc[i1, 2] - vloc[i0, 2]
+                e2x = vloc[i2, 0] - vloc[i0, 0]
+                e2y = vloc[i2, 1] - vloc[i0, 1]
+                e2z = vloc[i2, 2] - vloc[i0, 2]
+                # Moller-Trumbore, ray origin (0, oy, 0), direction (dx, 0, dz)
+                px = -dz * e2y
+                py = dz * e2x - dx * e2z
+                pz = dx * e2y
+                det = e1x * px + e1y * py + e1z * pz
+                scale = (abs(e1x) + abs(e1y) + abs(e1z)) * (abs(e2x) + abs(e2y) + abs(e2z))
+                if abs(det) > 1e-12 * scale:
+                    inv = 1.0 / det
+                    tx = -vloc[i0, 0]
+                    ty = oy - vloc[i0, 1]
+                    tz = -vloc[i0, 2]
+                    u = (tx * px + ty * py + tz * pz) * inv
+                    qx = ty * e1z - tz * e1y
+                    qz = tx * e1y - ty * e1x
+                    v = (dx * qx + dz * qz) * inv  # the ray is horizontal (dy = 0): no q_y term
+                    w1, w2 = u, v
+                    w0 = 1.0 - u - v
+                else:
+                    w0, w1, w2 = float(bary[row, col, 0]), float(bary[row, col, 1]), float(bary[row, col, 2])
+                bary[row, col, 0] = w0
+                bary[row, col, 1] = w1
+                bary[row, col, 2] = w2
+                for c in range(3):
+                    pos[row, col, c] = w0 * vhead[i0, c] + w1 * vhead[i1, c] + w2 * vhead[i2, c]
+                nx = w0 * vnorm[i0, 0] + w1 * vnorm[i1, 0] + w2 * vnorm[i2, 0]
+                ny = w0 * vnorm[i0, 1] + w1 * vnorm[i1, 1] + w2 * vnorm[i2, 1]
+                nz = w0 * vnorm[i0, 2] + w1 * vnorm[i1, 2] + w2 * vnorm[i2, 2]
+                for c in range(attr.shape[1]):
+                    out[row, col, c] = w0 * attr[i0, c] + w1 * attr[i1, c] + w2 * attr[i2, c]
+                nn = math.sqrt(nx * nx + ny * ny + nz * nz)
+                if nn > 0.0:
+                    nrm[row, col, 0] = nx / nn
+                    nrm[row, col, 1] = ny / nn
+                    nrm[row, col, 2] = nz / nn
 
-        _EXACT_KERNEL = kernel
-    return _EXACT_KERNEL
+    return kernel
 
 
-_FACE_KERNEL = None
-
-
+@lazy_kernels
 def _face_kernel():
     """numba kernel: per-face facing cosine and seam test, and vertex normals, in one pass."""
-    global _FACE_KERNEL
-    if _FACE_KERNEL is None:
-        import numba  # heavy: numba compiles on first use
+    import numba  # heavy: numba compiles on first use
 
-        @numba.njit(cache=True, nogil=True, error_model="numpy")
-        def kernel(vloc, theta, faces, cosine, seam, vnorm):
-            total = 0.0
-            for fid in range(faces.shape[0]):
-                i0, i1, i2 = faces[fid, 0], faces[fid, 1], faces[fid, 2]
-                t0, t1, t2 = theta[i0], theta[i1], theta[i2]
-                seam[fid] = max(t0, t1, t2) - min(t0, t1, t2) > math.pi
-                ax, ay, az = vloc[i0, 0], vloc[i0, 1], vloc[i0, 2]
-                e1x, e1y, e1z = vloc[i1, 0] - ax, vloc[i1, 1] - ay, vloc[i1, 2] - az
-                e2x, e2y, e2z = vloc[i2, 0] - ax, vloc[i2, 1] - ay, vloc[i2, 2] - az
-                nx = e1y * e2z - e1z * e2y
-                ny = e1z * e2x - e1x * e2z
-                nz = e1x * e2y - e1y * e2x
-                for i in (i0, i1, i2):
-                    vnorm[i, 0] += nx
-                    vnorm[i, 1] += ny
-                    vnorm[i, 2] += nz
-                cx = (ax + vloc[i1, 0] + vloc[i2, 0]) / 3.0
-                cz = (az + vloc[i1, 2] + vloc[i2, 2]) / 3.0
-                rn = math.sqrt(cx * cx + cz * cz)
-                area2 = math.sqrt(nx * nx + ny * ny + nz * nz)
-                if rn > 0.0 and area2 > 0.0:
-                    d = (nx * cx + nz * cz) / rn
-                    cosine[fid] = d / area2
-                    if not seam[fid]:
-                        total += d
-                else:
-                    cosine[fid] = 0.0
-                    seam[fid] = True
-            for i in range(vnorm.shape[0]):
-                nn = math.sqrt(vnorm[i, 0] ** 2 + vnorm[i, 1] ** 2 + vnorm[i, 2] ** 2)
-                if nn > 0.0:
-                    vnorm[i, 0] /= nn
-                    vnorm[i, 1] /= nn
-                    vnorm[i, 2] /= nn
-            return total
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def kernel(vloc, theta, faces, cosine, seam, vnorm):
+        total = 0.0
+        for fid in range(faces.shape[0]):
+            i0, i1, i2 = faces[fid, 0], faces[fid, 1], faces[fid, 2]
+            t0, t1, t2 = theta[i0], theta[i1], theta[i2]
+            seam[fid] = max(t0, t1, t2) - min(t0, t1, t2) > math.pi
+            ax, ay, az = vloc[i0, 0], vloc[i0, 1], vloc[i0, 2]
+            e1x, e1y, e1z = vloc[i1, 0] - ax, vloc[i1, 1] - ay, vloc[i1, 2] - az
+            e2x, e2y, e2z = vloc[i2, 0] - ax, vloc[i2, 1] - ay, vloc[i2, 2] - az
+            nx = e1y * e2z - e1z * e2y
+            ny = e1z * e2x - e1x * e2z
+            nz = e1x * e2y - e1y * e2x
+            for i in (i0, i1, i2):
+                vnorm[i, 0] += nx
+                vnorm[i, 1] += ny
+                vnorm[i, 2] += nz
+            cx = (ax + vloc[i1, 0] + vloc[i2, 0]) / 3.0
+            cz = (az + vloc[i1, 2] + vloc[i2, 2]) / 3.0
+            rn = math.sqrt(cx * cx + cz * cz)
+            area2 = math.sqrt(nx * nx + ny * ny + nz * nz)
+            if rn > 0.0 and area2 > 0.0:
+                d = (nx * cx + nz * cz) / rn
+                cosine[fid] = d / area2
+                if not seam[fid]:
+                    total += d
+            else:
+                cosine[fid] = 0.0
+                seam[fid] = True
+        for i in range(vnorm.shape[0]):
+            nn = math.sqrt(vnorm[i, 0] ** 2 + vnorm[i, 1] ** 2 + vnorm[i, 2] ** 2)
+            if nn > 0.0:
+                vnorm[i, 0] /= nn
+                vnorm[i, 1] /= nn
+                vnorm[i, 2] /= nn
+        return total
 
-        _FACE_KERNEL = kernel
-    return _FACE_KERNEL
+    return kernel
 
 
 def _prepare(vloc: np.ndarray, faces: np.ndarray, min_facing: float):
@@ -455,20 +446,6 @@ def visible_faces(vertices_mm: np.ndarray, faces: np.ndarray, cylinder: Cylinder
     vloc = np.ascontiguousarray(cylinder.local(vertices_mm))
     keep, sign, _, _ = _prepare(vloc, np.ascontiguousarray(faces, dtype=np.int64), min_facing)
     return keep, sign
-
-
-def _sample(texture: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Bilinear texture lookup at an (H, W, 2) image of pixel coordinates.
-
-    The same sampling as :func:`scanrig.scans.sample_texture` (``cv2.remap``,
-    linear, border replicated, pixel centres at integers), called on the
-    (H, W) coordinate images directly: ``sample_texture`` lays its points out
-    as one (P, 1) column, which ``cv2.remap`` refuses beyond 32767 points.
-    """
-
-    return cv2.remap(np.ascontiguousarray(texture, dtype=np.float32), np.ascontiguousarray(xy[..., 0]),
-                     np.ascontiguousarray(xy[..., 1]), interpolation=cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE)
 
 
 def unwrap(scan: Scan, vertices_mm: np.ndarray, cylinder: Cylinder, *, min_facing: float = 0.05) -> FaceMaps:
@@ -535,7 +512,7 @@ def unwrap_with_gbuffer(scan: Scan, vertices_mm: np.ndarray, cylinder: Cylinder,
                     np.sin(theta_c), np.cos(theta_c), h_r, position, normal, interp)
     valid = gb.face >= 0
     if scan.has_texture:
-        color = _sample(scan.texture, interp)
+        color = sample_texture(scan.texture, interp)
         color[~valid] = 0.0
     else:
         color = np.clip(interp, 0.0, 1.0)

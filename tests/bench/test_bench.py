@@ -16,7 +16,16 @@ import os
 import numpy as np
 import pytest
 
-from scanrig.bench import score_rig, template_fit, texture_drift
+from scanrig.bench import (
+    accuracy_check,
+    machine_info,
+    markdown,
+    score_rig,
+    template_fit,
+    texture_drift,
+    timing_summary,
+    verdict,
+)
 from scanrig.bench.nricp import nricp_amberg_fast, sample_closest_texture
 from scanrig.bench.score import MeshQuery, face_texture_mask, load_groundtruth, stats
 
@@ -293,8 +302,8 @@ def test_closest_point_texture_reproduces_the_target_texture():
                                        target_texture=target_tex.astype(np.float32), size=size)
     assert mask.mean() > 0.9
     # expected: the target texture at the same surface point, i.e. at uv = (x + 58) / 116
-    from scanrig.core import interpolate, rasterize
-    from scanrig.scans import sample_texture, uv_to_pixels
+    from scanrig.core import interpolate, rasterize, sample_texture
+    from scanrig.scans import uv_to_pixels
 
     gb = rasterize(uv_to_pixels(uv_t, size, size), np.zeros(len(uv_t)), f_t, width=size, height=size)
     p = interpolate(gb, f_t, surface(xy_t)[:, :2])[gb.mask]
@@ -396,8 +405,6 @@ def _fake_subject_result(score, peer_score, *, per_expr_s=0.5, wall=20.0, rss=90
                        "per_expression": {n: {"landmarks_s": per_expr_s / 5, "align_s": per_expr_s / 5,
                                               "unwrap_s": per_expr_s / 5, "correspond_s": per_expr_s / 5,
                                               "extract_s": per_expr_s / 5} for n in score["expressions"]}}}
-    from scanrig.bench.run import timing_summary
-
     return {"resolution": 1024, "synth_s": 5.0, "score": score, "peer_score": peer_score,
             "cold": {**run, "expressions": [f"e{i}" for i in range(n_cold)], "jobs": 2},
             "timing": timing_summary([run, run]), "peer_timing": {"wall_s": 30.0, "workers": 2, "median_s": {}},
@@ -405,8 +412,6 @@ def _fake_subject_result(score, peer_score, *, per_expr_s=0.5, wall=20.0, rss=90
 
 
 def test_verdict_and_markdown(subject):
-    from scanrig.bench.run import accuracy_check, machine_info, markdown, verdict
-
     neutral, shapes, _ = gt_rig(subject, seed=5)
     good = score_rig(neutral, shapes, subject["dir"])
     flat = score_rig(neutral, {k: neutral for k in shapes}, subject["dir"])

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from scanrig import correspond as cs
-from scanrig.core import InputError
+from scanrig.core import InputError, sample_texture
 from scanrig.unwrap import FaceMaps
 
 N = 1024
@@ -133,7 +133,7 @@ def make_pair(*, amp=6.0, bump=20.0, lm_noise=1.0, seed=0, fine=1.0, n=N):
     source = resample(target, np.stack([xx + inv[..., 0], yy + inv[..., 1]], 2))
     truth = np.stack([xx + disp[..., 0], yy + disp[..., 1]], 2)
     t_lm = face_landmarks(n)
-    s_lm = cs.sample_points(truth, t_lm).astype(np.float64)
+    s_lm = sample_texture(truth, t_lm, outside="nan").astype(np.float64)
     s_lm += np.random.default_rng(seed + 1).normal(0, lm_noise, s_lm.shape)
     return source, target, s_lm, t_lm, np.ones(68, bool), truth
 
@@ -299,7 +299,7 @@ def test_region_seen_on_one_side_only_degrades_gracefully(pair, side):
     source, target, s_lm, t_lm, valid, truth = pair
     xx, yy = _grid()
     if side == "source":  # the expression shows an interior the neutral never had
-        source, patch_s = _dark_patch(source, cs.sample_points(truth, [[512, 700]])[0], (110, 45))
+        source, patch_s = _dark_patch(source, sample_texture(truth, [[512, 700]], outside="nan")[0], (110, 45))
         patch_t = cv2.remap(patch_s.astype(np.uint8), truth[..., 0], truth[..., 1], cv2.INTER_NEAREST) > 0
     else:  # the neutral shows something the expression hides
         target, patch_t = _dark_patch(target, (512, 700), (110, 45))
@@ -356,7 +356,7 @@ def jaw_open_pair(*, gap_up=8.0, gap_down=18.0, seed=0):
     source.position[inside, 2] -= 12.0  # the interior is recessed
     t_lm = face_landmarks()
     t_lm[60:68, 1] = y0 + np.array([0, -1, -1, -1, 0, 1, 1, 1])  # closed lips: inner lips meet
-    s_lm = np.array([cs.sample_points(truth, p[None])[0] for p in t_lm], dtype=np.float64)
+    s_lm = np.array([sample_texture(truth, p[None], outside="nan")[0] for p in t_lm], dtype=np.float64)
     lip_up = [61, 62, 63]  # the inner upper lip sits on the upper side of the seam
     s_lm[lip_up] = np.array([[x, y0 + up_disp(y0)[0, int(x)] - 1] for x in t_lm[lip_up, 0]])
     s_lm += np.random.default_rng(seed + 1).normal(0, 1.0, s_lm.shape)
@@ -393,10 +393,10 @@ def test_jaw_open_does_not_tear_or_fold():
 def test_pins_are_honoured_even_against_the_texture(pair):
     source, target, s_lm, t_lm, valid, truth = pair
     t_pin = np.array([[300.0, 600.0], [700.0, 380.0]])
-    s_pin = cs.sample_points(truth, t_pin) + np.array([[4.0, -3.0], [-3.5, 2.5]])  # the user knows better
+    s_pin = sample_texture(truth, t_pin, outside="nan") + np.array([[4.0, -3.0], [-3.5, 2.5]])  # the user knows better
     pins = np.stack([s_pin, t_pin], 1) / N  # normalised (u, v)
     r = cs.correspond(source, target, s_lm, t_lm, valid, edits=cs.Edits(pins=pins))
-    residual = np.linalg.norm(cs.sample_points(r.source_xy, t_pin) - s_pin, axis=1)
+    residual = np.linalg.norm(sample_texture(r.source_xy, t_pin, outside="nan") - s_pin, axis=1)
     assert residual.max() < 1.0, residual
     assert r.stats["pins"]["count"] == 2 and r.stats["pins"]["residual_max_px"] < 1.0
     assert r.stats["pins"]["dropped"] == 0
@@ -409,10 +409,10 @@ def test_pins_are_honoured_even_against_the_texture(pair):
 
 def test_painted_occlusions_are_filled_smoothly_and_untrusted(pair):
     source, target, s_lm, t_lm, valid, truth = pair
-    source, patch_s = _dark_patch(source, cs.sample_points(truth, [[512, 700]])[0], (110, 45))
+    source, patch_s = _dark_patch(source, sample_texture(truth, [[512, 700]], outside="nan")[0], (110, 45))
     patch_t = cv2.remap(patch_s.astype(np.uint8), truth[..., 0], truth[..., 1], cv2.INTER_NEAREST) > 0
     box_t = np.array([[380, 640], [644, 640], [644, 760], [380, 760]], float)  # painted a little wider
-    box_s = cs.sample_points(truth, box_t)
+    box_s = sample_texture(truth, box_t, outside="nan")
     edits = cs.Edits(occlusion_source=[box_s / N], occlusion_target=[box_t / N])
     r = cs.correspond(source, target, s_lm, t_lm, valid, edits=edits, sigma=None)
     inside = np.zeros((N, N), np.uint8)

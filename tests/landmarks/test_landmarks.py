@@ -17,8 +17,8 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from scanrig import landmarks as L
-from scanrig.core import InputError, StageError
-from scanrig.scans import Scan, sample_texture, uv_to_pixels
+from scanrig.core import InputError, StageError, sample_texture
+from scanrig.scans import Scan, uv_to_pixels
 
 # The photo's outer eye corners are 60 px apart: 95 mm, an adult's.
 MM_PER_PX = 95.0 / 60.0
@@ -139,8 +139,8 @@ def test_landmarks_consistent_across_frames_and_units(pose, base, base_landmarks
     err = np.linalg.norm(back - base_landmarks.points, axis=1)[lm.valid]
     assert np.median(err) < 1.0, err  # ~0.5 mm per render pixel
     assert err.max() < 4.0, err
-    assert L.mm_per_unit(lm) == UNITS[pose]
-    assert L.unit_name(L.mm_per_unit(lm)) == {1.0: "mm", 1000.0: "m", 10.0: "cm", 25.4: "in"}[UNITS[pose]]
+    assert L.estimate_mm_per_unit(lm) == UNITS[pose]
+    assert L.unit_name(L.estimate_mm_per_unit(lm)) == {1.0: "mm", 1000.0: "m", 10.0: "cm", 25.4: "in"}[UNITS[pose]]
 
 
 def test_winding_and_vertex_colours_do_not_matter(base, base_landmarks, folder):
@@ -196,7 +196,7 @@ def test_small_face_in_a_large_scan_is_reframed(folder, photo_truth):
     assert abs(extent / 512 - L.FACE_FILL) < 0.05
     err = np.linalg.norm(lm.points[:, :2] - photo_truth, axis=1)
     assert np.median(err) < 2.0, err
-    assert L.mm_per_unit(lm) == 1.0
+    assert L.estimate_mm_per_unit(lm) == 1.0
 
 
 def test_lift_marks_empty_pixels_invalid(base, base_landmarks):
@@ -314,7 +314,7 @@ def test_manual_landmarks_win(base, base_landmarks, folder):
     xy, _ = lm.view.project(lm.points[1:])
     np.testing.assert_allclose(lm.image_points[1:], xy)
     assert ((xy > 0) & (xy < 511)).all()
-    assert L.mm_per_unit(lm) == 1.0
+    assert L.estimate_mm_per_unit(lm) == 1.0
 
 
 def test_landmarks_json_round_trip(base_landmarks, tmp_path):
@@ -370,22 +370,22 @@ def _scaled(lm: L.Landmarks, factor: float) -> L.Landmarks:
 
 
 def test_mm_per_unit_snaps_and_estimates(base_landmarks):
-    assert L.mm_per_unit(base_landmarks) == 1.0
-    assert L.mm_per_unit(_scaled(base_landmarks, 1e-3)) == 1000.0
-    assert L.mm_per_unit(_scaled(base_landmarks, 0.1)) == 10.0
-    assert L.mm_per_unit(_scaled(base_landmarks, 1 / 25.4)) == 25.4
-    assert L.mm_per_unit(_scaled(base_landmarks, 1.15)) == 1.0  # a larger face, still mm
+    assert L.estimate_mm_per_unit(base_landmarks) == 1.0
+    assert L.estimate_mm_per_unit(_scaled(base_landmarks, 1e-3)) == 1000.0
+    assert L.estimate_mm_per_unit(_scaled(base_landmarks, 0.1)) == 10.0
+    assert L.estimate_mm_per_unit(_scaled(base_landmarks, 1 / 25.4)) == 25.4
+    assert L.estimate_mm_per_unit(_scaled(base_landmarks, 1.15)) == 1.0  # a larger face, still mm
     # an arbitrary unit (say, the head normalised to ~1) is estimated, not snapped
-    odd = L.mm_per_unit(_scaled(base_landmarks, 1 / 180.0))
+    odd = L.estimate_mm_per_unit(_scaled(base_landmarks, 1 / 180.0))
     assert 150 < odd < 215 and L.unit_name(odd) == "unit"
     # only the inner corners known
     inner = _scaled(base_landmarks, 1e-3)
     inner.valid[[36, 45]] = False
-    assert L.mm_per_unit(inner) == 1000.0
+    assert L.estimate_mm_per_unit(inner) == 1000.0
     none = _scaled(base_landmarks, 1.0)
     none.valid[[36, 39, 42, 45]] = False
     with pytest.raises(StageError, match="landmarks.json"):
-        L.mm_per_unit(none)
+        L.estimate_mm_per_unit(none)
 
 
 def test_unit_name():

@@ -107,6 +107,23 @@ def test_no_circles_between_packages():
     assert _cycles(edges) == []
 
 
+#: ARCHITECTURE.md's layers, lowest first: a package imports only from packages before it.
+LAYERS = ["scanrig._version", "scanrig.core", "scanrig.scans", "scanrig.landmarks", "scanrig.align", "scanrig.unwrap",
+          "scanrig.correspond", "scanrig.mesh", "scanrig.extract", "scanrig.masks", "scanrig.rig", "scanrig.export",
+          "scanrig.pipeline", "scanrig.capture", "scanrig.viewer", "scanrig.puppet", "scanrig.synth", "scanrig.bench",
+          "scanrig.cli"]
+
+
+def test_every_package_has_a_layer():
+    assert {unit(m) for m in MODULES} - {"scanrig"} == set(LAYERS)
+
+
+def test_imports_go_down_the_layers():
+    upward = sorted({(unit(i), unit(t)) for i, t, _ in _imports()
+                     if unit(i) in LAYERS and unit(t) in LAYERS and LAYERS.index(unit(t)) > LAYERS.index(unit(i))})
+    assert upward == []
+
+
 def test_no_circles_between_modules_of_a_package():
     edges: dict[str, set[str]] = {}
     for importer, target, _ in _imports():

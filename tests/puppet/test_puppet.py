@@ -17,7 +17,7 @@ import pytest
 from _synthrig import make_grid_rig, make_photo_rig
 from scanrig import puppet
 from scanrig.export import validate_glb
-from scanrig.puppet import box_qp, render_rig, run_puppet
+from scanrig.puppet import LiveSource, WeightFileSource, box_qp, render_rig, run_puppet
 from scanrig.rig import Rig
 
 
@@ -90,6 +90,61 @@ def test_weights_json_and_mapping_file(grid_dir, tmp_path):
     bad.write_text(json.dumps({"smile": "noSuchExpression"}))
     with pytest.raises(Exception, match="noSuchExpression"):
         run_puppet(grid_dir, weights=src, mapping=bad)
+
+
+def test_weight_file_source_yields_the_files_frames_in_order(grid_dir, tmp_path):
+    names = json.loads((grid_dir / "rig.json").read_text())["expressions"]
+    src = tmp_path / "w.json"
+    times = [0.5, 0.6, 0.75, 1.5]
+    src.write_text(json.dumps({"frames": [{"time": t, "weights": {"jawOpen": k / 4}} for k, t in enumerate(times)]}))
+    with WeightFileSource(src, names) as source:
+        frames = list(source)
+        assert source.recorded
+        got = np.stack([source.weights(f) for f in frames])
+    assert [f.index for f in frames] == [0, 1, 2, 3]
+    np.testing.assert_allclose([f.time for f in frames], np.subtract(times, 0.5))  # from the first frame
+    assert not any(f.idle for f in frames)
+    np.testing.assert_allclose(got[:, names.index("jawOpen")], [0, 0.25, 0.5, 0.75])
+    assert not np.delete(got, names.index("jawOpen"), axis=1).any()
+
+
+def test_live_source_yields_messages_in_arrival_order_and_idles_between(grid_dir):
+    names = json.loads((grid_dir / "rig.json").read_text())["expressions"]
+    with LiveSource(0, names, poll_seconds=0.05) as source:
+        assert not source.recorded
+        frames = iter(source)
+        first_idle = next(frames)
+        assert first_idle.idle and (first_idle.index, first_idle.time) == (0, 0.0)  # nothing yet
+        source.listener.feed(json.dumps({"weights": {"jawOpen": 0.5}}))
+        time.sleep(0.05)
+        source.listener.feed(json.dumps({"values": [0.25, 2.0]}))
+        first, second, idle = next(frames), next(frames), next(frames)
+        assert (first.index, first.time, second.index) == (0, 0.0, 1)
+        assert 0.05 <= second.time < 5 and idle.idle and idle.index == 2 and idle.time >= second.time
+        np.testing.assert_allclose(source.weights(first), np.eye(len(names))[names.index("jawOpen")] * 0.5)
+        np.testing.assert_allclose(source.weights(second)[:3], [0.25, 1.0, 0.0])  # rig order, clamped
+
+
+def test_stopping_is_the_same_for_every_source(grid_dir, tmp_path):
+    """The one loop stops a weights file and a video (same frame rate) at the same frames."""
+    names = json.loads((grid_dir / "rig.json").read_text())["expressions"]
+    weights = tmp_path / "w.json"
+    weights.write_text(json.dumps({"fps": 10, "frames": [{"jawOpen": k / 10} for k in range(10)]}))
+    video = _write_video(tmp_path / "blank.mp4", [np.full((120, 160, 3), 128, np.uint8)] * 10, 10.0, size=(160, 120))
+    sources = {"weights": dict(weights=weights), "video": dict(video=video, calibrate=False, dense=False)}
+    for limits, frames in ((dict(max_frames=3), 3), (dict(duration=0.25), 3), (dict(max_frames=20), 10)):
+        for kind, source in sources.items():
+            res = run_puppet(grid_dir, **source, **limits)
+            assert res.frames == frames, (kind, limits)
+            np.testing.assert_allclose(res.times, np.arange(frames) / 10, err_msg=kind)
+            assert res.weights.shape == (frames, len(names))
+    for kind, source in sources.items():
+        polls = []
+        res = run_puppet(grid_dir, **source, stop=lambda: polls.append(1) or len(polls) > 4)
+        assert res.frames == 4 and len(polls) == 5, kind  # polled before each frame, the last one ends it
+        seen = []
+        run_puppet(grid_dir, **source, max_frames=2, on_frame=lambda i, t, w: seen.append((i, t)))
+        assert seen == [(0, 0.0), (1, 0.1)], kind
 
 
 def test_unsplit_source_drives_both_halves():
@@ -193,8 +248,8 @@ def _virtual_take(rig: Rig, n: int, fps: float, seed: int = 1):
     return w, frames
 
 
-def _write_video(path, frames, fps):
-    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (640, 480))
+def _write_video(path, frames, fps, *, size=(640, 480)):
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
     for f in frames:
         out.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
     out.release()

@@ -18,7 +18,8 @@ from scanrig.synth import (
     scan_subject,
     synthesize,
 )
-from scanrig.synth.albedo import detect_landmarks
+from scanrig.synth.albedo import detect_photo_landmarks
+from scanrig.synth.builtin import build_builtin
 from scanrig.synth.subject import face_normals
 
 # ---------------------------------------------------------------------------- helpers
@@ -49,7 +50,7 @@ def check_dlib(subject, scans):
     errors = {}
     for sc in scans:
         img, _, to_px = frontal_render(sc.to_scan())
-        lm = detect_landmarks(img, upsample=0)
+        lm = detect_photo_landmarks(img, upsample=0)
         assert lm is not None, f"dlib found no face on the {subject.name} {sc.name} scan"
         true = to_px(posed_landmarks(subject, sc.name, sc.pose))
         width = np.linalg.norm(true[16] - true[0])
@@ -111,8 +112,6 @@ def test_builtin_subject_is_well_formed(builtin):
 
 
 def test_builtin_builds_deterministically():
-    from scanrig.synth.builtin import build_builtin
-
     s = build_builtin()
     assert np.array_equal(s.vertices, get_subject("builtin").vertices)
     assert len(s.vertices) == len(get_subject("builtin").vertices)

@@ -6,13 +6,22 @@
   correspondence (:func:`refine_with_correspondence`, :func:`transform_maps`).
 """
 
-from .rigid import (
-    RIGID_LANDMARKS, Alignment, NeutralReference, align_to_neutral, landmark_frame, prepare_neutral,
-    upper_face_mask,
-)
 from .refine import (
-    REFINE_MAX_CORRECTION_MM, REFINE_MAX_POINTS, correspondence_regions, mid_face_mask,
-    refine_with_correspondence, transform_maps,
+    REFINE_MAX_CORRECTION_MM,
+    REFINE_MAX_POINTS,
+    correspondence_regions,
+    mid_face_mask,
+    refine_with_correspondence,
+    transform_maps,
+)
+from .rigid import (
+    RIGID_LANDMARKS,
+    Alignment,
+    NeutralReference,
+    align_to_neutral,
+    landmark_frame,
+    prepare_neutral,
+    upper_face_mask,
 )
 
 __all__ = [

@@ -22,7 +22,7 @@ import time
 import cv2
 import numpy as np
 
-from ..core import rotation_angle_deg, rotation_from_vector
+from ..core import lazy_kernels, rotation_angle_deg, rotation_from_vector
 from .rigid import face_coordinates, upper_face_mask
 
 #: Pixels whose flow confidence is below this are not used by :func:`refine_with_correspondence`.
@@ -170,9 +170,7 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
-_PAIR_KERNEL = None
-
-
+@lazy_kernels
 def _pair_kernel():
     """Compile (once per process, cached on disk by numba) one IRLS pass of :func:`_pair_irls`.
 
@@ -181,66 +179,63 @@ def _pair_kernel():
     moments (a numpy version spent ~2.3 ms per pass on 10k pairs in small
     array operations, this one ~0.4 ms, both measured on a loaded core).
     """
-    global _PAIR_KERNEL
-    if _PAIR_KERNEL is None:
-        import numba  # heavy: numba compiles on first use
+    import numba  # heavy: numba compiles on first use
 
-        @numba.njit(cache=True, nogil=True)
-        def kernel(q, g, p, rot, t, centre, wt_prior, wd_prior, tangent_weight, cd, ct, redescending,
-                   rd_out, ra_out, wk_out, moments, jj, rhs):
-            # moments: [sum a, sum a x (3), sum a x x^T (9)]; jj (6, 6): sum b jg jg^T; rhs (6,)
-            moments[:] = 0.0
-            jj[:, :] = 0.0
-            rhs[:] = 0.0
-            jg = np.empty(6)
-            for i in range(q.shape[0]):
-                px = rot[0, 0] * p[i, 0] + rot[0, 1] * p[i, 1] + rot[0, 2] * p[i, 2] + t[0]
-                py = rot[1, 0] * p[i, 0] + rot[1, 1] * p[i, 1] + rot[1, 2] * p[i, 2] + t[1]
-                pz = rot[2, 0] * p[i, 0] + rot[2, 1] * p[i, 1] + rot[2, 2] * p[i, 2] + t[2]
-                dx, dy, dz = px - q[i, 0], py - q[i, 1], pz - q[i, 2]
-                gx, gy, gz = g[i, 0], g[i, 1], g[i, 2]
-                rd = dx * gx + dy * gy + dz * gz
-                ax, ay, az = dx - rd * gx, dy - rd * gy, dz - rd * gz
-                ra = np.sqrt(ax * ax + ay * ay + az * az)
-                rd_out[i] = rd
-                ra_out[i] = ra
-                wd = wd_prior[i] / (1.0 + (rd / cd) ** 2)
-                wk = 1.0 / (1.0 + (ra / ct) ** 2)
-                if redescending:
-                    wk = wk * wk
-                wk_out[i] = wk
-                a = tangent_weight * wt_prior[i] * wk
-                b = wd - a
-                x0, x1, x2 = px - centre[0], py - centre[1], pz - centre[2]
-                moments[0] += a
-                moments[1] += a * x0
-                moments[2] += a * x1
-                moments[3] += a * x2
-                moments[4] += a * x0 * x0
-                moments[5] += a * x0 * x1
-                moments[6] += a * x0 * x2
-                moments[7] += a * x1 * x1
-                moments[8] += a * x1 * x2
-                moments[9] += a * x2 * x2
-                jg[0] = x1 * gz - x2 * gy
-                jg[1] = x2 * gx - x0 * gz
-                jg[2] = x0 * gy - x1 * gx
-                jg[3], jg[4], jg[5] = gx, gy, gz
-                for r in range(6):
-                    br = b * jg[r]
-                    for c in range(r, 6):
-                        jj[r, c] += br * jg[c]
-                # rhs = -(a J^T d + b rd J^T g),  J^T d = [x cross d, d]
-                brd = b * rd
-                rhs[0] -= a * (x1 * dz - x2 * dy) + brd * jg[0]
-                rhs[1] -= a * (x2 * dx - x0 * dz) + brd * jg[1]
-                rhs[2] -= a * (x0 * dy - x1 * dx) + brd * jg[2]
-                rhs[3] -= a * dx + brd * jg[3]
-                rhs[4] -= a * dy + brd * jg[4]
-                rhs[5] -= a * dz + brd * jg[5]
+    @numba.njit(cache=True, nogil=True)
+    def kernel(q, g, p, rot, t, centre, wt_prior, wd_prior, tangent_weight, cd, ct, redescending,
+               rd_out, ra_out, wk_out, moments, jj, rhs):
+        # moments: [sum a, sum a x (3), sum a x x^T (9)]; jj (6, 6): sum b jg jg^T; rhs (6,)
+        moments[:] = 0.0
+        jj[:, :] = 0.0
+        rhs[:] = 0.0
+        jg = np.empty(6)
+        for i in range(q.shape[0]):
+            px = rot[0, 0] * p[i, 0] + rot[0, 1] * p[i, 1] + rot[0, 2] * p[i, 2] + t[0]
+            py = rot[1, 0] * p[i, 0] + rot[1, 1] * p[i, 1] + rot[1, 2] * p[i, 2] + t[1]
+            pz = rot[2, 0] * p[i, 0] + rot[2, 1] * p[i, 1] + rot[2, 2] * p[i, 2] + t[2]
+            dx, dy, dz = px - q[i, 0], py - q[i, 1], pz - q[i, 2]
+            gx, gy, gz = g[i, 0], g[i, 1], g[i, 2]
+            rd = dx * gx + dy * gy + dz * gz
+            ax, ay, az = dx - rd * gx, dy - rd * gy, dz - rd * gz
+            ra = np.sqrt(ax * ax + ay * ay + az * az)
+            rd_out[i] = rd
+            ra_out[i] = ra
+            wd = wd_prior[i] / (1.0 + (rd / cd) ** 2)
+            wk = 1.0 / (1.0 + (ra / ct) ** 2)
+            if redescending:
+                wk = wk * wk
+            wk_out[i] = wk
+            a = tangent_weight * wt_prior[i] * wk
+            b = wd - a
+            x0, x1, x2 = px - centre[0], py - centre[1], pz - centre[2]
+            moments[0] += a
+            moments[1] += a * x0
+            moments[2] += a * x1
+            moments[3] += a * x2
+            moments[4] += a * x0 * x0
+            moments[5] += a * x0 * x1
+            moments[6] += a * x0 * x2
+            moments[7] += a * x1 * x1
+            moments[8] += a * x1 * x2
+            moments[9] += a * x2 * x2
+            jg[0] = x1 * gz - x2 * gy
+            jg[1] = x2 * gx - x0 * gz
+            jg[2] = x0 * gy - x1 * gx
+            jg[3], jg[4], jg[5] = gx, gy, gz
+            for r in range(6):
+                br = b * jg[r]
+                for c in range(r, 6):
+                    jj[r, c] += br * jg[c]
+            # rhs = -(a J^T d + b rd J^T g),  J^T d = [x cross d, d]
+            brd = b * rd
+            rhs[0] -= a * (x1 * dz - x2 * dy) + brd * jg[0]
+            rhs[1] -= a * (x2 * dx - x0 * dz) + brd * jg[1]
+            rhs[2] -= a * (x0 * dy - x1 * dx) + brd * jg[2]
+            rhs[3] -= a * dx + brd * jg[3]
+            rhs[4] -= a * dy + brd * jg[4]
+            rhs[5] -= a * dz + brd * jg[5]
 
-        _PAIR_KERNEL = kernel
-    return _PAIR_KERNEL
+    return kernel
 
 
 def _pair_irls(q, g, p, wt_prior, wd_prior, r_mat, t_vec, *, tangent_weight, tau, iterations):

@@ -171,11 +171,12 @@ def _mean_of(lm: np.ndarray, ok: np.ndarray, idx) -> np.ndarray | None:
 
 
 def landmark_frame(landmarks: np.ndarray, valid: np.ndarray | None, *, upper=RIGHT_EYE + LEFT_EYE,
-                   lower=MOUTH_AND_CHIN, priority: str = "left") -> tuple[np.ndarray, np.ndarray, float]:
+                   lower=MOUTH_AND_CHIN, eyes=(RIGHT_EYE, LEFT_EYE),
+                   priority: str = "left") -> tuple[np.ndarray, np.ndarray, float]:
     """A face-aligned frame from 68 landmarks.
 
     Returns ``(origin, rotation, scale)``: ``origin`` (3,) the midpoint of the
-    two eye centres; ``rotation`` (3, 3) whose columns are ``x`` towards the
+    two eye centres (the means of the ``eyes`` landmark groups, right then left); ``rotation`` (3, 3) whose columns are ``x`` towards the
     subject's left (right eye -> left eye), ``y`` up (from the mean of the
     ``lower`` landmarks to the mean of the ``upper`` ones), ``z = x cross y``
     out of the face; ``scale`` the outer eye-corner distance (36-45, about
@@ -193,10 +194,10 @@ def landmark_frame(landmarks: np.ndarray, valid: np.ndarray | None, *, upper=RIG
     """
     lm = np.asarray(landmarks, dtype=np.float64).reshape(68, 3)
     ok = _valid(lm, valid)
-    re = _mean_of(lm, ok, RIGHT_EYE)
-    le = _mean_of(lm, ok, LEFT_EYE)
+    re = _mean_of(lm, ok, eyes[0])
+    le = _mean_of(lm, ok, eyes[1])
     if re is None or le is None:
-        raise ValueError("both eyes' landmarks are needed (36-41 and 42-47)")
+        raise ValueError(f"both eyes' landmarks are needed ({list(eyes[0])} and {list(eyes[1])})")
     top = _mean_of(lm, ok, upper)
     bottom = _mean_of(lm, ok, lower)
     if top is None or bottom is None:

@@ -1,4 +1,4 @@
-"""``python -m scanrig.bench``: the benchmark (see :mod:`scanrig.bench.run`)."""
+"""``python -m scanrig.bench``: the benchmark, and its child processes (see :func:`scanrig.bench.run.main`)."""
 
 import sys
 

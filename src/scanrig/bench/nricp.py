@@ -36,8 +36,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
-from ..core import interpolate, rasterize
-from ..scans import sample_texture, uv_to_pixels
+from ..core import interpolate, rasterize, sample_texture
+from ..scans import uv_to_pixels
 from .score import MeshQuery
 
 __all__ = ["DEFAULT_STEPS", "TemplateFit", "decimate", "nricp_amberg_fast", "sample_closest_texture",
@@ -370,9 +370,7 @@ def template_fit(template_vertices: np.ndarray, template_faces: np.ndarray, targ
         fitted, iterations = nricp_amberg_fast(tv, tf, dv, df, source_landmarks=lm_idx, target_positions=lm_pos,
                                                steps=[list(s) for s in steps], eps=eps, distance_threshold=threshold)
     elif solver == "trimesh":
-        from trimesh.registration import (
-            nricp_amberg,  # heavy: trimesh (and its optional deps) on first use
-        )
+        from trimesh.registration import nricp_amberg  # heavy: trimesh (and its optional deps) on first use
 
         records = nricp_amberg(trimesh.Trimesh(tv.copy(), tf, process=False), trimesh.Trimesh(dv, df, process=False),
                                source_landmarks=lm_idx, target_positions=lm_pos, steps=[list(s) for s in steps],

@@ -44,6 +44,7 @@ from scipy.spatial import cKDTree
 
 from ..core import (
     InputError,
+    lazy_kernels,
     rasterize,
     read_image,
     read_obj,
@@ -75,85 +76,80 @@ MAX_SURFACE_MM = 3.0
 
 # --------------------------------------------------------------------------- closest points on a mesh
 
-_KERNEL = None
-
-
+@lazy_kernels
 def _closest_kernel():
     """Closest point of each query among candidate triangles (numba, compiled once)."""
-    global _KERNEL
-    if _KERNEL is None:
-        import numba  # heavy: numba compiles on first use
+    import numba  # heavy: numba compiles on first use
 
-        @numba.njit(cache=True, nogil=True)
-        def kernel(vertices, faces, points, nearest, offsets, vf, out_tri, out_bary, out_d2):
-            # one function (no jitted helper captured from the enclosing scope: numba's on-disk cache
-            # would not recognise the closure in the next process and compile again)
-            for q in range(points.shape[0]):
-                px, py, pz = points[q, 0], points[q, 1], points[q, 2]
-                best = np.inf
-                best_t = -1
-                bu = bv = bw = 0.0
-                for j in range(nearest.shape[1]):
-                    vi = nearest[q, j]
-                    if vi < 0:
-                        continue
-                    for s in range(offsets[vi], offsets[vi + 1]):
-                        t = vf[s]
-                        ia, ib, ic = faces[t, 0], faces[t, 1], faces[t, 2]
-                        ax, ay, az = vertices[ia, 0], vertices[ia, 1], vertices[ia, 2]
-                        bx, by, bz = vertices[ib, 0], vertices[ib, 1], vertices[ib, 2]
-                        cx, cy, cz = vertices[ic, 0], vertices[ic, 1], vertices[ic, 2]
-                        # Ericson, Real-Time Collision Detection, 5.1.5: barycentrics (u, v, w) of a, b, c
-                        abx, aby, abz = bx - ax, by - ay, bz - az
-                        acx, acy, acz = cx - ax, cy - ay, cz - az
-                        apx, apy, apz = px - ax, py - ay, pz - az
-                        d1 = abx * apx + aby * apy + abz * apz
-                        d2 = acx * apx + acy * apy + acz * apz
-                        bpx, bpy, bpz = px - bx, py - by, pz - bz
-                        d3 = abx * bpx + aby * bpy + abz * bpz
-                        d4 = acx * bpx + acy * bpy + acz * bpz
-                        cpx, cpy, cpz = px - cx, py - cy, pz - cz
-                        d5 = abx * cpx + aby * cpy + abz * cpz
-                        d6 = acx * cpx + acy * cpy + acz * cpz
-                        vc = d1 * d4 - d3 * d2
-                        vb = d5 * d2 - d1 * d6
-                        va = d3 * d6 - d5 * d4
-                        if d1 <= 0.0 and d2 <= 0.0:
+    @numba.njit(cache=True, nogil=True)
+    def kernel(vertices, faces, points, nearest, offsets, vf, out_tri, out_bary, out_d2):
+        # one function (no jitted helper captured from the enclosing scope: numba's on-disk cache
+        # would not recognise the closure in the next process and compile again)
+        for q in range(points.shape[0]):
+            px, py, pz = points[q, 0], points[q, 1], points[q, 2]
+            best = np.inf
+            best_t = -1
+            bu = bv = bw = 0.0
+            for j in range(nearest.shape[1]):
+                vi = nearest[q, j]
+                if vi < 0:
+                    continue
+                for s in range(offsets[vi], offsets[vi + 1]):
+                    t = vf[s]
+                    ia, ib, ic = faces[t, 0], faces[t, 1], faces[t, 2]
+                    ax, ay, az = vertices[ia, 0], vertices[ia, 1], vertices[ia, 2]
+                    bx, by, bz = vertices[ib, 0], vertices[ib, 1], vertices[ib, 2]
+                    cx, cy, cz = vertices[ic, 0], vertices[ic, 1], vertices[ic, 2]
+                    # Ericson, Real-Time Collision Detection, 5.1.5: barycentrics (u, v, w) of a, b, c
+                    abx, aby, abz = bx - ax, by - ay, bz - az
+                    acx, acy, acz = cx - ax, cy - ay, cz - az
+                    apx, apy, apz = px - ax, py - ay, pz - az
+                    d1 = abx * apx + aby * apy + abz * apz
+                    d2 = acx * apx + acy * apy + acz * apz
+                    bpx, bpy, bpz = px - bx, py - by, pz - bz
+                    d3 = abx * bpx + aby * bpy + abz * bpz
+                    d4 = acx * bpx + acy * bpy + acz * bpz
+                    cpx, cpy, cpz = px - cx, py - cy, pz - cz
+                    d5 = abx * cpx + aby * cpy + abz * cpz
+                    d6 = acx * cpx + acy * cpy + acz * cpz
+                    vc = d1 * d4 - d3 * d2
+                    vb = d5 * d2 - d1 * d6
+                    va = d3 * d6 - d5 * d4
+                    if d1 <= 0.0 and d2 <= 0.0:
+                        u, v, w = 1.0, 0.0, 0.0
+                    elif d3 >= 0.0 and d4 <= d3:
+                        u, v, w = 0.0, 1.0, 0.0
+                    elif vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+                        e = d1 / (d1 - d3) if d1 - d3 != 0.0 else 0.0
+                        u, v, w = 1.0 - e, e, 0.0
+                    elif d6 >= 0.0 and d5 <= d6:
+                        u, v, w = 0.0, 0.0, 1.0
+                    elif vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+                        e = d2 / (d2 - d6) if d2 - d6 != 0.0 else 0.0
+                        u, v, w = 1.0 - e, 0.0, e
+                    elif va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+                        den = (d4 - d3) + (d5 - d6)
+                        e = (d4 - d3) / den if den != 0.0 else 0.0
+                        u, v, w = 0.0, 1.0 - e, e
+                    else:
+                        den = va + vb + vc
+                        if den == 0.0:  # degenerate triangle: its first corner
                             u, v, w = 1.0, 0.0, 0.0
-                        elif d3 >= 0.0 and d4 <= d3:
-                            u, v, w = 0.0, 1.0, 0.0
-                        elif vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
-                            e = d1 / (d1 - d3) if d1 - d3 != 0.0 else 0.0
-                            u, v, w = 1.0 - e, e, 0.0
-                        elif d6 >= 0.0 and d5 <= d6:
-                            u, v, w = 0.0, 0.0, 1.0
-                        elif vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
-                            e = d2 / (d2 - d6) if d2 - d6 != 0.0 else 0.0
-                            u, v, w = 1.0 - e, 0.0, e
-                        elif va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
-                            den = (d4 - d3) + (d5 - d6)
-                            e = (d4 - d3) / den if den != 0.0 else 0.0
-                            u, v, w = 0.0, 1.0 - e, e
                         else:
-                            den = va + vb + vc
-                            if den == 0.0:  # degenerate triangle: its first corner
-                                u, v, w = 1.0, 0.0, 0.0
-                            else:
-                                v = vb / den
-                                w = vc / den
-                                u = 1.0 - v - w
-                        qx = u * ax + v * bx + w * cx
-                        qy = u * ay + v * by + w * cy
-                        qz = u * az + v * bz + w * cz
-                        dd = (qx - px) ** 2 + (qy - py) ** 2 + (qz - pz) ** 2
-                        if dd < best:
-                            best, best_t, bu, bv, bw = dd, t, u, v, w
-                out_tri[q] = best_t
-                out_bary[q, 0], out_bary[q, 1], out_bary[q, 2] = bu, bv, bw
-                out_d2[q] = best
+                            v = vb / den
+                            w = vc / den
+                            u = 1.0 - v - w
+                    qx = u * ax + v * bx + w * cx
+                    qy = u * ay + v * by + w * cy
+                    qz = u * az + v * bz + w * cz
+                    dd = (qx - px) ** 2 + (qy - py) ** 2 + (qz - pz) ** 2
+                    if dd < best:
+                        best, best_t, bu, bv, bw = dd, t, u, v, w
+            out_tri[q] = best_t
+            out_bary[q, 0], out_bary[q, 1], out_bary[q, 2] = bu, bv, bw
+            out_d2[q] = best
 
-        _KERNEL = kernel
-    return _KERNEL
+    return kernel
 
 
 class MeshQuery:
@@ -395,9 +391,7 @@ def _exact_closest(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray):
     strips) where the nearest-vertex candidates of :class:`MeshQuery` can miss.
     """
     import trimesh  # heavy: trimesh (and its optional deps) on first use
-    from trimesh.triangles import (
-        points_to_barycentric,  # heavy: trimesh (and its optional deps) on first use
-    )
+    from trimesh.triangles import points_to_barycentric  # heavy: trimesh (and its optional deps) on first use
 
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     closest, dist, tri = trimesh.proximity.closest_point(mesh, points)

@@ -11,8 +11,8 @@
 """
 
 from .frames import TUM_DEPTH_SCALE, open_frames
-from .session import CaptureOptions, capture, capture_frames, capture_session
 from .live import LiveFusion, capture_live
+from .session import CaptureOptions, capture, capture_frames, capture_session
 
 __all__ = [
     "CaptureOptions", "LiveFusion", "TUM_DEPTH_SCALE", "capture", "capture_frames", "capture_live",

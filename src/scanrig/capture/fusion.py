@@ -32,7 +32,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..core import rotate_points, rotation_from_vector
+from ..align import landmark_frame
+from ..core import MOUTH_CORNERS, OUTER_EYE_CORNERS, rotate_points, rotation_from_vector
 from .kernels import kernels
 from .source import Intrinsics
 
@@ -105,23 +106,15 @@ class HeadCylinder:
 def head_axes(lm3d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Cylinder origin and rotation from 3D landmarks (68, 3) in the reference camera (mm).
 
-    ``x`` along the outer eye corners (subject's right to left), ``y`` from the
-    mouth to the eyes, ``z = x cross y`` out of the face; the axis passes 0.8
-    outer-eye distances (~76 mm) behind the eye corners' midpoint.
+    The face frame of :func:`scanrig.align.landmark_frame` on the outer eye
+    corners and the mouth corners: ``x`` along the outer eye corners (subject's
+    right to left), ``y`` from the mouth to the eyes, ``z = x cross y`` out of the
+    face; the axis passes 0.8 outer-eye distances (~76 mm) behind the eye
+    corners' midpoint.
     """
-    eye_r, eye_l = lm3d[36], lm3d[45]
-    x = eye_l - eye_r
-    eye_dist = float(np.linalg.norm(x))
-    x = x / eye_dist
-    mouth = lm3d[[48, 54]].mean(0)
-    eyes = 0.5 * (eye_r + eye_l)
-    up = eyes - mouth
-    y = up - (up @ x) * x
-    y /= np.linalg.norm(y)
-    z = np.cross(x, y)
-    rot = np.stack([x, y, z], 1)
-    origin = eyes - 0.8 * eye_dist * z
-    return origin, rot
+    eyes, rot, eye_dist = landmark_frame(lm3d, None, eyes=((OUTER_EYE_CORNERS[0],), (OUTER_EYE_CORNERS[1],)),
+                                         upper=OUTER_EYE_CORNERS, lower=MOUTH_CORNERS)
+    return eyes - 0.8 * eye_dist * rot[:, 2], rot
 
 
 # --------------------------------------------------------------------------------------
@@ -174,7 +167,7 @@ def frame_points(depth_raw: np.ndarray, intr: Intrinsics, roi: tuple[int, int, i
     pts = np.empty((n_max, 3))
     cos = np.empty(n_max)
     px = np.empty((n_max, 2), np.int64)
-    n = kernels()["backproject"](crop, zs, x0, y0, intr.fx, intr.fy, intr.cx, intr.cy, scale,
+    n = kernels().backproject(crop, zs, x0, y0, intr.fx, intr.fy, intr.cx, intr.cy, scale,
                                  float(z_range[0]), float(z_range[1]), pts, cos, px)
     return FramePoints(pts[:n], cos[:n], px[:n])
 
@@ -213,7 +206,7 @@ class HeadMap:
         cos^2 * (600 mm / z)^4 (view angle, and depth noise growing with z^2)."""
 
         c = self.cyl
-        return int(kernels()["fuse"](fp.points, fp.cos, np.ascontiguousarray(g, np.float64), min_cos, c.h_max,
+        return int(kernels().fuse(fp.points, fp.cos, np.ascontiguousarray(g, np.float64), min_cos, c.h_max,
                                      c.h_max - c.height * c.d_h, R_MIN_MM, R_MAX_MM, c.theta_min, c.d_theta,
                                      c.h_max, c.d_h, c.width, c.height, self.t_valid, self.t_r, self.t_weight,
                                      gate_mm, 3.0, self.wsum, self.rsum, self.count))
@@ -239,7 +232,7 @@ class HeadMap:
         ref = float(np.median(pos)) if len(pos) else 1.0
         valid = (wb > min_weight * ref) & (cv2.dilate(ws, np.ones((3, 3), np.uint8)) > 0)
 
-        kernels()["target"](wb.astype(np.float64), rb.astype(np.float64), valid, c.theta_min, c.d_theta, c.h_max,
+        kernels().target(wb.astype(np.float64), rb.astype(np.float64), valid, c.theta_min, c.d_theta, c.h_max,
                             c.d_h, self.t_valid, self.t_r, self.t_pts, self.t_nrm)
         self.t_weight = self.count.copy()
         self._sample = None
@@ -264,7 +257,7 @@ class HeadMap:
         (4, 4) cylinder <- camera, RegistrationStats
         """
 
-        icp = kernels()["icp"]
+        icp = kernels().icp
         c = self.cyl
         src = np.ascontiguousarray(src, np.float64)
         rot = np.ascontiguousarray(init[:3, :3], np.float64)

@@ -3,23 +3,22 @@
 Each is one pass over the points with no temporaries; in numpy the same work
 is ~15 array operations per ICP iteration, ~20x slower on 4000 points, which
 would not fit 300 frames in the time budget (see ``benchmarks/bench_capture.py``).
-Compiled once per machine (cached on disk by numba), like :mod:`scanrig.raster`.
+Compiled on first use and cached on disk by numba (:func:`scanrig.core.lazy_kernels`).
 """
 
 from __future__ import annotations
 
 import math
+import types
 
 import numpy as np
 
-_KERNELS: dict = {}
+from ..core import lazy_kernels
 
 
-def kernels() -> dict:
-    """``{"icp": ..., "splat": ...}`` compiled lazily."""
-    if _KERNELS:
-        return _KERNELS
-
+@lazy_kernels
+def kernels() -> types.SimpleNamespace:
+    """The capture's kernels, ``icp``, ``splat``, ``backproject``, ``fuse`` and ``target``, compiled on first use."""
     import numba  # heavy: numba compiles on first use
 
     @numba.njit(cache=True, nogil=True)
@@ -234,9 +233,4 @@ def kernels() -> dict:
                 t_nrm[k, 2] = nz / nl
                 t_valid[k] = True
 
-    _KERNELS["icp"] = icp
-    _KERNELS["splat"] = splat
-    _KERNELS["backproject"] = backproject
-    _KERNELS["fuse"] = fuse
-    _KERNELS["target"] = target
-    return _KERNELS
+    return types.SimpleNamespace(icp=icp, splat=splat, backproject=backproject, fuse=fuse, target=target)

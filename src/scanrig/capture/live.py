@@ -26,15 +26,9 @@ from ..core import ScanrigError
 from ..landmarks import DlibDetector
 from .mesh import grid_mesh
 from .realsense import RealSenseCamera
-from .session import (
-    CaptureOptions,
-    CaptureResult,
-    choose_keyframes,
-    finish_map,
-    write_capture,
-)
+from .session import CaptureOptions, CaptureResult, choose_keyframes, finish_map, write_capture
 from .source import ArrayFrames, Intrinsics
-from .texture import Keyframe, bake_texture
+from .texture import Keyframe, bake_keyframe_texture
 from .track import FrameReport, Reference, Tracker, check_scale, detect, frontal_angle
 
 #: Map region whose filling measures progress: angle (degrees) and height (mm) around the eyes.
@@ -166,7 +160,7 @@ class LiveFusion:
         avail = {k: g for k, g in self.poses.items() if k in self.colors}
         kf = choose_keyframes(self.ref_index, avail, reports, self.opt.keyframes)
         keyframes = [Keyframe(self.reports[k].name, self.colors[k], self.poses[k], k == self.ref_index) for k in kf]
-        texture, tstats = bake_texture(tr.cyl, self.intr, r_map, region, verts_cyl, faces, keyframes,
+        texture, tstats = bake_keyframe_texture(tr.cyl, self.intr, r_map, region, verts_cyl, faces, keyframes,
                                        scale=self.opt.texture_scale)
         timings = {"processing_s": self.process_s, "per_frame_ms": 1000 * self.process_s / max(self.n_seen, 1),
                    "finish_s": time.perf_counter() - t}

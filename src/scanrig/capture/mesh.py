@@ -12,43 +12,42 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-_BILATERAL = None
+from ..core import lazy_kernels
 
 
+@lazy_kernels
 def _bilateral_kernel():
-    global _BILATERAL
-    if _BILATERAL is None:
-        import numba  # heavy: numba compiles on first use
+    """The bilateral filter's loop over the map, compiled on first use."""
+    import numba  # heavy: numba compiles on first use
 
-        @numba.njit(cache=True, nogil=True)
-        def kernel(r, conf, valid, radius, sigma_s, sigma_r, out):
-            h, w = r.shape
-            inv_s = -0.5 / (sigma_s * sigma_s)
-            inv_r = -0.5 / (sigma_r * sigma_r)
-            for y in range(h):
-                for x in range(w):
-                    if not valid[y, x]:
-                        out[y, x] = 0.0
+    @numba.njit(cache=True, nogil=True)
+    def kernel(r, conf, valid, radius, sigma_s, sigma_r, out):
+        h, w = r.shape
+        inv_s = -0.5 / (sigma_s * sigma_s)
+        inv_r = -0.5 / (sigma_r * sigma_r)
+        for y in range(h):
+            for x in range(w):
+                if not valid[y, x]:
+                    out[y, x] = 0.0
+                    continue
+                r0 = r[y, x]
+                num = 0.0
+                den = 0.0
+                for dy in range(-radius, radius + 1):
+                    yy = y + dy
+                    if yy < 0 or yy >= h:
                         continue
-                    r0 = r[y, x]
-                    num = 0.0
-                    den = 0.0
-                    for dy in range(-radius, radius + 1):
-                        yy = y + dy
-                        if yy < 0 or yy >= h:
+                    for dx in range(-radius, radius + 1):
+                        xx = x + dx
+                        if xx < 0 or xx >= w or not valid[yy, xx]:
                             continue
-                        for dx in range(-radius, radius + 1):
-                            xx = x + dx
-                            if xx < 0 or xx >= w or not valid[yy, xx]:
-                                continue
-                            d = r[yy, xx] - r0
-                            wgt = conf[yy, xx] * np.exp((dx * dx + dy * dy) * inv_s + d * d * inv_r)
-                            num += wgt * r[yy, xx]
-                            den += wgt
-                    out[y, x] = num / den if den > 0 else r0
+                        d = r[yy, xx] - r0
+                        wgt = conf[yy, xx] * np.exp((dx * dx + dy * dy) * inv_s + d * d * inv_r)
+                        num += wgt * r[yy, xx]
+                        den += wgt
+                out[y, x] = num / den if den > 0 else r0
 
-        _BILATERAL = kernel
-    return _BILATERAL
+    return kernel
 
 
 def bilateral(r: np.ndarray, conf: np.ndarray, valid: np.ndarray, *, sigma_cells: float = 1.2,

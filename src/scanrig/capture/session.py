@@ -43,7 +43,7 @@ from .frames import RECORDING_SUFFIXES, open_frames
 from .fusion import HeadCylinder
 from .mesh import bilateral, clean_region, fill_holes, grid_mesh
 from .source import FrameSource
-from .texture import Keyframe, bake_texture
+from .texture import Keyframe, bake_keyframe_texture
 from .track import FrameReport, Tracker, TrackOptions, detect, find_reference
 
 ProgressCallback = Callable[[str, int, int], None]
@@ -253,7 +253,7 @@ def capture(source: FrameSource, *, name: str = "scan", options: CaptureOptions 
     with ThreadPoolExecutor(max_workers=max(1, opt.workers)) as pool:
         colors = list(pool.map(source.color, kf_idx))
     keyframes = [Keyframe(source.names[i], c, poses[i], reference=(i == ref.index)) for i, c in zip(kf_idx, colors)]
-    texture, tstats = bake_texture(cyl, source.intrinsics, r_map, region, verts_cyl, faces, keyframes,
+    texture, tstats = bake_keyframe_texture(cyl, source.intrinsics, r_map, region, verts_cyl, faces, keyframes,
                                    scale=opt.texture_scale)
     timings["texture_s"] = time.perf_counter() - t3
     timings["total_s"] = time.perf_counter() - t0

@@ -20,8 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..core import rasterize, rotate_points, transform_points
-from ..scans import sample_texture
+from ..core import rasterize, rotate_points, sample_texture, transform_points
 from .fusion import HeadCylinder
 from .source import Intrinsics
 
@@ -43,15 +42,6 @@ class Keyframe:
     color: np.ndarray  # (H, W, 3) uint8 RGB
     cyl_from_cam: np.ndarray  # (4, 4)
     reference: bool = False
-
-
-def sample_image(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Bilinear lookup of an (H, W, C) or (H, W) image at pixel coordinates ``xy`` (N, 2),
-    border clamped: :func:`scanrig.scans.sample_texture` for a flat list of points."""
-
-    xy = np.asarray(xy, dtype=np.float32).reshape(-1, 2)
-    image = np.asarray(image, dtype=np.float32)
-    return sample_texture(image if image.ndim == 3 else image[..., None], xy)
 
 
 def texel_surface(cyl: HeadCylinder, r_map: np.ndarray, region: np.ndarray, scale: int):
@@ -86,7 +76,7 @@ def texel_surface(cyl: HeadCylinder, r_map: np.ndarray, region: np.ndarray, scal
     return q, n, valid
 
 
-def bake_texture(cyl: HeadCylinder, intr: Intrinsics, r_map: np.ndarray, region: np.ndarray,
+def bake_keyframe_texture(cyl: HeadCylinder, intr: Intrinsics, r_map: np.ndarray, region: np.ndarray,
                  mesh_q: np.ndarray, mesh_faces: np.ndarray, keyframes: list[Keyframe], *,
                  scale: int = 2) -> tuple[np.ndarray, dict]:
     """Blend the keyframes into a texture in the map layout.
@@ -132,7 +122,7 @@ def bake_texture(cyl: HeadCylinder, intr: Intrinsics, r_map: np.ndarray, region:
         w = np.clip((cos - MIN_COS) / (1.0 - MIN_COS), 0.0, 1.0) ** 2 * feather * seen * inside
         if kf.reference:
             w = w * REFERENCE_BOOST
-        cols.append(sample_image(kf.color.astype(np.float32) / 255.0, xy))
+        cols.append(sample_texture(kf.color.astype(np.float32) / 255.0, xy))
         wts.append(w)
     # exposure: per-channel gain of each keyframe to the reference where both see well
     gains = []

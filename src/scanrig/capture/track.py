@@ -23,23 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core import (
-    MOUTH_CORNERS,
-    OUTER_EYE_CORNERS,
-    InputError,
-    rigid_from_points,
-    rotation_angle_deg,
-    transform_points,
-)
-from .fusion import (
-    R_MAX_MM,
-    R_MIN_MM,
-    FramePoints,
-    HeadCylinder,
-    HeadMap,
-    frame_points,
-    head_axes,
-)
+from ..core import MOUTH_CORNERS, OUTER_EYE_CORNERS, InputError, rigid_from_points, rotation_angle_deg, transform_points
+from .fusion import R_MAX_MM, R_MIN_MM, FramePoints, HeadCylinder, HeadMap, frame_points, head_axes
 from .source import FrameSource, Intrinsics
 
 #: Landmarks used to place the head and re-initialise (brows, nose, eyes: rigid, not on the silhouette).

@@ -1,4 +1,5 @@
-"""What every stage shares: errors, file I/O, the rasteriser, map sampling, geometry, the 68-point layout.
+"""What every stage shares: errors, file I/O, the rasteriser, image and map sampling, numba kernels, geometry,
+the 68-point layout.
 
 Nothing here knows about a stage; every stage may use it.
 
@@ -7,7 +8,9 @@ Nothing here knows about a stage; every stage may use it.
 * :mod:`.fileio`: atomic writes (temp file, then rename), PNG and image I/O.
 * :mod:`.obj_io`: :func:`read_obj` (vertex order and per-corner UVs kept).
 * :mod:`.raster`: the numba z-buffer rasteriser returning a G-buffer.
-* :mod:`.mapsample`: bilinear sampling of the cylindrical maps.
+* :mod:`.mapsample`: bilinear sampling: :func:`sample_texture` (``cv2.remap``, images and
+  fields) and the exact :func:`sample_map`, :func:`sample_map_valid` (geometry from maps).
+* :mod:`.jit`: :func:`lazy_kernels`, how every stage compiles its numba kernels on first use.
 * :mod:`.geometry`: rigid motions, Kabsch, axis-angle, vertex normals.
 * :mod:`.face68`: the 68-point landmark layout and its index groups.
 """
@@ -33,7 +36,7 @@ from .face68 import (
     RIGHT_BROW,
     RIGHT_EYE,
 )
-from .fileio import atomic_path, png_bytes, read_image, to_uint8, write_bytes, write_png, write_text
+from .fileio import atomic_path, jsonable, png_bytes, read_image, to_uint8, write_bytes, write_png, write_text
 from .geometry import (
     cross_rows,
     rigid_from_points,
@@ -43,7 +46,8 @@ from .geometry import (
     transform_points,
     vertex_normals,
 )
-from .mapsample import sample_map, sample_map_valid
+from .jit import lazy_kernels
+from .mapsample import sample_map, sample_map_valid, sample_texture
 from .obj_io import read_obj
 from .raster import GBuffer, interpolate, rasterize
 
@@ -51,7 +55,8 @@ __all__ = [
     "BROWS", "CHIN", "EYE_CORNERS", "GBuffer", "INNER_EYE_CORNERS", "INNER_LIPS", "InputError", "JAW", "LEFT_BROW",
     "LEFT_EYE", "MOUTH_AND_CHIN", "MOUTH_CORNERS", "NOSE_BOTTOM", "NOSE_BRIDGE", "NOSE_TIP", "N_LANDMARKS",
     "OUTER_EYE_CORNERS", "OUTER_LIPS", "RIGHT_BROW", "RIGHT_EYE", "ScanrigError", "StageError", "atomic_path",
-    "cross_rows", "interpolate", "png_bytes", "rasterize", "read_image", "read_obj", "rigid_from_points",
-    "rotate_points", "rotation_angle_deg", "rotation_from_vector", "sample_map", "sample_map_valid", "to_uint8",
-    "transform_points", "vertex_normals", "write_bytes", "write_png", "write_text",
+    "cross_rows", "interpolate", "jsonable", "lazy_kernels", "png_bytes", "rasterize", "read_image", "read_obj",
+    "rigid_from_points", "rotate_points", "rotation_angle_deg", "rotation_from_vector", "sample_map",
+    "sample_map_valid", "sample_texture", "to_uint8", "transform_points", "vertex_normals", "write_bytes",
+    "write_png", "write_text",
 ]

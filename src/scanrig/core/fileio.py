@@ -102,3 +102,25 @@ def read_image(path: str | Path) -> np.ndarray:
         image = image[:, :, :3]
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB).astype(np.float32) / scale
 
+
+def jsonable(x):
+    """``x`` with numpy values, tuples and paths made JSON types (for ``json.dumps``).
+
+    Non-finite floats become None, so the output is strict JSON (``NaN`` is not).
+    """
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if np.isfinite(v) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.bool_,)):
+        return bool(x)
+    if isinstance(x, Path):
+        return str(x)
+    return x

@@ -1,10 +1,12 @@
-"""Vectorised triangle rasteriser shared by every stage that turns a mesh into an image.
+"""Triangle rasteriser shared by every stage that turns a mesh into an image.
 
-One rasteriser serves the frontal render for landmark detection, the cylindrical
-unwrap, the virtual RGB-D sensor and texture baking into an artist UV layout.  It
-returns a G-buffer (which triangle covers each pixel and the barycentric
-coordinates of the pixel centre in it); callers interpolate whatever attributes
-they need with :func:`interpolate`.
+A z-buffer loop over the triangles, compiled with numba on first use
+(:func:`.lazy_kernels`).  One rasteriser serves the frontal render for
+landmark detection, the cylindrical unwrap, the virtual RGB-D sensor and
+texture baking into an artist UV layout.  It returns a G-buffer (which
+triangle covers each pixel and the barycentric coordinates of the pixel
+centre in it); callers interpolate whatever attributes they need with
+:func:`interpolate`.
 
 Convention
 ----------
@@ -22,6 +24,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from .jit import lazy_kernels
 
 
 @dataclass(frozen=True)
@@ -94,59 +98,54 @@ def rasterize(
     return GBuffer(face=face, bary=bary, depth=zbuf.astype(np.float32))
 
 
-_KERNEL = None
-
-
+@lazy_kernels
 def _rasterize_kernel():
-    """Compile (once per process, cached on disk by numba) the z-buffer loop.
+    """The z-buffer loop, compiled on first use (once per process, cached on disk by numba).
 
     A per-triangle loop is the natural shape of a rasteriser; numba runs it at C
     speed (about 30 ms for 300k triangles at 1024x1024), some 50x faster than
     the best vectorised numpy formulation, which must materialise every
     candidate pixel.
     """
-    global _KERNEL
-    if _KERNEL is None:
-        import numba  # heavy: numba compiles on first use
+    import numba  # heavy: numba compiles on first use
 
-        @numba.njit(cache=True, nogil=True)
-        def kernel(xy, depth, faces, face_ids, face, bary, zbuf):
-            height, width = face.shape
-            for fid in face_ids:
-                i0, i1, i2 = faces[fid, 0], faces[fid, 1], faces[fid, 2]
-                ax, ay = xy[i0, 0], xy[i0, 1]
-                bx, by = xy[i1, 0], xy[i1, 1]
-                cx, cy = xy[i2, 0], xy[i2, 1]
-                za, zb, zc = depth[i0], depth[i1], depth[i2]
-                if not (np.isfinite(ax) and np.isfinite(ay) and np.isfinite(bx) and np.isfinite(by)
-                        and np.isfinite(cx) and np.isfinite(cy)
-                        and np.isfinite(za) and np.isfinite(zb) and np.isfinite(zc)):
-                    continue
-                area2 = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
-                if abs(area2) < 1e-12:
-                    continue
-                x0 = max(int(np.ceil(min(ax, bx, cx) - 1e-9)), 0)
-                x1 = min(int(np.floor(max(ax, bx, cx) + 1e-9)), width - 1)
-                y0 = max(int(np.ceil(min(ay, by, cy) - 1e-9)), 0)
-                y1 = min(int(np.floor(max(ay, by, cy) + 1e-9)), height - 1)
-                inv = 1.0 / area2
-                for py in range(y0, y1 + 1):
-                    for px in range(x0, x1 + 1):
-                        w0 = ((bx - px) * (cy - py) - (by - py) * (cx - px)) * inv
-                        w1 = ((cx - px) * (ay - py) - (cy - py) * (ax - px)) * inv
-                        w2 = 1.0 - w0 - w1
-                        if w0 < -1e-7 or w1 < -1e-7 or w2 < -1e-7:
-                            continue
-                        z = w0 * za + w1 * zb + w2 * zc
-                        if z < zbuf[py, px]:
-                            zbuf[py, px] = z
-                            face[py, px] = fid
-                            bary[py, px, 0] = min(max(w0, 0.0), 1.0)
-                            bary[py, px, 1] = min(max(w1, 0.0), 1.0)
-                            bary[py, px, 2] = min(max(w2, 0.0), 1.0)
+    @numba.njit(cache=True, nogil=True)
+    def kernel(xy, depth, faces, face_ids, face, bary, zbuf):
+        height, width = face.shape
+        for fid in face_ids:
+            i0, i1, i2 = faces[fid, 0], faces[fid, 1], faces[fid, 2]
+            ax, ay = xy[i0, 0], xy[i0, 1]
+            bx, by = xy[i1, 0], xy[i1, 1]
+            cx, cy = xy[i2, 0], xy[i2, 1]
+            za, zb, zc = depth[i0], depth[i1], depth[i2]
+            if not (np.isfinite(ax) and np.isfinite(ay) and np.isfinite(bx) and np.isfinite(by)
+                    and np.isfinite(cx) and np.isfinite(cy)
+                    and np.isfinite(za) and np.isfinite(zb) and np.isfinite(zc)):
+                continue
+            area2 = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+            if abs(area2) < 1e-12:
+                continue
+            x0 = max(int(np.ceil(min(ax, bx, cx) - 1e-9)), 0)
+            x1 = min(int(np.floor(max(ax, bx, cx) + 1e-9)), width - 1)
+            y0 = max(int(np.ceil(min(ay, by, cy) - 1e-9)), 0)
+            y1 = min(int(np.floor(max(ay, by, cy) + 1e-9)), height - 1)
+            inv = 1.0 / area2
+            for py in range(y0, y1 + 1):
+                for px in range(x0, x1 + 1):
+                    w0 = ((bx - px) * (cy - py) - (by - py) * (cx - px)) * inv
+                    w1 = ((cx - px) * (ay - py) - (cy - py) * (ax - px)) * inv
+                    w2 = 1.0 - w0 - w1
+                    if w0 < -1e-7 or w1 < -1e-7 or w2 < -1e-7:
+                        continue
+                    z = w0 * za + w1 * zb + w2 * zc
+                    if z < zbuf[py, px]:
+                        zbuf[py, px] = z
+                        face[py, px] = fid
+                        bary[py, px, 0] = min(max(w0, 0.0), 1.0)
+                        bary[py, px, 1] = min(max(w1, 0.0), 1.0)
+                        bary[py, px, 2] = min(max(w2, 0.0), 1.0)
 
-        _KERNEL = kernel
-    return _KERNEL
+    return kernel
 
 
 def interpolate(gbuffer: GBuffer, faces: np.ndarray, attributes: np.ndarray, *, fill: float = 0.0) -> np.ndarray:

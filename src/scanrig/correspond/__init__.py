@@ -6,19 +6,20 @@ The paper's three steps, one module each, composed by :func:`correspond`:
   closing eye the pre-warp's say (:func:`eye_closure_weight`);
 * :mod:`.flow`: the flow images and DIS optical flow with confidence and fill
   (:func:`dense_flow`, :func:`normalised_grey`);
-* :mod:`.warp`: resampling maps through a field (:func:`warp_maps`, :func:`sample_points`);
+* :mod:`.warp`: resampling maps through a field (:func:`warp_maps`); points are read from fields
+  with :func:`scanrig.core.sample_texture` (``outside="nan"``);
 * :mod:`.edits`: the user's masks and pins (:class:`Edits`, :func:`load_edits`);
 * :mod:`.correspondence`: :class:`Correspondence` and :func:`correspond`.
 """
 
+from .correspondence import Correspondence, correspond
 from .edits import EDITS_SUFFIX, Edits, find_edits, load_edits
-from .warp import sample_points, warp_maps
 from .flow import NEUTRAL_GREY, dense_flow, flow_image, normalised_grey, push_pull
 from .prewarp import eye_closure_weight, prewarp, prewarp_field
-from .correspondence import Correspondence, correspond
+from .warp import warp_maps
 
 __all__ = [
     "Correspondence", "EDITS_SUFFIX", "Edits", "NEUTRAL_GREY", "correspond", "dense_flow", "eye_closure_weight",
     "find_edits", "flow_image", "load_edits", "normalised_grey", "prewarp", "prewarp_field", "push_pull",
-    "sample_points", "warp_maps",
+    "warp_maps",
 ]

@@ -60,11 +60,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core import sample_texture
 from ..unwrap import FaceMaps
 from .edits import Edits, _draw_dots, _polygon_mask
 from .flow import _flow_pass, flow_image
 from .prewarp import _vet_landmarks, eye_closure_weight, prewarp
-from .warp import _kernels, _remap, sample_points, warp_maps
+from .warp import _kernels, _remap, warp_maps
 
 __all__ = ["Correspondence", "correspond"]
 
@@ -244,12 +245,12 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
 
     # 10. diagnostics
     all_idx = np.flatnonzero(lm_ok)
-    lm_res = np.linalg.norm(sample_points(source_xy, tgt_lm[all_idx]) - src_lm[all_idx], axis=1)
+    lm_res = np.linalg.norm(sample_texture(source_xy, tgt_lm[all_idx], outside="nan") - src_lm[all_idx], axis=1)
     fin = np.isfinite(lm_res)
     landmark_rms = float(np.sqrt(np.mean(lm_res[fin] ** 2))) if fin.any() else float("nan")
     used = fin & ~np.isin(all_idx, rejected_idx)
     used_rms = float(np.sqrt(np.mean(lm_res[used] ** 2))) if used.any() else float("nan")
-    pin_res = (np.linalg.norm(sample_points(source_xy, pins_px[:, 1]) - pins_px[:, 0], axis=1)
+    pin_res = (np.linalg.norm(sample_texture(source_xy, pins_px[:, 1], outside="nan") - pins_px[:, 0], axis=1)
                if n_pins else np.zeros(0))
     sub = (slice(None, None, 4), slice(None, None, 4))  # summaries on a 1/16 subsample
     tv = np.asarray(target.valid, dtype=bool)[sub]

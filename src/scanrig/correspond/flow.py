@@ -19,13 +19,13 @@ map and scale with ``W / 1024``.
 
 from __future__ import annotations
 
-import functools
 import math
 import types
 
 import cv2
 import numpy as np
 
+from ..core import lazy_kernels, sample_texture
 from ..unwrap import FaceMaps
 from .warp import _kernels as _warp_kernels
 from .warp import _remap
@@ -52,9 +52,9 @@ _CONF_ERODE_PX = 4.0
 _BLEND_LO, _BLEND_HI = 0.1, 0.5
 
 
-@functools.cache
+@lazy_kernels
 def _kernels() -> types.SimpleNamespace:
-    """Numba loops of the flow, compiled once per process and cached on disk.
+    """Numba loops of the flow, compiled on first use (once per process, cached on disk).
 
     Each fuses what would be several full-image numpy passes (each ~5-15 ms at
     1024x1024) into one: the flow-image quantisation, the confidence and the
@@ -143,8 +143,8 @@ def _kernels() -> types.SimpleNamespace:
                 for k in range(c):
                     out[i, j, k] = a * p[i, j, k] * inv + (1.0 - a) * up[i, j, k]
 
-    return types.SimpleNamespace(**{f.__name__: f for f in (
-        lcn_grey, dark_weight, fb_photo, confidence, ramp, premultiply, pull)})
+    return types.SimpleNamespace(lcn_grey=lcn_grey, dark_weight=dark_weight, fb_photo=fb_photo, confidence=confidence,
+                                 ramp=ramp, premultiply=premultiply, pull=pull)
 
 
 # --------------------------------------------------------------------------- flow images
@@ -420,7 +420,7 @@ def _flow_pass(src_img, tgt_img, src_ok, tgt_ok, xy, xy_disp, *, finest_scale, p
 
     # compose: xy'(p) = xy(p + flow(p)), the displacement being 0 past the border (fixed anchors)
     wk.add_grid(flow, q)
-    disp_q = _remap(xy_disp, q, border=cv2.BORDER_REPLICATE)
+    disp_q = sample_texture(xy_disp, q)
     out = np.empty_like(q)
     out_disp = np.empty_like(q)
     wk.compose(q, disp_q, out, out_disp)

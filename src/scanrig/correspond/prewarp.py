@@ -16,7 +16,6 @@ indexed by target pixel ``[row, col]`` and holds source map coordinates ``(x, y)
 
 from __future__ import annotations
 
-import functools
 import math
 import types
 
@@ -24,9 +23,8 @@ import cv2
 import numpy as np
 from scipy.spatial import Delaunay
 
-from ..core import LEFT_BROW, LEFT_EYE, RIGHT_BROW, RIGHT_EYE
+from ..core import LEFT_BROW, LEFT_EYE, RIGHT_BROW, RIGHT_EYE, lazy_kernels, sample_texture
 from .flow import dense_flow
-from .warp import sample_points
 
 __all__ = ["eye_closure_weight", "prewarp_field"]
 
@@ -90,9 +88,9 @@ def _triangulate(src: np.ndarray, tgt: np.ndarray, removable: np.ndarray):
         keep[idx[bad[int(np.argmax(scores))]]] = False
 
 
-@functools.cache
+@lazy_kernels
 def _kernels() -> types.SimpleNamespace:
-    """The numba loop of the pre-warp, compiled once per process and cached on disk.
+    """The numba loop of the pre-warp, compiled on first use (once per process, cached on disk).
 
     ``affine_field`` rasterises the piecewise-affine field in one pass (~5 ms
     at 1024x1024, against ~65 ms for per-triangle warpAffine and ~300 ms for a
@@ -274,8 +272,8 @@ def _vet_landmarks(src_img: np.ndarray, tgt_img: np.ndarray, src_pts: np.ndarray
     level = max(0, int(round(math.log2(max(w, 1) / 128.0))))
     fwd = dense_flow(src_img, tgt_img, finest_scale=level, refine_iterations=0)
     bwd = dense_flow(tgt_img, src_img, finest_scale=level, refine_iterations=0)
-    f = sample_points(fwd, tgt_pts)
-    fb = np.linalg.norm(f + sample_points(bwd, tgt_pts + f), axis=1)
+    f = sample_texture(fwd, tgt_pts, outside="nan")
+    fb = np.linalg.norm(f + sample_texture(bwd, tgt_pts + f, outside="nan"), axis=1)
     disagree = np.linalg.norm((src_pts - tgt_pts) - f, axis=1)
     disagree = np.where(np.isfinite(disagree), disagree, 0.0)
     fb = np.where(np.isfinite(fb), fb, np.inf)

@@ -2,10 +2,11 @@
 
 :func:`warp_maps` resamples all of an expression's maps at the correspondence
 (one ``cv2.remap`` of a validity-weighted stack, so invalid pixels never leak
-into valid ones); ``_remap`` and ``sample_points`` are the bilinear lookups of dense
-fields and of points that :mod:`scanrig.flow`, :mod:`scanrig.prewarp` and
-:mod:`scanrig.correspond` share.  It is the lowest layer of the stage and
-imports none of them.
+into valid ones); ``_remap`` is the bilinear lookup of dense images through a
+coordinate field, zero outside, and ``_kernels`` the numba loops, that
+:mod:`.flow` and :mod:`.correspondence` share (points and clamped lookups use
+:func:`scanrig.core.sample_texture`).  It is the lowest layer of the stage and
+imports none of its other modules.
 
 Convention
 ----------
@@ -16,21 +17,21 @@ target pixel ``[row, col]`` and holds source map coordinates ``(x, y)``.
 
 from __future__ import annotations
 
-import functools
 import threading
 import types
 
 import cv2
 import numpy as np
 
+from ..core import lazy_kernels
 from ..unwrap import FaceMaps
 
 __all__ = ["warp_maps"]
 
 
-@functools.cache
+@lazy_kernels
 def _kernels() -> types.SimpleNamespace:
-    """Numba loops of the resampling, compiled once per process and cached on disk.
+    """Numba loops of the resampling, compiled on first use (once per process, cached on disk).
 
     Each fuses what would be several full-image numpy passes (each ~5-15 ms at
     1024x1024) into one: composing coordinate fields (``add_grid``,
@@ -129,24 +130,20 @@ def _kernels() -> types.SimpleNamespace:
                 for k in range(3):
                     normal[i, j, k] = res[i, j, 6 + k] / nn if nn > 1e-12 else 0.0
 
-    return types.SimpleNamespace(**{f.__name__: f for f in (
-        add_grid, compose, split_map, mask_xy, pack_maps, unpack_maps)})
+    return types.SimpleNamespace(add_grid=add_grid, compose=compose, split_map=split_map, mask_xy=mask_xy,
+                                 pack_maps=pack_maps, unpack_maps=unpack_maps)
 
 
-def _remap(image: np.ndarray, xy: np.ndarray, *, border=cv2.BORDER_CONSTANT) -> np.ndarray:
-    """Bilinear ``image`` at ``xy`` (H, W, 2) float32 map coordinates, any channel count."""
-    out = cv2.remap(image, xy[..., 0], xy[..., 1], cv2.INTER_LINEAR, borderMode=border, borderValue=0)
+def _remap(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Bilinear ``image`` (H, W) or (H, W, C) at ``xy`` (H', W', 2) float32 map coordinates, 0 outside.
+
+    Zero, not the clamp or NaN of :func:`scanrig.core.sample_texture`: the
+    stacks read here carry a data-weight channel, and past the border there
+    is no data, so every channel reads 0 there and partly outside the weight
+    falls off smoothly.  Returns (H', W') or (H', W', C), ``image``'s dtype.
+    """
+    out = cv2.remap(image, xy[..., 0], xy[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     return out.reshape(xy.shape[:2] + image.shape[2:])
-
-
-def sample_points(image: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Bilinear ``image`` (H, W, C) at points (N, 2); NaN outside."""
-    pts = np.asarray(pts, dtype=np.float32).reshape(1, -1, 2)
-    if pts.shape[1] == 0:
-        return np.zeros((0,) + image.shape[2:], dtype=np.float32)
-    out = cv2.remap(image, pts[..., 0], pts[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                    borderValue=float("nan"))
-    return out.reshape((-1,) + image.shape[2:])
 
 
 _SCRATCH = threading.local()

@@ -8,9 +8,9 @@ interrupted export never leaves a partial file behind.
 * :mod:`.usd`: ``rig.usda`` / ``rig.usdc`` (UsdSkel blend shapes).
 """
 
-from .prepare import check_rig, export_normals
 from .gltf import find_node_modules, glb_bytes, validate_glb, write_glb
 from .obj import write_shapes
+from .prepare import check_rig, export_normals
 from .usd import write_usd
 
 __all__ = ["check_rig", "export_normals", "find_node_modules", "glb_bytes", "validate_glb", "write_glb", "write_shapes", "write_usd"]

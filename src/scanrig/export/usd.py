@@ -48,14 +48,7 @@ def write_usd(path: str | Path, rig: Rig, *, texture: str | None = "textures/neu
         (re)written there too (the same file :func:`write_shapes` writes), so
         the stage's asset references always resolve.  ``None``: no material.
     """
-    from pxr import (  # heavy: usd-core, only when writing USD
-        Gf,
-        Sdf,
-        Usd,
-        UsdGeom,
-        UsdSkel,
-        Vt,
-    )
+    from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt  # heavy: usd-core, only when writing USD
 
     check_rig(rig)
     path = Path(path)

@@ -5,7 +5,7 @@ every 2D landmark is lifted onto the surface through the render's G-buffer;
 the eye corners' distance then gives the scan's unit in millimetres.
 
 * :mod:`.detect`: the stage: :class:`Landmarks`, :func:`detect_landmarks`, the
-  manual ``<scan>.landmarks.json`` (always wins), :func:`mm_per_unit`;
+  manual ``<scan>.landmarks.json`` (always wins), :func:`estimate_mm_per_unit`;
 * :mod:`.detectors`: the :class:`LandmarkDetector` protocol, :class:`DlibDetector`,
   :func:`shape_plausibility`, :func:`draw_landmarks`;
 * :mod:`.frontal`: :class:`FrontalView` and its camera convention, :func:`render_frontal`,
@@ -15,23 +15,36 @@ the eye corners' distance then gives the scan's unit in millimetres.
 The 68-point layout itself is :mod:`scanrig.core.face68`.
 """
 
-from .detectors import (
-    DlibDetector, LandmarkDetector, draw_landmarks, predictor_model_path, shape_plausibility,
+from .detect import (
+    COMMON_UNITS,
+    INNER_EYE_DISTANCE_MM,
+    OUTER_EYE_DISTANCE_MM,
+    UNIT_SNAP_FACTOR,
+    Landmarks,
+    detect_landmarks,
+    estimate_mm_per_unit,
+    landmarks_to_json,
+    load_manual_landmarks,
+    manual_landmarks_path,
+    unit_name,
 )
+from .detectors import DlibDetector, LandmarkDetector, draw_landmarks, predictor_model_path, shape_plausibility
 from .frontal import (
-    FACE_FILL, FACE_FILL_RANGE, MESH_FILL, FrontalView, lift_to_surface, look_rotation, mean_normal,
+    FACE_FILL,
+    FACE_FILL_RANGE,
+    MESH_FILL,
+    FrontalView,
+    lift_to_surface,
+    look_rotation,
+    mean_normal,
     render_frontal,
 )
 from .search import MIN_VALID, REFINE_ANGLE_DEG, detect_in_view
-from .detect import (
-    COMMON_UNITS, INNER_EYE_DISTANCE_MM, OUTER_EYE_DISTANCE_MM, UNIT_SNAP_FACTOR, Landmarks, detect_landmarks,
-    landmarks_to_json, load_manual_landmarks, manual_landmarks_path, mm_per_unit, unit_name,
-)
 
 __all__ = [
     "COMMON_UNITS", "DlibDetector", "FACE_FILL", "FACE_FILL_RANGE", "FrontalView", "INNER_EYE_DISTANCE_MM",
     "LandmarkDetector", "Landmarks", "MESH_FILL", "MIN_VALID", "OUTER_EYE_DISTANCE_MM", "REFINE_ANGLE_DEG",
     "UNIT_SNAP_FACTOR", "detect_in_view", "detect_landmarks", "draw_landmarks", "landmarks_to_json",
     "lift_to_surface", "load_manual_landmarks", "look_rotation", "manual_landmarks_path", "mean_normal",
-    "mm_per_unit", "predictor_model_path", "render_frontal", "shape_plausibility", "unit_name",
+    "estimate_mm_per_unit", "predictor_model_path", "render_frontal", "shape_plausibility", "unit_name",
 ]

@@ -5,7 +5,7 @@ colours), a 2D landmark detector runs on it (dlib's HOG frontal face detector an
 68-point shape predictor by default, anything implementing
 :class:`LandmarkDetector` otherwise) and every 2D landmark is lifted onto the
 surface through the render's G-buffer.  The distance between the eye corners
-then gives the scan's unit (:func:`mm_per_unit`), so every later threshold can be
+then gives the scan's unit (:func:`estimate_mm_per_unit`), so every later threshold can be
 written in millimetres.
 
 Where detection fails or is wrong, the user writes the landmarks by hand in
@@ -14,7 +14,7 @@ Where detection fails or is wrong, the user writes the landmarks by hand in
 
 This module is the stage: :class:`Landmarks`, :func:`detect_landmarks`, the
 manual JSON (:func:`manual_landmarks_path`, :func:`load_manual_landmarks`,
-:func:`landmarks_to_json`), :func:`mm_per_unit` and :func:`unit_name`.  Its
+:func:`landmarks_to_json`), :func:`estimate_mm_per_unit` and :func:`unit_name`.  Its
 parts are topic modules, each name re-exported here (``from scanrig.landmarks
 import ...`` works for all of them, see ``__all__``):
 
@@ -41,28 +41,15 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core import (
-    INNER_EYE_CORNERS,
-    N_LANDMARKS,
-    OUTER_EYE_CORNERS,
-    InputError,
-    StageError,
-)
+from ..core import INNER_EYE_CORNERS, N_LANDMARKS, OUTER_EYE_CORNERS, InputError, StageError
 from ..scans import Scan
 from .detectors import DlibDetector, LandmarkDetector
-from .frontal import (
-    FACE_FILL_RANGE,
-    FrontalView,
-    _up_candidates,
-    look_rotation,
-    mean_normal,
-    render_frontal,
-)
+from .frontal import FACE_FILL_RANGE, FrontalView, _up_candidates, look_rotation, mean_normal, render_frontal
 from .search import REFINE_ANGLE_DEG, _face_frame, _search, detect_in_view
 
 __all__ = [
     "COMMON_UNITS", "INNER_EYE_DISTANCE_MM", "OUTER_EYE_DISTANCE_MM", "UNIT_SNAP_FACTOR", "Landmarks",
-    "detect_landmarks", "landmarks_to_json", "load_manual_landmarks", "manual_landmarks_path", "mm_per_unit",
+    "detect_landmarks", "landmarks_to_json", "load_manual_landmarks", "manual_landmarks_path", "estimate_mm_per_unit",
     "unit_name",
 ]
 
@@ -289,7 +276,7 @@ def _use_manual(scan: Scan, manual: Path, size: int) -> Landmarks:
 # Unit
 # --------------------------------------------------------------------------------------
 
-def mm_per_unit(landmarks: Landmarks) -> float:
+def estimate_mm_per_unit(landmarks: Landmarks) -> float:
     """Millimetres per scan unit, from the eye-corner distances.
 
     The outer (36-45, about 95 mm in adults) and inner (39-42, about 32.5 mm)

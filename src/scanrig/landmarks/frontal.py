@@ -25,10 +25,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
-from ..core import GBuffer, rasterize, to_uint8
+from ..core import GBuffer, lazy_kernels, rasterize, sample_texture, to_uint8
 from ..scans import Scan, uv_to_pixels
 
 __all__ = [
@@ -181,8 +180,8 @@ def _shade(scan: Scan, gbuffer: GBuffer) -> np.ndarray:
     """Colour (H, W, 3) float32 of ``scan`` in ``gbuffer`` (as :func:`scanrig.scans.shade`), zeros where empty.
 
     Interpolates with a small numba loop (~2 ms at 512x512 against ~20 ms for
-    :func:`scanrig.raster.interpolate`) and samples the texture with (H, W)
-    maps in one cv2.remap (a flattened (H*W, 1) map fails beyond 32767 pixels).
+    :func:`scanrig.core.interpolate`) and samples the texture at the (H, W, 2)
+    image of texture coordinates (:func:`scanrig.core.sample_texture`).
     """
 
     if scan.has_texture:
@@ -195,38 +194,31 @@ def _shade(scan: Scan, gbuffer: GBuffer) -> np.ndarray:
                      np.ascontiguousarray(attributes), out)
     if not scan.has_texture:
         return out
-    color = cv2.remap(np.ascontiguousarray(scan.texture, dtype=np.float32), np.ascontiguousarray(out[..., 0]),
-                      np.ascontiguousarray(out[..., 1]), interpolation=cv2.INTER_LINEAR,
-                      borderMode=cv2.BORDER_REPLICATE)
+    color = sample_texture(scan.texture, out)
     color[gbuffer.face < 0] = 0.0
     return color
 
 
-_INTERP = None
-
-
+@lazy_kernels
 def _interp_kernel():
     """Per-pixel barycentric interpolation of vertex attributes (numba, compiled once, cached on disk)."""
-    global _INTERP
-    if _INTERP is None:
-        import numba  # heavy: numba compiles on first use
+    import numba  # heavy: numba compiles on first use
 
-        @numba.njit(cache=True, nogil=True)
-        def kernel(face, bary, faces, attributes, out):
-            h, w = face.shape
-            nc = attributes.shape[1]
-            for r in range(h):
-                for c in range(w):
-                    f = face[r, c]
-                    if f < 0:
-                        continue
-                    i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
-                    b0, b1, b2 = bary[r, c, 0], bary[r, c, 1], bary[r, c, 2]
-                    for k in range(nc):
-                        out[r, c, k] = b0 * attributes[i0, k] + b1 * attributes[i1, k] + b2 * attributes[i2, k]
+    @numba.njit(cache=True, nogil=True)
+    def kernel(face, bary, faces, attributes, out):
+        h, w = face.shape
+        nc = attributes.shape[1]
+        for r in range(h):
+            for c in range(w):
+                f = face[r, c]
+                if f < 0:
+                    continue
+                i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
+                b0, b1, b2 = bary[r, c, 0], bary[r, c, 1], bary[r, c, 2]
+                for k in range(nc):
+                    out[r, c, k] = b0 * attributes[i0, k] + b1 * attributes[i1, k] + b2 * attributes[i2, k]
 
-        _INTERP = kernel
-    return _INTERP
+    return kernel
 
 
 def mean_normal(scan: Scan, *, max_faces: int = 30000) -> tuple[np.ndarray, float]:

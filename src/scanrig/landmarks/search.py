@@ -34,24 +34,10 @@ import math
 
 import numpy as np
 
-from ..core import (
-    INNER_EYE_CORNERS,
-    MOUTH_CORNERS,
-    N_LANDMARKS,
-    NOSE_TIP,
-    OUTER_EYE_CORNERS,
-)
+from ..core import INNER_EYE_CORNERS, MOUTH_CORNERS, N_LANDMARKS, NOSE_TIP, OUTER_EYE_CORNERS
 from ..scans import Scan
 from .detectors import LandmarkDetector
-from .frontal import (
-    FrontalView,
-    _unit,
-    _up_candidates,
-    lift_to_surface,
-    look_rotation,
-    mean_normal,
-    render_frontal,
-)
+from .frontal import FrontalView, _unit, _up_candidates, lift_to_surface, look_rotation, mean_normal, render_frontal
 
 __all__ = ["MIN_VALID", "REFINE_ANGLE_DEG"]
 

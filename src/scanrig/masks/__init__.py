@@ -7,12 +7,27 @@
 """
 
 from .maskset import (
-    MIN_SHARE, MaskSet, assign_masks, load_masks, load_overrides, sample_image, vertex_masks, write_masks,
+    MIN_SHARE,
+    MaskSet,
+    assign_masks,
+    load_masks,
+    load_overrides,
+    sample_image,
+    vertex_masks,
+    write_masks,
 )
 from .regions import MIDLINE_LANDMARKS, REGIONS, FaceFrame2D, make_region_masks, region_values
 from .symmetry import (
-    ARKIT_BILATERAL, ARKIT_CENTRAL, Midline, auto_split, should_split, side_weight_image, split_left_right,
-    split_names, split_texture, symmetry,
+    ARKIT_BILATERAL,
+    ARKIT_CENTRAL,
+    Midline,
+    auto_split,
+    should_split,
+    side_weight_image,
+    split_left_right,
+    split_names,
+    split_texture,
+    symmetry,
 )
 
 __all__ = [

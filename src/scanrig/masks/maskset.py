@@ -50,8 +50,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..core import InputError, write_bytes
-from ..scans import sample_texture, uv_to_pixels
+from ..core import InputError, sample_texture, write_bytes
+from ..scans import uv_to_pixels
 
 __all__ = [
     "MIN_SHARE", "MaskSet", "assign_masks", "load_masks", "load_overrides", "sample_image", "vertex_masks",
@@ -66,15 +66,15 @@ MIN_PEAK = 0.5
 
 
 def sample_image(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear lookup of a (S, S) or (S, S, C) image at OBJ-convention UVs (N, 2)."""
+    """Bilinear lookup of an (H, W) or (H, W, C) image at OBJ-convention UVs (N, 2), border clamped.
 
-    img = np.asarray(image, dtype=np.float32)
-    squeeze = img.ndim == 2
-    if squeeze:
-        img = img[..., None]
-    h, w = img.shape[:2]
-    out = sample_texture(img, uv_to_pixels(np.asarray(uv, dtype=np.float64), w, h))
-    return out[..., 0] if squeeze else out
+    :func:`scanrig.core.sample_texture` at :func:`scanrig.scans.uv_to_pixels`,
+    as the viewer's GPU samples the mask images at the artist UVs.  Returns
+    (N,) or (N, C) float32.
+    """
+
+    h, w = np.shape(image)[:2]
+    return sample_texture(image, uv_to_pixels(np.asarray(uv, dtype=np.float64), w, h))
 
 
 @dataclass

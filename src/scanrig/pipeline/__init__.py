@@ -7,8 +7,8 @@
 * :mod:`.report`: the HTML quality report.
 """
 
-from .report import status
 from .build import build, expression_scale
+from .report import status
 
 __all__ = [
     "build", "expression_scale", "status",

@@ -283,7 +283,7 @@ def _process_neutral(scan: Scan, opts: BuildOptions, detector) -> NeutralStage:
     timings = {}
     t = time.perf_counter()
     lm = _detect(scan, detector)
-    s = landmarks.mm_per_unit(lm)
+    s = landmarks.estimate_mm_per_unit(lm)
     timings["landmarks_s"] = time.perf_counter() - t
     vertices_mm = scan.vertices * s
     points_mm = lm.points * s
@@ -320,7 +320,7 @@ def _process_expression(scan: Scan, neutral: NeutralStage, reference: align.Neut
     timings = {}
     t = time.perf_counter()
     lm = _detect(scan, detector)
-    s = expression_scale(landmarks.mm_per_unit(lm), neutral.mm_per_unit)
+    s = expression_scale(landmarks.estimate_mm_per_unit(lm), neutral.mm_per_unit)
     timings["landmarks_s"] = time.perf_counter() - t
 
     t = time.perf_counter()

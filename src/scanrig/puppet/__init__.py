@@ -1,6 +1,8 @@
 """Playing the rig: ``scanrig puppet`` from video, a webcam, weight files or Live Link Face.
 
 * :mod:`.run`: :func:`puppet` and :func:`run_puppet`, one loop over a frame source;
+* :mod:`.sources`: the frame sources (:class:`VideoSource`, :class:`WeightFileSource`,
+  :class:`LiveSource`), iterators of :class:`SourceFrame`;
 * :mod:`.tracking`: 68 landmarks per video frame, One-Euro smoothing;
 * :mod:`.pose`: the head :class:`Pose`, its Jacobian, the weights' box QP;
 * :mod:`.solver`: :class:`PoseExpressionSolver` (landmarks), :class:`VideoPuppeteer`;
@@ -11,24 +13,24 @@
   streams, name mapping, recording.
 """
 
-from .render import face_axes, head_rotation, render_rig
-from .tracking import LandmarkTracker, OneEuroFilter
 from .calibration import LandmarkCalibration, calibrate_landmarks, calibration_weights
-from .pose import Pose, box_qp, pose_jacobian
 from .dense import DenseRefiner
-from .weight_files import WeightTrack, read_weights
-from .livelink import (
-    LIVE_LINK_NAMES, LiveFrame, LiveListener, live_link_packet, parse_json_message, parse_live_link,
-)
-from .solver import LANDMARK_WEIGHTS, FrameResult, PoseExpressionSolver, VideoPuppeteer
+from .livelink import LIVE_LINK_NAMES, LiveFrame, LiveListener, live_link_packet, parse_json_message, parse_live_link
+from .pose import Pose, box_qp, pose_jacobian
+from .render import face_axes, head_rotation, render_rig
 from .run import PuppetResult, puppet, recording_glb, run_puppet, sys_stdin_interactive
+from .solver import LANDMARK_WEIGHTS, FrameResult, PoseExpressionSolver, VideoPuppeteer
+from .sources import FrameSource, LiveSource, SourceFrame, VideoSource, WeightFileSource
+from .tracking import LandmarkTracker, OneEuroFilter
+from .weight_files import WeightTrack, read_weights
 from .weights import NameMap, Recorder, add_weights_animation, load_mapping, map_dict
 
 __all__ = [
-    "DenseRefiner", "FrameResult", "LANDMARK_WEIGHTS", "LIVE_LINK_NAMES", "LandmarkCalibration",
-    "LandmarkTracker", "LiveFrame", "LiveListener", "NameMap", "OneEuroFilter", "Pose", "PoseExpressionSolver",
-    "PuppetResult", "Recorder", "VideoPuppeteer", "WeightTrack", "add_weights_animation", "box_qp",
-    "calibrate_landmarks", "calibration_weights", "face_axes", "head_rotation", "live_link_packet",
-    "load_mapping", "map_dict", "parse_json_message", "parse_live_link", "pose_jacobian", "puppet",
-    "read_weights", "recording_glb", "render_rig", "run_puppet", "sys_stdin_interactive",
+    "DenseRefiner", "FrameResult", "FrameSource", "LANDMARK_WEIGHTS", "LIVE_LINK_NAMES", "LandmarkCalibration",
+    "LandmarkTracker", "LiveFrame", "LiveListener", "LiveSource", "NameMap", "OneEuroFilter", "Pose",
+    "PoseExpressionSolver", "PuppetResult", "Recorder", "SourceFrame", "VideoPuppeteer", "VideoSource",
+    "WeightFileSource", "WeightTrack", "add_weights_animation", "box_qp", "calibrate_landmarks",
+    "calibration_weights", "face_axes", "head_rotation", "live_link_packet", "load_mapping", "map_dict",
+    "parse_json_message", "parse_live_link", "pose_jacobian", "puppet", "read_weights", "recording_glb",
+    "render_rig", "run_puppet", "sys_stdin_interactive",
 ]

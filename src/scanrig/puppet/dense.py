@@ -28,10 +28,10 @@ import math
 import cv2
 import numpy as np
 
-from ..core import rasterize, rotation_from_vector
+from ..core import rasterize, rotation_from_vector, sample_texture
 from ..correspond import dense_flow, normalised_grey
 from ..rig import Rig
-from ..scans import sample_texture, uv_to_pixels
+from ..scans import uv_to_pixels
 from .pose import box_qp, pose_jacobian
 
 __all__ = ["DenseRefiner"]

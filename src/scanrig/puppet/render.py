@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core import interpolate, rasterize, rotation_from_vector, to_uint8
+from ..core import interpolate, rasterize, rotation_from_vector, sample_texture, to_uint8
 from ..rig import Rig, face_view
-from ..scans import sample_texture, uv_to_pixels
+from ..scans import uv_to_pixels
 
 __all__ = ["face_axes", "head_rotation", "render_rig"]
 

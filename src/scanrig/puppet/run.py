@@ -22,7 +22,8 @@ landmarks and are held at 0 (:attr:`PoseExpressionSolver.observable`).
 From weights
 ------------
 A CSV/JSON file of per-frame weights or a live UDP/WebSocket stream
-(:mod:`scanrig.weights_io`), mapped to the rig's expressions by name.
+(:mod:`scanrig.puppet.weight_files`, :mod:`scanrig.puppet.livelink`), mapped
+to the rig's expressions by name (:mod:`scanrig.puppet.weights`).
 
 Output
 ------
@@ -32,12 +33,14 @@ with a ``weights`` animation).
 
 Modules
 -------
-The video source's parts have their own modules, whose public names are
-re-exported here: :mod:`scanrig.tracking` (landmarks and their smoothing),
-:mod:`scanrig.retarget` (the pose and expression solve, landmark calibration,
-:class:`VideoPuppeteer`) and :mod:`scanrig.render` (rendering a rig, for the
-calibration and the benchmarks).  This module runs a source and streams or
-records its weights (:func:`run_puppet`, :func:`puppet`).
+The video source's parts have their own modules in this package:
+:mod:`~scanrig.puppet.tracking` (landmarks and their smoothing),
+:mod:`~scanrig.puppet.solver` (the pose and expression solve,
+:class:`VideoPuppeteer`), :mod:`~scanrig.puppet.calibration`,
+:mod:`~scanrig.puppet.dense` and :mod:`~scanrig.puppet.render`.  Each source is
+an iterator of frames (:mod:`scanrig.puppet.sources`); this module opens one
+and runs the loop that stops, paces, streams, records and times the frames of
+every source alike (:func:`run_puppet`, :func:`puppet`).
 """
 
 from __future__ import annotations
@@ -45,21 +48,19 @@ from __future__ import annotations
 import json
 import sys
 import time
-from collections.abc import Callable, Iterator
+import webbrowser
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from ..core import InputError
 from ..export import glb_bytes
 from ..rig import Rig
 from ..viewer import ViewerServer, websocket
-from .livelink import LiveListener
-from .weight_files import read_weights
-from .weights import NameMap, Recorder, load_mapping, map_dict
-from .solver import VideoPuppeteer
+from .sources import FrameSource, LiveSource, SourceFrame, VideoSource, WeightFileSource
+from .weights import Recorder, load_mapping
 
 __all__ = ["PuppetResult", "puppet", "recording_glb", "run_puppet", "sys_stdin_interactive"]
 
@@ -70,29 +71,44 @@ __all__ = ["PuppetResult", "puppet", "recording_glb", "run_puppet", "sys_stdin_i
 
 @dataclass
 class PuppetResult:
-    """What a puppeteering run produced."""
+    """What a puppeteering run produced.
+
+    Attributes
+    ----------
+    names : list of str
+        The rig's expressions, the columns of :attr:`weights`.
+    times : (N,) float64
+        Each output frame's time, seconds from the source's first frame.
+    weights : (N, K) float32
+        Each output frame's weights, in [0, 1].
+    frames : int
+        N.
+    seconds : float
+        Wall time from opening the source (including a video's landmark
+        calibration) to closing it.
+    fps : float
+        Frames per second of the sources' own work per frame (the video solve,
+        the name mapping), excluding reading, waiting, streaming, recording and
+        real-time pacing.
+    detections, frames_without_face : int
+        Video sources: frames on which the face detector ran, and frames on
+        which no face was found.
+    observable : list of str
+        Video sources: the expressions the landmarks can see.
+    outputs : list of Path
+        The recording's files (``OUT.glb``, ``OUT.csv``), when recording.
+    """
 
     names: list[str]
     times: np.ndarray
     weights: np.ndarray  # (N, K)
     frames: int
-    seconds: float  # wall time of the processing loop
-    fps: float  # frames processed per second (processing only, excluding any real-time pacing)
+    seconds: float
+    fps: float
     detections: int = 0
     frames_without_face: int = 0
     observable: list[str] = field(default_factory=list)
     outputs: list[Path] = field(default_factory=list)
-
-
-def _video_frames(cap, fps: float) -> Iterator[tuple[int, float, np.ndarray]]:
-
-    i = 0
-    while True:
-        ok, frame = cap.read()
-        if not ok:
-            return
-        yield i, i / fps, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
-        i += 1
 
 
 def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: int | None = None,
@@ -104,6 +120,10 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
                on_frame: Callable[[int, float, np.ndarray], None] | None = None,
                stop: Callable[[], bool] | None = None) -> PuppetResult:
     """Drive a rig from one source and stream/record the weights.
+
+    Opens the source (:mod:`scanrig.puppet.sources`), then one loop for every
+    source: stop when asked, turn the frame into weights, send them to the
+    viewer, ``on_frame`` and the recording, and pace recorded media in real time.
 
     Parameters
     ----------
@@ -131,21 +151,26 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
         Frame rate of weights files without times.
     calibrate : bool
         Video sources: solve against the rig's landmarks as the detector sees
-        them (:func:`scanrig.calibration.calibrate_landmarks`).
+        them (:func:`scanrig.puppet.calibrate_landmarks`).
     dense : bool
         Video sources: refine every frame by the optical flow between the
-        rig's render and the frame (:mod:`scanrig.retarget_dense`); False:
+        rig's render and the frame (:mod:`scanrig.puppet.dense`); False:
         landmarks only (faster, follows blinks and puckers less).
     calibration_progress : callable, optional
         ``(done, total)`` after each render of the landmark calibration.
     on_frame : callable, optional
         Called as ``on_frame(index, time, weights)`` per output frame.
     stop : callable, optional
-        Polled; return True to end the run.
+        Polled before each frame; return True to end the run.
+
+    Raises
+    ------
+    InputError
+        Not exactly one source; a source that cannot be opened or read; a
+        recording without frames.
     """
 
-    sources = [s for s in (video, camera, weights, listen) if s is not None]
-    if len(sources) != 1:
+    if sum(s is not None for s in (video, camera, weights, listen)) != 1:
         raise InputError(None, "give exactly one of --video, --camera, --weights, --listen")
     rig_dir = Path(rig_dir)
     from_video = video is not None or camera is not None
@@ -154,119 +179,67 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
     recorder = Recorder(names) if record is not None else None
     map_table = load_mapping(mapping) if mapping is not None else None
     realtime = (viewer is not None) if realtime is None else realtime
-    result = PuppetResult(names=names, times=np.zeros(0), weights=np.zeros((0, len(names))), frames=0,
-                          seconds=0.0, fps=0.0)
+
+    def finished(frame: SourceFrame) -> bool:
+        return ((max_frames is not None and frame.index >= max_frames)
+                or (duration is not None and frame.time >= duration) or (stop is not None and stop()))
+
     times, rows = [], []
-    busy = 0.0
-
-    def emit(i: int, t: float, w: np.ndarray) -> None:
-        times.append(t)
-        rows.append(w)
-        if recorder is not None:
-            recorder.add(t, w)
-        if viewer is not None:
-            viewer.publish_weights(w, time=t, frame=i)
-        if on_frame is not None:
-            on_frame(i, t, w)
-
-    def done(i: int, t: float) -> bool:
-        return ((max_frames is not None and i >= max_frames) or (duration is not None and t >= duration)
-                or (stop is not None and stop()))
-
+    weights_seconds = 0.0
     start = time.perf_counter()
-    if video is not None or camera is not None:
-
-        if video is not None:
-            if not Path(video).is_file():
-                raise InputError(video, "video file not found")
-            cap = cv2.VideoCapture(str(video))
-        else:
-            cap = cv2.VideoCapture(int(camera))
-        if not cap.isOpened():
-            raise InputError(video if video is not None else None,
-                             "cannot be opened as a video" if video is not None else f"camera {camera} cannot be opened")
-        vfps = cap.get(cv2.CAP_PROP_FPS) or 30.0
-        vfps = vfps if 1.0 <= vfps <= 240.0 else 30.0
-        puppeteer = VideoPuppeteer(rig, masks=masks, calibrate=calibrate, dense=dense,
-                                   progress=calibration_progress)
-        result.observable = [n for n, o in zip(names, puppeteer.solver.observable) if o]
-        wall0 = time.perf_counter()
-        try:
-            for i, t, frame in _video_frames(cap, vfps):
-                if done(i, t):
-                    break
-                t0 = time.perf_counter()
-                fr = puppeteer.process(frame, i, t)
-                w = fr.weights if fr.weights is not None else puppeteer.last
-                busy += time.perf_counter() - t0
-                emit(i, t, w)
-                if realtime and video is not None:
-                    lag = wall0 + t - time.perf_counter()
-                    if lag > 0:
-                        time.sleep(lag)
-        finally:
-            cap.release()
-        result.detections = puppeteer.tracker.detections
-        result.frames_without_face = puppeteer.lost
-    elif weights is not None:
-        track = read_weights(weights, fps=fps)
-        nm = NameMap(track.names, names, map_table)
-        if not (nm.matrix != 0).any():
-            raise InputError(weights, f"none of its columns ({', '.join(track.names[:8])}...) names an expression "
-                             f"of the rig ({', '.join(names)}); give a --mapping file")
-        mapped = nm.apply(track.values)
-        wall0 = time.perf_counter()
-        for i, (t, w) in enumerate(zip(track.times, mapped)):
-            if done(i, float(t)):
+    with _open_source(rig, video=video, camera=camera, weights=weights, listen=listen, listen_host=listen_host,
+                      mapping=map_table, fps=fps, masks=masks, calibrate=calibrate, dense=dense,
+                      calibration_progress=calibration_progress) as source:
+        wall_start = time.perf_counter()
+        for frame in source:
+            if finished(frame):
                 break
-            emit(i, float(t), w)
-            if realtime:
-                lag = wall0 + float(t) - time.perf_counter()
-                if lag > 0:
-                    time.sleep(lag)
-        busy = time.perf_counter() - wall0
-    else:
-        listener = LiveListener(int(listen), host=listen_host)
-        print(f"scanrig puppet: listening on {listen_host} UDP {listener.udp_port}, "
-              f"WebSocket ws://{listen_host}:{listener.ws_port}/", flush=True)
-        cache: dict = {}
-        i = 0
-        t_first = None
-        try:
-            while True:
-                fr = listener.get(timeout=0.1)
-                if fr is None:
-                    if done(i, (time.perf_counter() - t_first) if t_first else 0.0):
-                        break
-                    continue
-                t_first = fr.arrival if t_first is None else t_first
-                t = fr.arrival - t_first
-                if done(i, t):
-                    break
-                t0 = time.perf_counter()
-                if fr.weights is not None:
-                    w = map_dict(fr.weights, names, map_table, cache)
-                else:
-                    v = np.zeros(len(names), np.float32)
-                    vals = np.asarray(fr.values[:len(names)], np.float32)
-                    v[:len(vals)] = vals
-                    w = np.clip(v, 0, 1)
-                busy += time.perf_counter() - t0
-                emit(i, t, w)
-                i += 1
-        finally:
-            listener.close()
-    result.seconds = time.perf_counter() - start
-    result.frames = len(times)
-    result.times = np.asarray(times, np.float64)
-    result.weights = np.stack(rows) if rows else np.zeros((0, len(names)), np.float32)
-    result.fps = result.frames / busy if busy > 0 else float("inf")
+            if frame.idle:
+                continue
+            weights_start = time.perf_counter()
+            rig_weights = source.weights(frame)
+            weights_seconds += time.perf_counter() - weights_start
+            times.append(frame.time)
+            rows.append(rig_weights)
+            if recorder is not None:
+                recorder.add(frame.time, rig_weights)
+            if viewer is not None:
+                viewer.publish_weights(rig_weights, time=frame.time, frame=frame.index)
+            if on_frame is not None:
+                on_frame(frame.index, frame.time, rig_weights)
+            if realtime and source.recorded:
+                ahead = wall_start + frame.time - time.perf_counter()
+                if ahead > 0:
+                    time.sleep(ahead)
+    result = PuppetResult(
+        names=names, times=np.asarray(times, np.float64),
+        weights=np.stack(rows) if rows else np.zeros((0, len(names)), np.float32),
+        frames=len(times), seconds=time.perf_counter() - start,
+        fps=len(times) / weights_seconds if weights_seconds > 0 else float("inf"),
+        detections=source.detections, frames_without_face=source.frames_without_face,
+        observable=source.observable)
     if recorder is not None:
         if not recorder.rows:
             raise InputError(None, "nothing to record: no frames came in")
         glb = recording_glb(rig_dir, rig, masks=masks)
         result.outputs = list(recorder.write(record, glb))
     return result
+
+
+def _open_source(rig: Rig, *, video, camera, weights, listen, listen_host: str, mapping: dict | None,
+                 fps: float | None, masks: bool, calibrate: bool, dense: bool,
+                 calibration_progress: Callable[[int, int], None] | None) -> FrameSource:
+    """The one source of :func:`run_puppet`'s arguments, opened (a live source says where it listens)."""
+
+    if video is not None or camera is not None:
+        return VideoSource(rig, video=video, camera=camera, masks=masks, calibrate=calibrate, dense=dense,
+                           progress=calibration_progress)
+    if weights is not None:
+        return WeightFileSource(weights, list(rig.names), mapping=mapping, fps=fps)
+    source = LiveSource(listen, list(rig.names), host=listen_host, mapping=mapping)
+    print(f"scanrig puppet: listening on {listen_host} UDP {source.listener.udp_port}, "
+          f"WebSocket ws://{listen_host}:{source.listener.ws_port}/", flush=True)
+    return source
 
 
 def recording_glb(rig_dir: Path, rig: Rig, *, masks: bool = True) -> bytes:
@@ -289,7 +262,6 @@ def puppet(rig_dir: Path, *, video: Path | None = None, camera: int | None = Non
            dense: bool = True) -> PuppetResult:
     """What ``scanrig puppet`` runs (see :func:`register`): a viewer (own, or ``viewer_url``), then
     :func:`run_puppet`, then a one-line summary."""
-    import webbrowser
 
     server = None
     remote = None
@@ -336,7 +308,7 @@ def puppet(rig_dir: Path, *, video: Path | None = None, camera: int | None = Non
 
 
 def sys_stdin_interactive() -> bool:
-
+    """Whether a person is at the terminal (stdin is a TTY): then the viewer stays open after the run."""
     return sys.stdin is not None and sys.stdin.isatty()
 
 

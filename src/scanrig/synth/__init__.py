@@ -24,9 +24,9 @@ from .scanner import (
     scan_subject,
     surface_color,
 )
+from .sensor import write_session
 from .subject import CORE_EXPRESSIONS, Subject, resolve_expression_name
 from .writer import SynthResult, get_subject, synthesize, write_scan, write_subject
-from .sensor import write_session
 
 __all__ = [
     "CORE_EXPRESSIONS", "MM_PER_UNIT", "SENSORS", "SensorModel", "Subject", "SynthResult", "SynthScan",

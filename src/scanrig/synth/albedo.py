@@ -25,9 +25,9 @@ import cv2
 import numpy as np
 from scipy.spatial import Delaunay
 
-from ..core import interpolate, rasterize
+from ..core import interpolate, rasterize, sample_texture
 from ..landmarks import predictor_model_path
-from ..scans import sample_texture, uv_to_pixels
+from ..scans import uv_to_pixels
 
 #: Canonical height (mm) of the eye line, and interpupillary distance (mm) used
 #: to scale the photo (adult female mean is ~62 mm).
@@ -55,13 +55,14 @@ def _dlib_models():
     return dlib.get_frontal_face_detector(), dlib.shape_predictor(str(predictor_model_path()))
 
 
-def detect_landmarks(image: np.ndarray, *, upsample: int = 1) -> np.ndarray | None:
-    """68 dlib landmarks (68, 2) float64 pixel (x, y) of the best face in ``image``.
+def detect_photo_landmarks(image: np.ndarray, *, upsample: int = 1) -> np.ndarray | None:
+    """68 dlib landmarks (68, 2) float64 pixel (x, y) of the best face in an image.
 
-    ``image`` is RGB (H, W, 3) float in [0, 1] or uint8.  The face with the
-    highest detector score wins (dlib's HOG detector returns false positives:
-    on the astronaut photo a second, weaker box on the suit).  None when no face
-    is found.
+    For photos and frontal renders (landmarks on a scan are
+    :func:`scanrig.landmarks.detect_landmarks`).  ``image`` is RGB (H, W, 3)
+    float in [0, 1] or uint8.  The face with the highest detector score wins
+    (dlib's HOG detector returns false positives: on the astronaut photo a
+    second, weaker box on the suit).  None when no face is found.
     """
     detector, predictor = _dlib_models()
     img = np.asarray(image)
@@ -79,7 +80,7 @@ def detect_landmarks(image: np.ndarray, *, upsample: int = 1) -> np.ndarray | No
 @functools.lru_cache(maxsize=1)
 def astronaut_landmarks() -> np.ndarray:
     """dlib's 68 landmarks on the astronaut photo (68, 2) pixel (x, y); cached."""
-    lm = detect_landmarks(astronaut(), upsample=1)
+    lm = detect_photo_landmarks(astronaut(), upsample=1)
     if lm is None:  # pragma: no cover - dlib always finds this face
         raise RuntimeError("dlib found no face on skimage.data.astronaut()")
     lm.flags.writeable = False
@@ -124,11 +125,8 @@ def nearest_fill(image: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
 
 def warp_image(image: np.ndarray, map_xy: np.ndarray) -> np.ndarray:
-    """``image`` resampled at ``map_xy`` (H, W, 2) source pixel coordinates (bilinear)."""
-
-    return cv2.remap(np.ascontiguousarray(image, dtype=np.float32), np.ascontiguousarray(map_xy[..., 0]),
-                     np.ascontiguousarray(map_xy[..., 1]), interpolation=cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE)
+    """``image`` resampled at ``map_xy`` (H, W, 2) source pixel coordinates (bilinear, border clamped)."""
+    return sample_texture(image, map_xy)
 
 
 def _anchors(center: np.ndarray, radius: float, width: int, height: int) -> np.ndarray:

@@ -39,12 +39,12 @@ from __future__ import annotations
 
 import functools
 import time
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.interpolate import PchipInterpolator
 
-from ..core import vertex_normals
-from ..scans import sample_texture
+from ..core import sample_texture, vertex_normals
 from . import albedo as alb
 from .subject import Subject, freeze
 
@@ -251,6 +251,121 @@ def _density_samples(lo, hi, dense_lo, dense_hi, fine, coarse, ramp):
     return np.interp(np.linspace(0, cum[-1], n + 1), cum, t)
 
 
+#: Grid columns per radian on the face are set for a head of this radius (mm).
+_REFERENCE_RADIUS_MM = 85.0
+#: Steps of the mouth sack from the upper to the lower lip edge; rings of each eye-socket cone.
+_SACK_STEPS = 14
+_SOCKET_RINGS = 6
+#: Latitude bands and longitude segments of each eyeball sphere.
+_EYEBALL_BANDS = 24
+_EYEBALL_SEGMENTS = 36
+#: Albedo atlas: the skin grid fills v in [_SKIN_V0, 1]; the strip below holds the
+#: eye patch (left half), the mouth interior and the eye sockets (right half).
+_SKIN_V0 = 0.125
+#: Canonical box (x0, x1, y0, y1), mm, of the photo region shown by the eye patch.
+_EYE_PATCH_BOX = (-52.0, 52.0, EYE - 13.0, EYE + 13.0)
+
+
+@dataclass
+class _EyeRim:
+    """Skin-vertex indices around one eye opening, corner to corner in +x order.
+
+    Attributes
+    ----------
+    upper, lower : (K,) int64
+        Along the upper and the lower eyelid rim; both start and end at the
+        same two corner vertices.
+    """
+
+    upper: np.ndarray
+    lower: np.ndarray
+
+
+@dataclass
+class _SkinMesh:
+    """The skin: the warped cylindrical grid, cut along the lip line, open at the eyes.
+
+    Attributes
+    ----------
+    vertices : (N, 3) float64
+        Canonical frame, millimetres.
+    faces : (F, 3) int64
+        Triangles into ``vertices``.
+    grid_uv : (N, 2) float64
+        Column and row of each vertex as fractions of the grid, in [0, 1]
+        (u around the head from theta = -pi, v up from the neck).
+    grid_shape : (int, int)
+        Rows and columns of the grid (the columns include the seam duplicate).
+    upper_lip_edge, lower_lip_edge : (K,) int64
+        The lip cut, corner to corner in +x order: the upper-lip and the
+        lower-lip copies of the lip-row vertices (the corners are shared).
+    eye_rims : list of two _EyeRim
+        The subject's right eye (x < 0) first.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    grid_uv: np.ndarray
+    grid_shape: tuple[int, int]
+    upper_lip_edge: np.ndarray
+    lower_lip_edge: np.ndarray
+    eye_rims: list[_EyeRim]
+
+
+@dataclass
+class _Socket:
+    """One eye socket: rings from a copy of the rim loop down to an apex behind the eyeball.
+
+    Attributes
+    ----------
+    rim_loop : (L,) int64
+        Skin vertices of the closed rim: the upper rim, then the lower rim back.
+    ring_ids : (L, _SOCKET_RINGS) int64
+        Vertex ids of the cone; ring 0 lies on the rim.
+    apex : int
+        Vertex id of the cone's tip.
+    faces : (F, 3) int64
+    """
+
+    rim_loop: np.ndarray
+    ring_ids: np.ndarray
+    apex: int
+    faces: np.ndarray
+
+
+@dataclass
+class _Layout:
+    """What each vertex range of the built-in mesh is, and what hangs from what.
+
+    Vertex order: the skin ``[0, n_skin)``, the two eyeballs, the mouth sack,
+    the two eye sockets (``n_total`` vertices in all).  :func:`_assemble`
+    rebuilds the sack and the sockets from the skin of any expression.
+
+    Attributes
+    ----------
+    head : _Head
+    n_skin, n_total : int
+    upper_lip_edge, lower_lip_edge : (K,) int64
+        As in :class:`_SkinMesh`.
+    eye_rims : list of two _EyeRim
+    sack_ids : (K, _SACK_STEPS + 1) int64
+        Vertex ids of the mouth sack; row c runs from ``upper_lip_edge[c]``
+        (column 0) back and down to ``lower_lip_edge[c]`` (last column).
+    sack_faces : (F, 3) int64
+    sockets : list of two _Socket
+    """
+
+    head: _Head
+    n_skin: int
+    n_total: int
+    upper_lip_edge: np.ndarray
+    lower_lip_edge: np.ndarray
+    eye_rims: list[_EyeRim]
+    sack_ids: np.ndarray
+    sack_faces: np.ndarray
+    sockets: list[_Socket]
+
+
 @functools.lru_cache(maxsize=4)
 def builtin_subject(spacing_mm: float = 1.0, albedo_size: int = 1024) -> Subject:
     """The built-in subject, cached per process (arrays are read-only)."""
@@ -258,82 +373,224 @@ def builtin_subject(spacing_mm: float = 1.0, albedo_size: int = 1024) -> Subject
 
 
 def build_builtin(*, spacing_mm: float = 1.0, albedo_size: int = 1024) -> Subject:
-    """Build the procedural head (see module docstring).  ~100k vertices at 1 mm."""
+    """Build the procedural head (see the module docstring).
+
+    Parameters
+    ----------
+    spacing_mm : float
+        Skin grid spacing on the face, millimetres (2.5 times coarser on the
+        back of the head and the neck); ~100k vertices at 1 mm.
+    albedo_size : int
+        Side of the square albedo, texels.
+
+    Returns
+    -------
+    Subject
+        Canonical frame, millimetres; ``meta`` records the grid size, the
+        eyeball vertex ranges, the jaw pivot, the eyeball centres and timings.
+    """
     t0 = time.perf_counter()
     photo = alb.neutral_photo()
     t_photo = time.perf_counter() - t0
     lm = photo.landmarks_mm
     head = _Head(lm)
 
-    # ---------------------------------------------------------------- grid
-    r_ref = 85.0
-    thetas = _density_samples(-np.pi, np.pi, -2.0, 2.0, spacing_mm / r_ref, 2.5 * spacing_mm / r_ref, 0.3)
-    nc = len(thetas)  # includes the seam duplicate (theta = +pi == -pi)
-    ynat = _density_samples(Y_BOTTOM, Y_TOP, -130.0, 100.0, spacing_mm, 2.5 * spacing_mm, 10.0)
-    nr = len(ynat)
-    th_grid = np.broadcast_to(thetas[None, :], (nr, nc))
+    skin_mesh = _skin_mesh(head, spacing_mm=spacing_mm)
+    eyeballs = [_eyeball_mesh(centre) for centre in head.eye_c3]
+    eyeball_ranges = []
+    next_vertex = len(skin_mesh.vertices)
+    for points, _ in eyeballs:
+        eyeball_ranges.append((next_vertex, next_vertex + len(points)))
+        next_vertex += len(points)
+    layout = _interior_layout(head, skin_mesh, first_vertex=next_vertex)
 
-    def col_x(y_rows):
-        """frontal x of every column at heights y_rows (nc,)"""
-        return head.r(thetas, y_rows) * np.sin(thetas)
+    faces = np.concatenate([skin_mesh.faces]
+                           + [eye_faces + first for (_, eye_faces), (first, _) in zip(eyeballs, eyeball_ranges)]
+                           + [layout.sack_faces] + [socket.faces for socket in layout.sockets]).astype(np.int64)
+    neutral = _assemble(np.concatenate([skin_mesh.vertices] + [points for points, _ in eyeballs]), layout,
+                        jaw_deg=0.0)
+    faces = _orient_interior(neutral, faces, layout)
+
+    uv = _uv_layout(layout, skin_mesh.grid_uv, neutral, eyeball_ranges)
+    skin_mask = np.zeros(layout.n_total, bool)
+    skin_mask[:layout.n_skin] = True
+    t_b = time.perf_counter()
+    normals = vertex_normals(neutral, faces)
+    albedo = _bake_albedo(neutral, normals, faces, uv, skin_mask, photo, size=int(albedo_size))
+    t_bake = time.perf_counter() - t_b
+
+    landmarks = _pick_landmarks(neutral, normals, layout, lm)
+    face_mask = _face_region(neutral, normals, skin_mask, lm)
+
+    t_e = time.perf_counter()
+    expressions = _expressions(neutral, faces, layout, landmarks)
+    t_expr = time.perf_counter() - t_e
+    n_rows, n_cols = skin_mesh.grid_shape
+    meta = dict(kind="builtin", spacing_mm=spacing_mm, albedo_size=int(albedo_size), n_skin=int(layout.n_skin),
+                grid=(int(n_rows), int(n_cols)), eyeball_ranges=[list(map(int, r)) for r in eyeball_ranges],
+                jaw_pivot=JAW_PIVOT.tolist(), eye_centres=[c.tolist() for c in head.eye_c3],
+                seconds=dict(photo=round(t_photo, 3), bake=round(t_bake, 3), expressions=round(t_expr, 3),
+                             total=round(time.perf_counter() - t0, 3)))
+    subj = Subject(name="builtin", vertices=neutral, faces=faces, uv=uv, albedo=albedo,
+                   landmarks=landmarks.astype(np.int64), skin=skin_mask, face=face_mask,
+                   expressions=expressions, meta=meta)
+    subj.validate()
+    return subj
+
+
+# ---------------------------------------------------------------------------- skin grid
+
+def _skin_mesh(head: _Head, *, spacing_mm: float) -> _SkinMesh:
+    """The skin of the head: a cylindrical grid whose rows are warped onto the
+    lip line and the eyelid rims, triangulated with the lips cut apart and the
+    eye openings left open (unused vertices dropped)."""
+    thetas, row_heights = _grid_samples(spacing_mm)
+    n_rows, n_cols = len(row_heights), len(thetas)
+    lip_row, lower_rim_row, upper_rim_row = _feature_rows(head, row_heights)
+    feature_rows = (lip_row, lower_rim_row, upper_rim_row)
+    target_y = {k: np.full(n_cols, row_heights[k]) for k in feature_rows}
+    follow = {k: np.zeros(n_cols) for k in feature_rows}  # 1 = the row runs along the feature
+    eye_spans = [_fit_eye_rim_rows(head, thetas, eye, upper_y=target_y[upper_rim_row],
+                                   upper_follow=follow[upper_rim_row], lower_y=target_y[lower_rim_row],
+                                   lower_follow=follow[lower_rim_row])
+                 for eye in range(2)]
+    lip_span = _fit_lip_row(head, thetas, lip_y=target_y[lip_row], lip_follow=follow[lip_row])
+    grid_vertices = _grid_vertices(head, thetas, _warp_rows(row_heights, target_y, follow))
+    faces, cut_cols = _grid_faces(n_rows, n_cols, lip_row=lip_row, lip_span=lip_span,
+                                  rim_rows=(lower_rim_row, upper_rim_row), eye_spans=eye_spans)
+
+    # per-vertex grid position: the grid (row-major), then the lower-lip copies of the cut columns
+    vertices = np.concatenate([grid_vertices, grid_vertices[lip_row * n_cols + cut_cols]])
+    row_of = np.concatenate([np.repeat(np.arange(n_rows), n_cols), np.full(len(cut_cols), lip_row)])
+    col_of = np.concatenate([np.tile(np.arange(n_cols), n_rows), cut_cols])
+    is_lower_copy = np.concatenate([np.zeros(n_rows * n_cols, bool), np.ones(len(cut_cols), bool)])
+    grid_uv = np.stack([col_of / (n_cols - 1), row_of / (n_rows - 1)], -1)
+
+    used = np.zeros(len(vertices), bool)
+    used[faces.ravel()] = True
+    new_index = np.cumsum(used) - 1
+    vertices, row_of, col_of, is_lower_copy, grid_uv = (a[used] for a in (vertices, row_of, col_of,
+                                                                          is_lower_copy, grid_uv))
+    faces = new_index[faces]
+
+    def at(row, col, lower=False):
+        """Index of the kept vertex at grid (row, col) (its lower-lip copy if ``lower``); -1 if dropped."""
+        hit = np.flatnonzero((row_of == row) & (col_of == col) & (is_lower_copy == lower))
+        return int(hit[0]) if len(hit) else -1
+
+    first_lip_col, last_lip_col = lip_span
+    upper_lip_edge = np.array([at(lip_row, first_lip_col)] + [at(lip_row, j) for j in cut_cols]
+                              + [at(lip_row, last_lip_col)])
+    lower_lip_edge = np.array([at(lip_row, first_lip_col)] + [at(lip_row, j, True) for j in cut_cols]
+                              + [at(lip_row, last_lip_col)])
+    eye_rims = []
+    for first_col, last_col in eye_spans:
+        cols = np.arange(first_col, last_col + 1)
+        # the corner columns collapsed onto their lower-rim vertex
+        upper = np.array([at(lower_rim_row, cols[0])] + [at(upper_rim_row, j) for j in cols[1:-1]]
+                         + [at(lower_rim_row, cols[-1])])
+        eye_rims.append(_EyeRim(upper=upper, lower=np.array([at(lower_rim_row, j) for j in cols])))
+    return _SkinMesh(vertices=vertices, faces=faces, grid_uv=grid_uv, grid_shape=(n_rows, n_cols),
+                     upper_lip_edge=upper_lip_edge, lower_lip_edge=lower_lip_edge, eye_rims=eye_rims)
+
+
+def _grid_samples(spacing_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Column angles ``thetas`` (C,) radians over [-pi, pi] (the last column is
+    the seam duplicate of the first), ``spacing_mm`` apart on the face and 2.5
+    times that on the back; natural row heights (R,) mm from the neck to the
+    crown, ``spacing_mm`` apart from the lower neck to the forehead."""
+    thetas = _density_samples(-np.pi, np.pi, -2.0, 2.0, spacing_mm / _REFERENCE_RADIUS_MM,
+                              2.5 * spacing_mm / _REFERENCE_RADIUS_MM, 0.3)
+    row_heights = _density_samples(Y_BOTTOM, Y_TOP, -130.0, 100.0, spacing_mm, 2.5 * spacing_mm, 10.0)
+    return thetas, row_heights
+
+
+def _feature_rows(head: _Head, row_heights: np.ndarray) -> tuple[int, int, int]:
+    """Grid rows (lip line, lower eyelid rims, upper eyelid rims) nearest the
+    mean photo-landmark height of each feature; the rim rows at least 3 apart."""
+    lm = head.lm
 
     def nearest_row(y):
-        return int(np.argmin(np.abs(ynat - y)))
+        return int(np.argmin(np.abs(row_heights - y)))
 
-    # feature rows: lip line, lower and upper eye rims
-    k_m = nearest_row(float(head.lip_pts[:, 1].mean()))
-    up_mean = np.mean([lm[[37, 38, 43, 44], 1].mean()])
-    lo_mean = np.mean([lm[[40, 41, 46, 47], 1].mean()])
-    k_up, k_lo = nearest_row(up_mean), nearest_row(lo_mean)
-    if k_up - k_lo < 3:
-        k_up = k_lo + 3
+    lip_row = nearest_row(float(head.lip_pts[:, 1].mean()))
+    upper_rim_row = nearest_row(lm[[37, 38, 43, 44], 1].mean())
+    lower_rim_row = nearest_row(lm[[40, 41, 46, 47], 1].mean())
+    if upper_rim_row - lower_rim_row < 3:
+        upper_rim_row = lower_rim_row + 3
+    return lip_row, lower_rim_row, upper_rim_row
 
-    knots: dict[int, np.ndarray] = {k: np.full(nc, ynat[k]) for k in (k_m, k_lo, k_up)}
-    weights: dict[int, np.ndarray] = {k: np.zeros(nc) for k in (k_m, k_lo, k_up)}  # 1 = follow feature
 
-    eyes = []
-    for k in range(2):
-        up_pts, lo_pts = head.rim_curves(k)
-        cy = float(head.eye_c2[k][1])
-        xs = col_x(np.full(nc, cy))
-        front = np.abs(thetas) < 1.2
-        xa, xb = up_pts[0, 0], up_pts[-1, 0]
-        ja = int(np.flatnonzero(front)[np.argmin(np.abs(xs[front] - xa))])
-        jb = int(np.flatnonzero(front)[np.argmin(np.abs(xs[front] - xb))])
-        for _ in range(2):
-            # map the landmark x range onto the snapped corner columns
-            xa_c, xb_c = xs[ja], xs[jb]
-            scale = (xb_c - xa_c) / (xb - xa)
-            fu = PchipInterpolator(xa_c + (up_pts[:, 0] - xa) * scale, up_pts[:, 1])
-            fl = PchipInterpolator(xa_c + (lo_pts[:, 0] - xa) * scale, lo_pts[:, 1])
-            cols = np.arange(ja, jb + 1)
-            yu = fu(np.clip(xs[cols], xa_c, xb_c))
-            yl = fl(np.clip(xs[cols], xa_c, xb_c))
-            yu[[0, -1]] = yl[[0, -1]] = 0.5 * (yu[[0, -1]] + yl[[0, -1]])
-            # refine column x at the rim heights
-            xu = head.r(thetas[cols], yu) * np.sin(thetas[cols])
-            xs = xs.copy()
-            xs[cols] = xu
-        y_corner = (float(yu[0]), float(yu[-1]))
-        knots[k_up][cols] = yu
-        knots[k_lo][cols] = yl
-        weights[k_up][cols] = 1.0
-        weights[k_lo][cols] = 1.0
-        # outside the eye: relax from the corner height to the natural rows
-        for side, jc, yc in ((-1, ja, y_corner[0]), (1, jb, y_corner[1])):
-            other = np.arange(nc)
-            beyond = (other - jc) * side > 0
-            dist = np.abs(xs - xs[jc])
-            b = 1.0 - _smoothstep(0.0, 7.0, dist)
-            sel = beyond & front & (b > weights[k_up])
-            for kk in (k_up, k_lo):
-                knots[kk][sel] = yc
-                weights[kk][sel] = b[sel]
-        eyes.append(dict(ja=ja, jb=jb, cols=cols, xs_cols=xs[cols].copy(), fu=fu, fl=fl,
-                         xa=xs[ja], xb=xs[jb]))
+def _column_x(head: _Head, thetas: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Frontal x (mm) of the skin in each column ``thetas`` (C,) at heights ``y`` (C,)."""
+    return head.r(thetas, y) * np.sin(thetas)
 
-    # lip line
-    xs = col_x(np.full(nc, float(head.lip_pts[:, 1].mean())))
+
+def _fit_eye_rim_rows(head: _Head, thetas: np.ndarray, eye: int, *, upper_y: np.ndarray, upper_follow: np.ndarray,
+                      lower_y: np.ndarray, lower_follow: np.ndarray) -> tuple[int, int]:
+    """Make the upper and lower rim rows run along eye ``eye``'s lid rims.
+
+    The columns nearest the eye corners are snapped onto them, the landmark
+    rim curves are stretched to span those columns, and the row targets are
+    written into ``upper_y``/``lower_y`` (C,) mm with weight 1 in
+    ``upper_follow``/``lower_follow`` (C,) (updated in place); beside the
+    eye both rows relax from the corner height back to their natural height
+    within 7 mm (never lowering the weight an earlier eye gave a column).
+
+    Returns
+    -------
+    (first_col, last_col) : the columns of the two eye corners.
+    """
+    n_cols = len(thetas)
+    up_pts, lo_pts = head.rim_curves(eye)
+    xs = _column_x(head, thetas, np.full(n_cols, float(head.eye_c2[eye][1])))
+    front = np.abs(thetas) < 1.2
+    xa, xb = up_pts[0, 0], up_pts[-1, 0]
+    ja = int(np.flatnonzero(front)[np.argmin(np.abs(xs[front] - xa))])
+    jb = int(np.flatnonzero(front)[np.argmin(np.abs(xs[front] - xb))])
+    for _ in range(2):
+        # map the landmark x range onto the snapped corner columns
+        xa_c, xb_c = xs[ja], xs[jb]
+        scale = (xb_c - xa_c) / (xb - xa)
+        fu = PchipInterpolator(xa_c + (up_pts[:, 0] - xa) * scale, up_pts[:, 1])
+        fl = PchipInterpolator(xa_c + (lo_pts[:, 0] - xa) * scale, lo_pts[:, 1])
+        cols = np.arange(ja, jb + 1)
+        yu = fu(np.clip(xs[cols], xa_c, xb_c))
+        yl = fl(np.clip(xs[cols], xa_c, xb_c))
+        yu[[0, -1]] = yl[[0, -1]] = 0.5 * (yu[[0, -1]] + yl[[0, -1]])
+        # refine column x at the rim heights
+        xu = head.r(thetas[cols], yu) * np.sin(thetas[cols])
+        xs = xs.copy()
+        xs[cols] = xu
+    y_corner = (float(yu[0]), float(yu[-1]))
+    upper_y[cols] = yu
+    lower_y[cols] = yl
+    upper_follow[cols] = 1.0
+    lower_follow[cols] = 1.0
+    for side, jc, yc in ((-1, ja, y_corner[0]), (1, jb, y_corner[1])):
+        beyond = (np.arange(n_cols) - jc) * side > 0
+        b = 1.0 - _smoothstep(0.0, 7.0, np.abs(xs - xs[jc]))
+        sel = beyond & front & (b > upper_follow)
+        for row_y, row_follow in ((upper_y, upper_follow), (lower_y, lower_follow)):
+            row_y[sel] = yc
+            row_follow[sel] = b[sel]
+    return ja, jb
+
+
+def _fit_lip_row(head: _Head, thetas: np.ndarray, *, lip_y: np.ndarray, lip_follow: np.ndarray) -> tuple[int, int]:
+    """Make the lip row run along the lip line.
+
+    As :func:`_fit_eye_rim_rows`: the columns nearest the mouth corners are
+    snapped onto them, the row target is written into ``lip_y`` (C,) mm with
+    weight 1 in ``lip_follow`` (C,) (in place), relaxing within 8 mm beside
+    the mouth.
+
+    Returns
+    -------
+    (first_col, last_col) : the columns of the two mouth corners.
+    """
+    n_cols = len(thetas)
+    xs = _column_x(head, thetas, np.full(n_cols, float(head.lip_pts[:, 1].mean())))
     front = np.abs(thetas) < 1.2
     fr_idx = np.flatnonzero(front)
     ja_m = int(fr_idx[np.argmin(np.abs(xs[front] - head.mouth_x[0]))])
@@ -347,217 +604,165 @@ def build_builtin(*, spacing_mm: float = 1.0, albedo_size: int = 1024) -> Subjec
         ylm = fline(np.clip(xs[cols_m], xa_c, xb_c))
         xs = xs.copy()
         xs[cols_m] = head.r(thetas[cols_m], ylm) * np.sin(thetas[cols_m])
-    knots[k_m][cols_m] = ylm
-    weights[k_m][cols_m] = 1.0
+    lip_y[cols_m] = ylm
+    lip_follow[cols_m] = 1.0
     for side, jc, yc in ((-1, ja_m, ylm[0]), (1, jb_m, ylm[-1])):
-        beyond = (np.arange(nc) - jc) * side > 0
+        beyond = (np.arange(n_cols) - jc) * side > 0
         b = 1.0 - _smoothstep(0.0, 8.0, np.abs(xs - xs[jc]))
         sel = beyond & front
-        knots[k_m][sel] = yc
-        weights[k_m][sel] = b[sel]
+        lip_y[sel] = yc
+        lip_follow[sel] = b[sel]
+    return ja_m, jb_m
 
-    # per-column row warp: offsets at knot rows, linear in row index between knots
-    krows = sorted(knots)
-    offs = np.zeros((nr, nc))
-    anchor_rows = [0] + krows + [nr - 1]
-    anchor_off = [np.zeros(nc)] + [weights[k] * (knots[k] - ynat[k]) for k in krows] + [np.zeros(nc)]
+
+def _warp_rows(row_heights: np.ndarray, target_y: dict[int, np.ndarray],
+               follow: dict[int, np.ndarray]) -> np.ndarray:
+    """Heights (R, C) mm of every grid vertex: each feature row ``k`` moves by
+    ``follow[k] * (target_y[k] - row_heights[k])`` per column, the first and
+    last rows stay, and the offsets are linear in row index in between."""
+    n_rows = len(row_heights)
+    n_cols = len(next(iter(target_y.values())))
+    krows = sorted(target_y)
+    offs = np.zeros((n_rows, n_cols))
+    anchor_rows = [0] + krows + [n_rows - 1]
+    anchor_off = [np.zeros(n_cols)] + [follow[k] * (target_y[k] - row_heights[k]) for k in krows] + [np.zeros(n_cols)]
     for (ra, oa), (rb, ob) in zip(zip(anchor_rows[:-1], anchor_off[:-1]), zip(anchor_rows[1:], anchor_off[1:])):
         t = (np.arange(ra, rb + 1) - ra) / max(rb - ra, 1)
         offs[ra:rb + 1] = (1 - t)[:, None] * oa[None, :] + t[:, None] * ob[None, :]
-    y_grid = ynat[:, None] + offs
+    return row_heights[:, None] + offs
+
+
+def _grid_vertices(head: _Head, thetas: np.ndarray, y_grid: np.ndarray) -> np.ndarray:
+    """Skin points (R * C, 3) mm, row-major, at the column angles ``thetas`` (C,)
+    and heights ``y_grid`` (R, C); the top row is the crown pole and the seam
+    column repeats the first exactly."""
+    n_rows, n_cols = y_grid.shape
+    th_grid = np.broadcast_to(thetas[None, :], (n_rows, n_cols))
     r_grid = head.r(th_grid, y_grid)
     r_grid[-1] = 0.0
     verts = np.stack([r_grid * np.sin(th_grid), y_grid, r_grid * np.cos(th_grid)], axis=-1).reshape(-1, 3)
-    # seam column duplicates the first exactly
-    verts.reshape(nr, nc, 3)[:, -1] = verts.reshape(nr, nc, 3)[:, 0]
+    verts.reshape(n_rows, n_cols, 3)[:, -1] = verts.reshape(n_rows, n_cols, 3)[:, 0]
+    return verts
 
+
+def _grid_faces(n_rows: int, n_cols: int, *, lip_row: int, lip_span: tuple[int, int], rim_rows: tuple[int, int],
+                eye_spans: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
+    """Triangles of the skin grid: two per quad, none inside the eye openings
+    (between the rim rows, between the corner columns), the quads below the lip
+    row using the lower-lip copies of its vertices inside the mouth, and the
+    collapsed vertices merged (eye corner columns between the rim rows, the crown pole).
+
+    Returns
+    -------
+    faces : (F, 3) int64
+        Indices into the grid vertices (row-major, ``n_rows * n_cols``)
+        followed by the lower-lip copies, one per cut column.
+    cut_cols : (K,) int64
+        Columns strictly between the mouth corners, whose lip-row vertex is cut in two.
+    """
     def vid(i, j):
-        return i * nc + j
+        return i * n_cols + j
 
-    # ---------------------------------------------------------------- faces
-    ii, jj = np.meshgrid(np.arange(nr - 1), np.arange(nc - 1), indexing="ij")
+    lower_rim_row, upper_rim_row = rim_rows
+    ii, jj = np.meshgrid(np.arange(n_rows - 1), np.arange(n_cols - 1), indexing="ij")
     keep = np.ones_like(ii, dtype=bool)
-    for e in eyes:
-        keep[k_lo:k_up, e["ja"]:e["jb"]] = False
+    for first_col, last_col in eye_spans:
+        keep[lower_rim_row:upper_rim_row, first_col:last_col] = False
     v00, v01 = vid(ii, jj), vid(ii, jj + 1)
     v10, v11 = vid(ii + 1, jj), vid(ii + 1, jj + 1)
-    # lip cut: lower-lip copies of the lip-row vertices strictly inside the mouth
-    cut_cols = np.arange(ja_m + 1, jb_m)
-    n_grid = nr * nc
-    lower_copy = n_grid + np.arange(len(cut_cols))
-    lower_map = np.full(nc, -1)
-    lower_map[cut_cols] = lower_copy
-    verts = np.concatenate([verts, verts[vid(k_m, cut_cols)]])
-    row_below = ii == k_m - 1  # quads whose top row is the lip row
+    cut_cols = np.arange(lip_span[0] + 1, lip_span[1])
+    n_grid = n_rows * n_cols
+    lower_map = np.full(n_cols, -1)
+    lower_map[cut_cols] = n_grid + np.arange(len(cut_cols))
+    row_below = ii == lip_row - 1  # quads whose top row is the lip row
     for arr, jo in ((v10, 0), (v11, 1)):
         jcol = jj + jo
-        sel = row_below & (lower_map[np.minimum(jcol, nc - 1)] >= 0)
+        sel = row_below & (lower_map[np.minimum(jcol, n_cols - 1)] >= 0)
         arr[sel] = lower_map[jcol[sel]]
     tris = np.concatenate([np.stack([v00, v01, v11], -1)[keep], np.stack([v00, v11, v10], -1)[keep]])
 
-    # merge collapsed vertices: eye-hole corner columns and the top pole
-    remap = np.arange(len(verts))
-    for e in eyes:
-        for jc in (e["ja"], e["jb"]):
-            remap[vid(np.arange(k_lo, k_up + 1), jc)] = vid(k_lo, jc)
-    remap[vid(nr - 1, np.arange(nc))] = vid(nr - 1, nc // 2)
+    remap = np.arange(n_grid + len(cut_cols))
+    for first_col, last_col in eye_spans:
+        for jc in (first_col, last_col):
+            remap[vid(np.arange(lower_rim_row, upper_rim_row + 1), jc)] = vid(lower_rim_row, jc)
+    remap[vid(n_rows - 1, np.arange(n_cols))] = vid(n_rows - 1, n_cols // 2)
     tris = remap[tris]
     tris = tris[(tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 0] != tris[:, 2])]
+    return tris, cut_cols
 
-    # per-vertex grid attributes (before compaction)
-    row_of = np.concatenate([np.repeat(np.arange(nr), nc), np.full(len(cut_cols), k_m)])
-    col_of = np.concatenate([np.tile(np.arange(nc), nr), cut_cols])
-    is_lower = np.concatenate([np.zeros(n_grid, bool), np.ones(len(cut_cols), bool)])
-    uv_grid = np.stack([col_of / (nc - 1), row_of / (nr - 1)], -1)
 
-    used = np.zeros(len(verts), bool)
-    used[tris.ravel()] = True
-    new_index = np.cumsum(used) - 1
-    verts, row_of, col_of, is_lower, uv_grid = (a[used] for a in (verts, row_of, col_of, is_lower, uv_grid))
-    tris = new_index[tris]
+# ---------------------------------------------------------------------------- eyeballs, mouth sack, eye sockets
 
-    def find(i, j, lower=False):
-        m = (row_of == i) & (col_of == j) & (is_lower == lower)
-        idx = np.flatnonzero(m)
-        return int(idx[0]) if len(idx) else -1
+def _eyeball_mesh(centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A closed UV sphere (semi-axes EYEBALL_RX, EYEBALL_R, EYEBALL_R mm) around
+    ``centre`` (3,): its points (P, 3) mm and outward faces (F, 3) into them."""
+    n_lat, n_lon = _EYEBALL_BANDS, _EYEBALL_SEGMENTS
+    phi = np.linspace(0, np.pi, n_lat + 1)[1:-1]
+    psi = np.linspace(0, 2 * np.pi, n_lon, endpoint=False)
+    P, S = np.meshgrid(phi, psi, indexing="ij")
+    pts = np.stack([np.sin(P) * np.cos(S), np.sin(P) * np.sin(S), np.cos(P)], -1).reshape(-1, 3)
+    pts = np.concatenate([[[0, 0, 1.0]], pts, [[0, 0, -1.0]]]) * np.array([EYEBALL_RX, EYEBALL_R, EYEBALL_R]) + centre
 
-    # lip edges (corner, cut columns, corner) as (upper, lower) index arrays
-    lip_up = np.array([find(k_m, ja_m)] + [find(k_m, j) for j in cut_cols] + [find(k_m, jb_m)])
-    lip_lo = np.array([find(k_m, ja_m)] + [find(k_m, j, True) for j in cut_cols] + [find(k_m, jb_m)])
-    for e in eyes:
-        cols = e["cols"]
-        e["up"] = np.array([find(k_lo, cols[0])] + [find(k_up, j) for j in cols[1:-1]] + [find(k_lo, cols[-1])])
-        e["lo"] = np.array([find(k_lo, j) for j in cols])
-    n_skin = len(verts)
-    skin_faces = tris
+    def ring(a):
+        return 1 + a * n_lon
 
-    # ---------------------------------------------------------------- eyeballs
-    parts_v = [verts]
-    parts_f = [skin_faces]
-    eyeball_ranges = []
-    n_lat, n_lon = 24, 36
-    for k in range(2):
-        c = head.eye_c3[k]
-        phi = np.linspace(0, np.pi, n_lat + 1)[1:-1]
-        psi = np.linspace(0, 2 * np.pi, n_lon, endpoint=False)
-        P, S = np.meshgrid(phi, psi, indexing="ij")
-        pts = np.stack([np.sin(P) * np.cos(S), np.sin(P) * np.sin(S), np.cos(P)], -1).reshape(-1, 3)
-        pts = np.concatenate([[[0, 0, 1.0]], pts, [[0, 0, -1.0]]]) * np.array([EYEBALL_RX, EYEBALL_R, EYEBALL_R]) + c
-        base = sum(len(v) for v in parts_v)
-        fr = []
-        ring = lambda a: 1 + a * n_lon  # noqa: E731
-        for s in range(n_lon):
-            s1 = (s + 1) % n_lon
-            fr.append([0, ring(0) + s, ring(0) + s1])
-            for a in range(n_lat - 2):
-                p00, p01 = ring(a) + s, ring(a) + s1
-                p10, p11 = ring(a + 1) + s, ring(a + 1) + s1
-                fr += [[p00, p10, p11], [p00, p11, p01]]
-            last = len(pts) - 1
-            fr.append([ring(n_lat - 2) + s, last, ring(n_lat - 2) + s1])
-        fr = np.array(fr)
-        # orient outward
-        fn = np.cross(pts[fr[:, 1]] - pts[fr[:, 0]], pts[fr[:, 2]] - pts[fr[:, 0]])
-        if np.mean(np.einsum("ij,ij->i", fn, pts[fr].mean(1) - c)) < 0:
-            fr = fr[:, [0, 2, 1]]
-        eyeball_ranges.append((base, base + len(pts)))
-        parts_v.append(pts)
-        parts_f.append(fr + base)
+    last = len(pts) - 1
+    faces = []
+    for s in range(n_lon):
+        s1 = (s + 1) % n_lon
+        faces.append([0, ring(0) + s, ring(0) + s1])
+        for a in range(n_lat - 2):
+            p00, p01 = ring(a) + s, ring(a) + s1
+            p10, p11 = ring(a + 1) + s, ring(a + 1) + s1
+            faces += [[p00, p10, p11], [p00, p11, p01]]
+        faces.append([ring(n_lat - 2) + s, last, ring(n_lat - 2) + s1])
+    faces = np.array(faces)
+    fn = np.cross(pts[faces[:, 1]] - pts[faces[:, 0]], pts[faces[:, 2]] - pts[faces[:, 0]])
+    if np.mean(np.einsum("ij,ij->i", fn, pts[faces].mean(1) - centre)) < 0:
+        faces = faces[:, [0, 2, 1]]
+    return pts, faces
 
-    # ---------------------------------------------------------------- mouth sack and eye sockets
-    n_sack_s = 14
-    n_sock_t = 6
-    base = sum(len(v) for v in parts_v)
-    n_lip = len(lip_up)
-    sack_ids = base + np.arange(n_lip * (n_sack_s + 1)).reshape(n_lip, n_sack_s + 1)
-    base += sack_ids.size
-    sack_f = []
-    for c in range(n_lip - 1):
-        for s in range(n_sack_s):
+
+def _interior_layout(head: _Head, skin_mesh: _SkinMesh, *, first_vertex: int) -> _Layout:
+    """Vertex ids and faces of the mouth sack and the two eye sockets, numbered
+    from ``first_vertex`` on (after the skin and the eyeballs)."""
+    n_lip = len(skin_mesh.upper_lip_edge)
+    sack_ids = first_vertex + np.arange(n_lip * (_SACK_STEPS + 1)).reshape(n_lip, _SACK_STEPS + 1)
+    next_vertex = first_vertex + sack_ids.size
+    sockets = []
+    for rim in skin_mesh.eye_rims:
+        sockets.append(_socket(np.concatenate([rim.upper, rim.lower[1:-1][::-1]]), first_vertex=next_vertex))
+        next_vertex = sockets[-1].apex + 1
+    return _Layout(head=head, n_skin=len(skin_mesh.vertices), n_total=next_vertex,
+                   upper_lip_edge=skin_mesh.upper_lip_edge, lower_lip_edge=skin_mesh.lower_lip_edge,
+                   eye_rims=skin_mesh.eye_rims, sack_ids=sack_ids, sack_faces=_sack_faces(sack_ids),
+                   sockets=sockets)
+
+
+def _sack_faces(sack_ids: np.ndarray) -> np.ndarray:
+    """Two triangles (F, 3) per cell of the sack's (lip column, step) grid of vertex ids (K, S)."""
+    faces = []
+    for c in range(len(sack_ids) - 1):
+        for s in range(sack_ids.shape[1] - 1):
             a, b_, c_, d_ = sack_ids[c, s], sack_ids[c + 1, s], sack_ids[c, s + 1], sack_ids[c + 1, s + 1]
-            sack_f += [[a, c_, d_], [a, d_, b_]]
-    sack_f = np.array(sack_f)
-    sock = []
-    for k, e in enumerate(eyes):
-        loop = np.concatenate([e["up"], e["lo"][1:-1][::-1]])
-        ids = base + np.arange(len(loop) * n_sock_t).reshape(len(loop), n_sock_t)
-        apex = base + ids.size
-        base = apex + 1
-        fr = []
-        L = len(loop)
-        for a in range(L):
-            a1 = (a + 1) % L
-            for t in range(n_sock_t - 1):
-                fr += [[ids[a, t], ids[a1, t], ids[a1, t + 1]], [ids[a, t], ids[a1, t + 1], ids[a, t + 1]]]
-            fr.append([ids[a, -1], ids[a1, -1], apex])
-        sock.append(dict(loop=loop, ids=ids, apex=apex, faces=np.array(fr)))
-    n_total = base
-
-    ctx = dict(head=head, lip_up=lip_up, lip_lo=lip_lo, eyes=eyes, sack_ids=sack_ids, n_sack_s=n_sack_s,
-               sock=sock, n_sock_t=n_sock_t, n_total=n_total, n_skin=n_skin)
-
-    all_faces = np.concatenate(parts_f + [sack_f] + [s["faces"] for s in sock]).astype(np.int64)
-    neutral = _assemble(np.concatenate(parts_v), ctx, jaw_deg=0.0)
-    # orient sack/sockets consistently with the lips: their normals point into the cavity (towards the viewer)
-    all_faces = _orient_interior(neutral, all_faces, ctx)
-
-    # ---------------------------------------------------------------- UVs and albedo
-    S = int(albedo_size)
-    uv = np.zeros((n_total, 2), np.float32)
-    V_SKIN0 = 0.125
-    uv[:n_skin] = np.stack([uv_grid[:, 0], V_SKIN0 + (1 - V_SKIN0) * uv_grid[:, 1]], -1)
-    eye_box = (-52.0, 52.0, EYE - 13.0, EYE + 13.0)  # canonical x0, x1, y0, y1 of the eye patch
-    for (a, b_) in eyeball_ranges:
-        p = neutral[a:b_]
-        uv[a:b_, 0] = 0.5 * (p[:, 0] - eye_box[0]) / (eye_box[1] - eye_box[0])
-        uv[a:b_, 1] = 0.125 * (p[:, 1] - eye_box[2]) / (eye_box[3] - eye_box[2])
-    us = np.linspace(0.51, 0.99, n_lip)
-    ss = np.linspace(0.0, 1.0, n_sack_s + 1)
-    uv[sack_ids, 0] = us[:, None]
-    uv[sack_ids, 1] = (0.004 + 0.054 * ss)[None, :]
-    for s_ in sock:
-        L = len(s_["loop"])
-        tt = np.linspace(0, 1, n_sock_t)
-        uv[s_["ids"], 0] = np.linspace(0.51, 0.99, L)[:, None]
-        uv[s_["ids"], 1] = (0.07 + 0.05 * tt)[None, :]
-        uv[s_["apex"]] = (0.75, 0.12)
-
-    skin_mask = np.zeros(n_total, bool)
-    skin_mask[:n_skin] = True
-    t_b = time.perf_counter()
-    nrm = vertex_normals(neutral, all_faces)
-    fmask = skin_mask[all_faces].all(1)
-    valid, (tpos, tnrm) = alb.rasterize_uv(uv, all_faces, (S, S), [neutral, nrm], face_mask=fmask)
-    tnrm /= np.maximum(np.linalg.norm(tnrm, axis=-1, keepdims=True), 1e-9)
-    hairline = float(lm[17:27, 1].max() + 32.0)
-    tex = alb.bake_albedo(tpos, tnrm, valid, photo, hairline_y=hairline)
-    _paint_patches(tex, photo, eye_box)
-    t_bake = time.perf_counter() - t_b
-
-    # ---------------------------------------------------------------- landmarks, masks
-    landmarks = _pick_landmarks(neutral, nrm, n_skin, lm, lip_up, lip_lo, eyes)
-    theta_v = np.arctan2(neutral[:, 0], neutral[:, 2])
-    jaw_y = np.interp(neutral[:, 0], lm[0:17, 0], lm[0:17, 1], left=lm[0, 1], right=lm[16, 1])
-    face_mask = skin_mask & (np.abs(theta_v) < np.radians(80)) & (neutral[:, 1] <= lm[17:27, 1].max() + 40.0) & \
-        (neutral[:, 1] >= jaw_y - 2.0) & (nrm[:, 2] > -0.2)
-
-    # ---------------------------------------------------------------- expressions
-    t_e = time.perf_counter()
-    expressions = _expressions(neutral, all_faces, ctx, landmarks, lm)
-    t_expr = time.perf_counter() - t_e
-    meta = dict(kind="builtin", spacing_mm=spacing_mm, albedo_size=S, n_skin=int(n_skin),
-                grid=(int(nr), int(nc)), eyeball_ranges=[list(map(int, r)) for r in eyeball_ranges],
-                jaw_pivot=JAW_PIVOT.tolist(), eye_centres=[c.tolist() for c in head.eye_c3],
-                seconds=dict(photo=round(t_photo, 3), bake=round(t_bake, 3), expressions=round(t_expr, 3),
-                             total=round(time.perf_counter() - t0, 3)))
-    subj = Subject(name="builtin", vertices=neutral, faces=all_faces, uv=uv, albedo=tex,
-                   landmarks=landmarks.astype(np.int64), skin=skin_mask, face=face_mask,
-                   expressions=expressions, meta=meta)
-    subj.validate()
-    return subj
+            faces += [[a, c_, d_], [a, d_, b_]]
+    return np.array(faces)
 
 
-# ---------------------------------------------------------------------------- interior surfaces
+def _socket(rim_loop: np.ndarray, *, first_vertex: int) -> _Socket:
+    """An eye socket hanging from the closed ``rim_loop`` (L,) of skin vertices:
+    _SOCKET_RINGS rings of L vertices, then the apex, numbered from ``first_vertex``."""
+    n_loop = len(rim_loop)
+    ids = first_vertex + np.arange(n_loop * _SOCKET_RINGS).reshape(n_loop, _SOCKET_RINGS)
+    apex = first_vertex + ids.size
+    faces = []
+    for a in range(n_loop):
+        a1 = (a + 1) % n_loop
+        for t in range(_SOCKET_RINGS - 1):
+            faces += [[ids[a, t], ids[a1, t], ids[a1, t + 1]], [ids[a, t], ids[a1, t + 1], ids[a, t + 1]]]
+        faces.append([ids[a, -1], ids[a1, -1], apex])
+    return _Socket(rim_loop=rim_loop, ring_ids=ids, apex=apex, faces=np.array(faces))
+
 
 def _rot_x(v, ang, pivot):
     """Rotate points v (N,3) about the x axis through pivot by per-point angles ang (N,) (radians)."""
@@ -569,14 +774,16 @@ def _rot_x(v, ang, pivot):
     return out + pivot
 
 
-def _assemble(verts: np.ndarray, ctx: dict, *, jaw_deg: float) -> np.ndarray:
-    """Fill in the mouth sack and eye sockets from the (displaced) skin in ``verts``."""
-    v = np.array(verts[:ctx["n_skin"]], dtype=np.float64)
-    out = np.zeros((ctx["n_total"], 3))
-    m = min(len(verts), ctx["n_total"])
+def _assemble(verts: np.ndarray, layout: _Layout, *, jaw_deg: float) -> np.ndarray:
+    """All vertices (n_total, 3) mm: ``verts`` (the skin and the eyeballs, or
+    more) with the mouth sack and the eye sockets rebuilt from its skin; the
+    sack's lower half is turned by the jaw angle ``jaw_deg`` (degrees)."""
+    v = np.array(verts[:layout.n_skin], dtype=np.float64)
+    out = np.zeros((layout.n_total, 3))
+    m = min(len(verts), layout.n_total)
     out[:m] = verts[:m]
     # mouth sack: cubic Bezier loop per lip column from the upper edge back and down to the lower edge
-    eu, el = v[ctx["lip_up"]], v[ctx["lip_lo"]]
+    eu, el = v[layout.upper_lip_edge], v[layout.lower_lip_edge]
     n = len(eu)
     g = np.sin(np.linspace(0, np.pi, n)) ** 0.7
     depth = 40.0 * (0.55 + 0.45 * g)
@@ -586,57 +793,108 @@ def _assemble(verts: np.ndarray, ctx: dict, *, jaw_deg: float) -> np.ndarray:
     c, s = np.cos(ang), np.sin(ang)
     off_l = np.stack([off_l[:, 0], off_l[:, 1] * c - off_l[:, 2] * s, off_l[:, 1] * s + off_l[:, 2] * c], -1)
     cl = el + off_l
-    ss = np.linspace(0, 1, ctx["n_sack_s"] + 1)[None, :, None]
+    ss = np.linspace(0, 1, _SACK_STEPS + 1)[None, :, None]
     P = ((1 - ss) ** 3 * eu[:, None] + 3 * (1 - ss) ** 2 * ss * cu[:, None] + 3 * (1 - ss) * ss ** 2 * cl[:, None]
          + ss ** 3 * el[:, None])
-    out[ctx["sack_ids"]] = P
+    out[layout.sack_ids] = P
     # eye sockets: cones from the rims to a point behind the eyeball centre
-    head = ctx["head"]
-    for k, sk in enumerate(ctx["sock"]):
-        rim = v[sk["loop"]]
-        apex = head.eye_c3[k] + np.array([0.0, 0.0, -6.0])
-        tt = np.linspace(0, 1, ctx["n_sock_t"] + 1)[:-1][None, :, None]
-        out[sk["ids"]] = rim[:, None] * (1 - tt) + apex * tt
-        out[sk["apex"]] = apex
+    for k, socket in enumerate(layout.sockets):
+        rim = v[socket.rim_loop]
+        apex = layout.head.eye_c3[k] + np.array([0.0, 0.0, -6.0])
+        tt = np.linspace(0, 1, _SOCKET_RINGS + 1)[:-1][None, :, None]
+        out[socket.ring_ids] = rim[:, None] * (1 - tt) + apex * tt
+        out[socket.apex] = apex
     return out
 
 
-def _orient_interior(verts: np.ndarray, faces: np.ndarray, ctx: dict) -> np.ndarray:
+def _orient_interior(verts: np.ndarray, faces: np.ndarray, layout: _Layout) -> np.ndarray:
     """Flip sack/socket triangles so their normals face the cavity opening (outwards
     through the mouth / eye), consistent with the skin they hang from."""
     faces = faces.copy()
-    n_skin = ctx["n_skin"]
-    interior = (faces >= n_skin).all(1) & ~_is_eyeball(faces, ctx)
-    head = ctx["head"]
+    interior = (faces >= layout.n_skin).all(1) & ~_is_eyeball(faces, layout)
     v = verts
     # reference interior points: behind the lip line and the eyeball centres
     fc = v[faces].mean(1)
     fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
-    sack = interior & np.isin(faces[:, 0], ctx["sack_ids"].ravel())
-    centre_m = v[ctx["lip_up"]].mean(0) + np.array([0.0, 0.0, -12.0])
+    sack = interior & np.isin(faces[:, 0], layout.sack_ids.ravel())
+    centre_m = v[layout.upper_lip_edge].mean(0) + np.array([0.0, 0.0, -12.0])
     flip = np.zeros(len(faces), bool)
     # one decision per surface (winding is consistent by construction): normals towards the cavity
     if np.mean(np.einsum("ij,ij->i", fn[sack], centre_m - fc[sack]) > 0) < 0.5:
         flip |= sack
-    for k, sk in enumerate(ctx["sock"]):
-        m = interior & np.isin(faces[:, 0], np.r_[sk["ids"].ravel(), sk["apex"]])
-        cen = head.eye_c3[k]
+    for k, socket in enumerate(layout.sockets):
+        m = interior & np.isin(faces[:, 0], np.r_[socket.ring_ids.ravel(), socket.apex])
+        cen = layout.head.eye_c3[k]
         if np.mean(np.einsum("ij,ij->i", fn[m], cen - fc[m]) > 0) < 0.5:
             flip |= m
     faces[flip] = faces[flip][:, [0, 2, 1]]
     return faces
 
 
-def _is_eyeball(faces, ctx):
+def _is_eyeball(faces, layout: _Layout):
     # eyeballs are the vertices between the skin and the sack
-    lo = ctx["n_skin"]
-    hi = int(ctx["sack_ids"].min())
+    lo = layout.n_skin
+    hi = int(layout.sack_ids.min())
     return (faces >= lo).all(1) & (faces < hi).all(1)
+
+
+# ---------------------------------------------------------------------------- UVs and albedo
+
+def _uv_layout(layout: _Layout, grid_uv: np.ndarray, neutral: np.ndarray,
+               eyeball_ranges: list[tuple[int, int]]) -> np.ndarray:
+    """Per-vertex texture coordinates (n_total, 2) float32 (OBJ convention, v up).
+
+    The skin grid fills v >= _SKIN_V0; below it the eyeballs take the left
+    half (a frontal projection of their ``neutral`` points through
+    _EYE_PATCH_BOX), the mouth sack (v < 0.062) and the eye sockets the right
+    half, in the rows :func:`_paint_bottom_strip` paints.
+    """
+    uv = np.zeros((layout.n_total, 2), np.float32)
+    uv[:layout.n_skin] = np.stack([grid_uv[:, 0], _SKIN_V0 + (1 - _SKIN_V0) * grid_uv[:, 1]], -1)
+    eye_box = _EYE_PATCH_BOX
+    for (a, b_) in eyeball_ranges:
+        p = neutral[a:b_]
+        uv[a:b_, 0] = 0.5 * (p[:, 0] - eye_box[0]) / (eye_box[1] - eye_box[0])
+        uv[a:b_, 1] = 0.125 * (p[:, 1] - eye_box[2]) / (eye_box[3] - eye_box[2])
+    us = np.linspace(0.51, 0.99, len(layout.upper_lip_edge))
+    ss = np.linspace(0.0, 1.0, _SACK_STEPS + 1)
+    uv[layout.sack_ids, 0] = us[:, None]
+    uv[layout.sack_ids, 1] = (0.004 + 0.054 * ss)[None, :]
+    for socket in layout.sockets:
+        tt = np.linspace(0, 1, _SOCKET_RINGS)
+        uv[socket.ring_ids, 0] = np.linspace(0.51, 0.99, len(socket.rim_loop))[:, None]
+        uv[socket.ring_ids, 1] = (0.07 + 0.05 * tt)[None, :]
+        uv[socket.apex] = (0.75, 0.12)
+    return uv
+
+
+def _bake_albedo(neutral: np.ndarray, normals: np.ndarray, faces: np.ndarray, uv: np.ndarray, skin_mask: np.ndarray,
+                 photo: alb.FrontalPhoto, *, size: int) -> np.ndarray:
+    """The albedo (size, size, 3) float32: the photo baked onto the skin charts
+    from the ``neutral`` points and unit ``normals`` (M, 3) (:func:`albedo.bake_albedo`),
+    then the eye, mouth and socket patches of the bottom strip."""
+    fmask = skin_mask[faces].all(1)
+    valid, (tpos, tnrm) = alb.rasterize_uv(uv, faces, (size, size), [neutral, normals], face_mask=fmask)
+    tnrm /= np.maximum(np.linalg.norm(tnrm, axis=-1, keepdims=True), 1e-9)
+    hairline = float(photo.landmarks_mm[17:27, 1].max() + 32.0)
+    tex = alb.bake_albedo(tpos, tnrm, valid, photo, hairline_y=hairline)
+    _paint_bottom_strip(tex, photo, _EYE_PATCH_BOX)
+    return tex
+
+
+def _face_region(neutral: np.ndarray, normals: np.ndarray, skin_mask: np.ndarray, lm: np.ndarray) -> np.ndarray:
+    """The "face skin" scoring region (M,) bool: skin within 80 degrees of
+    straight ahead, from 2 mm below the photo's jaw line (landmarks 0-16 of
+    ``lm`` (68, 2) mm) to 40 mm above the brows, not facing backwards."""
+    theta_v = np.arctan2(neutral[:, 0], neutral[:, 2])
+    jaw_y = np.interp(neutral[:, 0], lm[0:17, 0], lm[0:17, 1], left=lm[0, 1], right=lm[16, 1])
+    return skin_mask & (np.abs(theta_v) < np.radians(80)) & (neutral[:, 1] <= lm[17:27, 1].max() + 40.0) & \
+        (neutral[:, 1] >= jaw_y - 2.0) & (normals[:, 2] > -0.2)
 
 
 # ---------------------------------------------------------------------------- albedo patches
 
-def _paint_patches(tex: np.ndarray, photo, eye_box) -> None:
+def _paint_bottom_strip(tex: np.ndarray, photo, eye_box) -> None:
     """Eye patch (photo eyes), mouth interior and socket gradients in the bottom strip."""
 
     S = tex.shape[0]
@@ -670,29 +928,32 @@ def _paint_patches(tex: np.ndarray, photo, eye_box) -> None:
 
 # ---------------------------------------------------------------------------- landmarks
 
-def _pick_landmarks(v, nrm, n_skin, lm, lip_up, lip_lo, eyes):
-    """Vertex indices nearest (frontal x, y) to the photo landmarks, from the
-    right sets (upper/lower lip copies, eyelid rims)."""
+def _pick_landmarks(v: np.ndarray, nrm: np.ndarray, layout: _Layout, lm: np.ndarray) -> np.ndarray:
+    """Vertex indices (68,) int64 of the landmarks on the neutral ``v`` (M, 3)
+    with normals ``nrm`` (M, 3): the skin vertices nearest (frontal x, y) to the
+    photo landmarks ``lm`` (68, 2) mm, from the right sets (upper/lower lip
+    copies, eyelid rims; other landmarks: the front-facing skin)."""
+    lip_up, lip_lo = layout.upper_lip_edge, layout.lower_lip_edge
     out = np.zeros(68, np.int64)
-    front = np.flatnonzero((np.arange(len(v)) < n_skin) & (nrm[:, 2] > 0.15) & (v[:, 2] > 0))
+    front = np.flatnonzero((np.arange(len(v)) < layout.n_skin) & (nrm[:, 2] > 0.15) & (v[:, 2] > 0))
     sets = {}
     for i in (61, 62, 63, 60):
         sets[i] = lip_up[1:-1]
     for i in (65, 66, 67, 64):
         sets[i] = lip_lo[1:-1]
-    e0, e1 = eyes
+    e0, e1 = layout.eye_rims
     for i in (37, 38):
-        sets[i] = e0["up"]
+        sets[i] = e0.upper
     for i in (40, 41):
-        sets[i] = e0["lo"]
+        sets[i] = e0.lower
     for i in (36, 39):
-        sets[i] = np.r_[e0["up"][[0, -1]]]
+        sets[i] = np.r_[e0.upper[[0, -1]]]
     for i in (43, 44):
-        sets[i] = e1["up"]
+        sets[i] = e1.upper
     for i in (46, 47):
-        sets[i] = e1["lo"]
+        sets[i] = e1.lower
     for i in (42, 45):
-        sets[i] = np.r_[e1["up"][[0, -1]]]
+        sets[i] = np.r_[e1.upper[[0, -1]]]
     for i in range(68):
         cand = sets.get(i, front)
         d = np.sum((v[cand, :2] - lm[i]) ** 2, axis=1)
@@ -706,17 +967,20 @@ def _pick_landmarks(v, nrm, n_skin, lm, lip_up, lip_lo, eyes):
 
 # ---------------------------------------------------------------------------- expressions
 
-def _expressions(neutral, faces, ctx, landmarks, lm) -> dict[str, np.ndarray]:
-    n_skin = ctx["n_skin"]
+def _expressions(neutral: np.ndarray, faces: np.ndarray, layout: _Layout,
+                 landmarks: np.ndarray) -> dict[str, np.ndarray]:
+    """Vertex positions (M, 3) mm of each core expression, from the ``neutral``
+    (M, 3), its ``faces`` and ``landmarks`` (68,) vertex indices."""
+    n_skin = layout.n_skin
     p = neutral[:n_skin]
     nrm = vertex_normals(neutral, faces)[:n_skin]
     # the two copies of the cut lip row share one normal (so displacements along normals keep the lips closed)
-    lu, ll = ctx["lip_up"], ctx["lip_lo"]
+    lu, ll = layout.upper_lip_edge, layout.lower_lip_edge
     avg = nrm[lu] + nrm[ll]
     avg /= np.maximum(np.linalg.norm(avg, axis=1, keepdims=True), 1e-9)
     nrm[lu] = avg
     nrm[ll] = avg
-    head = ctx["head"]
+    head = layout.head
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
     L3 = neutral[landmarks]
     lower_lip = np.zeros(n_skin, bool)
@@ -769,9 +1033,9 @@ def _expressions(neutral, faces, ctx, landmarks, lm) -> dict[str, np.ndarray]:
 
     # ---- blink: upper lids rotate down about the eyeball centre onto the lower rims
     bl = np.zeros_like(p)
-    for k, e_ in enumerate(ctx["eyes"]):
+    for k, rim in enumerate(layout.eye_rims):
         c = head.eye_c3[k]
-        U, Lo = neutral[e_["up"]], neutral[e_["lo"]]
+        U, Lo = neutral[rim.upper], neutral[rim.lower]
         phi_u = np.arctan2(U[:, 1] - c[1], U[:, 2] - c[2])
         phi_l = np.arctan2(Lo[:, 1] - c[1], Lo[:, 2] - c[2])
         alpha = np.maximum(phi_u - phi_l, 0.0)
@@ -794,7 +1058,7 @@ def _expressions(neutral, faces, ctx, landmarks, lm) -> dict[str, np.ndarray]:
         d_lo = yl_x - y
         w_lo = np.where((d_lo >= -1e-6) & near & (d_up < -1e-6), 1.0 - _smoothstep(1.0, 7.0, d_lo), 0.0)
         up_rim = np.zeros(n_skin, bool)
-        up_rim[e_["up"][1:-1]] = True
+        up_rim[rim.upper[1:-1]] = True
         w_lo[up_rim] = 0.0
         h_up = np.maximum(y - np.interp(x, xs[order], U[order, 1]), 0.0)
         a_up = a_x + (a_s - a_x) * _smoothstep(0.0, 4.0, h_up)
@@ -811,7 +1075,7 @@ def _expressions(neutral, faces, ctx, landmarks, lm) -> dict[str, np.ndarray]:
     # ---- brows up
     br = head.brow_pts
     y_brow = np.interp(x, br[:, 0], br[:, 1])
-    rims = np.concatenate([neutral[e_["up"]] for e_ in ctx["eyes"]])
+    rims = np.concatenate([neutral[rim.upper] for rim in layout.eye_rims])
     rims = rims[np.argsort(rims[:, 0])]
     y_rim = np.interp(x, rims[:, 0], rims[:, 1])
     wx = np.maximum(_gauss((x - br[:5, 0].mean()) ** 2, 24.0), _gauss((x - br[5:, 0].mean()) ** 2, 24.0))
@@ -862,6 +1126,6 @@ def _expressions(neutral, faces, ctx, landmarks, lm) -> dict[str, np.ndarray]:
     for name, d in deltas.items():
         v = neutral.copy()
         v[:n_skin] = p + d
-        out[name] = _assemble(v, ctx, jaw_deg=JAW_OPEN_DEG if name == "jawOpen" else 0.0)
+        out[name] = _assemble(v, layout, jaw_deg=JAW_OPEN_DEG if name == "jawOpen" else 0.0)
     return {n: out[n] for n in ("neutral", "jawOpen", "smile", "blink", "browsUp", "puff", "pucker", "mouthLeft",
                                 "sneer", "smileBlink")}

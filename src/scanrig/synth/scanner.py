@@ -38,8 +38,8 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from ..core import rasterize, vertex_normals
-from ..scans import Scan, sample_texture, uv_to_pixels
+from ..core import rasterize, sample_texture, vertex_normals
+from ..scans import Scan, uv_to_pixels
 from . import albedo as alb
 from .subject import Subject
 
@@ -107,7 +107,8 @@ def get_sensor(sensor: str | SensorModel, *, noise: bool = True) -> SensorModel:
     return model if noise else replace(model, noise=False)
 
 
-def mm_per_unit(unit: str) -> float:
+def unit_to_mm(unit: str) -> float:
+    """Millimetres per unit of a unit name (``"mm"``, ``"cm"``, ``"m"``)."""
     if unit not in MM_PER_UNIT:
         raise ValueError(f"unknown unit {unit!r}; choose one of {', '.join(MM_PER_UNIT)}")
     return MM_PER_UNIT[unit]
@@ -228,7 +229,7 @@ def scan_expression(subject: Subject, expression: str, *, sensor: str | SensorMo
     timings = {}
     t0 = time.perf_counter()
     model = get_sensor(sensor, noise=noise)
-    mpu = mm_per_unit(unit)
+    mpu = unit_to_mm(unit)
     name = subject.select([expression])[0]
     rng = scan_rng(seed, subject.name, name)
     noisy = model.noise

@@ -56,12 +56,13 @@ from ..core import (
     OUTER_EYE_CORNERS,
     rasterize,
     read_image,
+    sample_texture,
     vertex_normals,
     write_bytes,
     write_png,
     write_text,
 )
-from ..scans import sample_texture, uv_to_pixels
+from ..scans import uv_to_pixels
 from .subject import Subject
 from .writer import get_subject
 
@@ -151,15 +152,6 @@ class FramesTruth:
         """Subject-frame points (default the true surface) in camera ``i`` (mm)."""
         p = self.vertices if points is None else np.asarray(points, dtype=np.float64)
         return p @ self.poses[i, :3, :3].T + self.poses[i, :3, 3]
-
-
-def sample_image(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Bilinear lookup of an (H, W, C) or (H, W) image at pixel coordinates ``xy`` (N, 2),
-    border clamped: :func:`scanrig.scans.sample_texture` for a flat list of points."""
-
-    xy = np.asarray(xy, dtype=np.float32).reshape(-1, 2)
-    image = np.asarray(image, dtype=np.float32)
-    return sample_texture(image if image.ndim == 3 else image[..., None], xy)
 
 
 def _rotate(r: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -259,7 +251,7 @@ def wall_view(sensor: SensorModel, wall_z_mm: float, wall_tex: np.ndarray):
     wy = (yy - sensor.cy) / sensor.fy * wall_z_mm
     ext = 2.0 * wall_z_mm * max(sensor.cx / sensor.fx, sensor.cy / sensor.fy) + 10.0
     wt = np.stack([(wx / ext + 0.5) * wall_tex.shape[1], (wy / ext + 0.5) * wall_tex.shape[0]], -1)
-    color = sample_image(wall_tex, wt.reshape(-1, 2)).reshape(h, w, 3)
+    color = sample_texture(wall_tex, wt)
     rw = np.stack([(xx - sensor.cx) / sensor.fx, (yy - sensor.cy) / sensor.fy, np.ones_like(wx)], -1)
     return color, np.full((h, w), wall_z_mm, np.float32), (1.0 / np.linalg.norm(rw, axis=-1)).astype(np.float32)
 
@@ -284,7 +276,7 @@ def render_view(vertices_cam: np.ndarray, faces: np.ndarray, uv_px: np.ndarray, 
     color, depth, cos = wall[0].copy(), wall[1].copy(), wall[2].copy()
     depth[m] = 1.0 / inv_z
     tex_xy = np.einsum("pk,pkc->pc", bp, uv_px[tri])
-    color[m] = sample_image(albedo, tex_xy)
+    color[m] = sample_texture(albedo, tex_xy)
     nrm = np.einsum("pk,pkc->pc", bp, normals_cam[tri])
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     ys, xs = np.nonzero(m)

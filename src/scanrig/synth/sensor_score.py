@@ -12,9 +12,9 @@ from collections.abc import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..core import interpolate, rasterize, vertex_normals
+from ..core import interpolate, rasterize, sample_texture, vertex_normals
 from ..scans import uv_to_pixels
-from .sensor import FramesTruth, sample_image
+from .sensor import FramesTruth
 
 
 def surface_error(points_cam: np.ndarray, truth: FramesTruth, frame: int, *, max_mm: float = 10.0) -> dict:
@@ -138,6 +138,6 @@ def albedo_in_layout(truth: FramesTruth, frame: int, layout: Callable[[np.ndarra
     tex_xy = interpolate(gb, f, uv_to_pixels(truth.uv, tw, th))
     out = np.zeros((h, w, 3), np.float32)
     m = gb.mask
-    out[m] = sample_image(truth.albedo, tex_xy[m])
+    out[m] = sample_texture(truth.albedo, tex_xy[m])
     skin = interpolate(gb, f, truth.face_skin.astype(np.float32)) > 0.999
     return out, skin & m

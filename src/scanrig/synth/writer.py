@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core import atomic_path, write_png, write_text
+from ..core import atomic_path, jsonable, write_png, write_text
 from ..scans import write_textured_obj
 from .builtin import builtin_subject
 from .ict import ict_npz_path, ict_subject
-from .scanner import SynthScan, get_sensor, mm_per_unit, scan_expression
+from .scanner import SynthScan, get_sensor, scan_expression, unit_to_mm
 from .subject import Subject
 
 
@@ -121,7 +121,7 @@ def synthesize(out_dir: str | Path, *, subject: str | Subject = "builtin", expre
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     model = get_sensor(sensor, noise=noise)
-    mpu = mm_per_unit(unit)
+    mpu = unit_to_mm(unit)
     subj = get_subject(subject, ict_dir=ict_dir)
     t_subject = time.perf_counter() - t0
     names = subj.select(expressions)
@@ -148,20 +148,10 @@ def synthesize(out_dir: str | Path, *, subject: str | Subject = "builtin", expre
     timings = dict(subject=round(t_subject, 3), scans=round(t_scan, 3), write=round(t_write + t_subj_write, 3),
                    total=round(time.perf_counter() - t0, 3))
     info = dict(subject=subj.name, sensor=model.name, noise=bool(model.noise), seed=int(seed), unit=unit,
-                mm_per_unit=mpu, lighting=bool(lighting), expressions=names, subject_meta=_jsonable(subj.meta),
+                mm_per_unit=mpu, lighting=bool(lighting), expressions=names, subject_meta=jsonable(subj.meta),
                 scans=per_scan, timings=timings)
     write_text(out_dir / "synth.json", json.dumps(info, indent=2) + "\n")
     return SynthResult(out_dir=out_dir, subject=subj.name, sensor=model.name, seed=int(seed), unit=unit,
                        expressions=names, scans=scans, groundtruth=gts, timings=timings)
 
 
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj

@@ -7,8 +7,9 @@ on the GPU, sliders, live weights, WebXR).
 
 from __future__ import annotations
 
-from .server import RigSource, ViewerServer, find_three
 import time
+
+from .server import RigSource, ViewerServer, find_three
 
 __all__ = ["RigSource", "ViewerServer", "find_three", "view"]
 

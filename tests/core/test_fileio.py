@@ -1,0 +1,28 @@
+"""core.fileio: PNG encoding round trip and JSON-able values."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from scanrig.core import jsonable, png_bytes, read_image, write_png
+
+
+def test_jsonable_gives_strict_json():
+    value = {1: np.float32(0.5), "a": (np.int64(3), np.bool_(True)), "nan": float("nan"),
+             "arr": np.array([[1.0, np.inf]]), "p": Path("x/y")}
+    out = jsonable(value)
+    assert out == {"1": 0.5, "a": [3, True], "nan": None, "arr": [[1.0, None]], "p": "x/y"}
+    json.dumps(out, allow_nan=False)
+
+
+def test_png_round_trip_in_rgb_order(tmp_path):
+    image = np.zeros((4, 5, 3), np.float32)
+    image[..., 0] = 1.0  # red
+    image[1, 2] = (0.0, 0.0, 1.0)
+    write_png(tmp_path / "x.png", image)
+    back = read_image(tmp_path / "x.png")
+    np.testing.assert_array_equal(back, image)
+    assert png_bytes(image) == (tmp_path / "x.png").read_bytes()
