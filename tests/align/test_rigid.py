@@ -226,22 +226,37 @@ def test_refuses_a_different_shape(face):
     _refuse(transform(m, flat), f, transform(m, lm), OK, face, "flat.obj")
 
 
-@pytest.mark.parametrize("kind", ["shuffled", "random", "shifted", "swapped_eyes"])
+def _garbage(lm_e, m, kind, rng):
+    if kind == "shuffled":
+        return lm_e[rng.permutation(68)]
+    if kind == "random":
+        return lm_e + rng.normal(scale=25.0, size=(68, 3))
+    if kind == "shifted":  # every landmark 15 mm off
+        return lm_e + transform(m, np.array([0.0, 15.0, 0.0])) - m[:3, 3]
+    perm = np.arange(68)  # left/right eyes exchanged: a mirrored face
+    perm[36:42], perm[42:48] = np.arange(42, 48)[[3, 2, 1, 0, 5, 4]], np.arange(36, 42)[[3, 2, 1, 0, 5, 4]]
+    return lm_e[perm]
+
+
+@pytest.mark.parametrize("kind", ["random", "shifted"])
+def test_a_confident_alignment_stands_against_garbage_landmarks(face, kind):
+    """Landmarks are evidence, not the judge: the geometry aligns, the landmarks are all set aside."""
+    v, f, lm, _ = face
+    rng = np.random.default_rng(2)
+    m = _random_motion(rng)
+    lm_e = _garbage(transform(m, lm), m, kind, rng)
+    a = align.align_to_neutral(transform(m, v), f, lm_e, OK, v, f, lm, OK, path=f"{kind}.obj")
+    rot_err, trans_err = _errors(a.matrix, m)
+    assert rot_err < 0.05 and trans_err < 0.05
+    assert a.landmark_outliers.all()  # none of them may pull the correspondence
+
+
+@pytest.mark.parametrize("kind", ["shuffled", "swapped_eyes"])
 def test_refuses_garbage_landmarks(face, kind):
     v, f, lm, _ = face
     rng = np.random.default_rng(2)
     m = _random_motion(rng)
-    lm_e = transform(m, lm)
-    if kind == "shuffled":
-        lm_e = lm_e[rng.permutation(68)]
-    elif kind == "random":
-        lm_e = lm_e + rng.normal(scale=25.0, size=(68, 3))
-    elif kind == "shifted":  # every landmark 15 mm off: geometry aligns, landmarks cannot agree
-        lm_e = lm_e + transform(m, np.array([0.0, 15.0, 0.0])) - m[:3, 3]
-    else:  # left/right eyes exchanged: a mirrored face
-        perm = np.arange(68)
-        perm[36:42], perm[42:48] = np.arange(42, 48)[[3, 2, 1, 0, 5, 4]], np.arange(36, 42)[[3, 2, 1, 0, 5, 4]]
-        lm_e = lm_e[perm]
+    lm_e = _garbage(transform(m, lm), m, kind, rng)
     _refuse(transform(m, v), f, lm_e, OK, face, f"{kind}.obj")
 
 

@@ -39,25 +39,25 @@ def test_rig_folder_cannot_be_the_scans_folder(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == before
 
 
-def test_bad_expression_scan_is_reported_before_any_output(tmp_path):
+def test_strict_reports_a_bad_expression_scan_before_any_output(tmp_path):
     scans = tmp_path / "scans"
     scans.mkdir()
     _scan(scans, "neutral")
     _scan(scans, "smile")
     (scans / "smile.png").unlink()
     with pytest.raises(InputError, match=r"smile\.obj: texture image 'smile.png'.*not found"):
-        build(scans, tmp_path / "rig")
+        build(scans, tmp_path / "rig", strict=True)
     assert not (tmp_path / "rig").exists()
 
 
-def test_malformed_edits_file_is_reported(tmp_path):
+def test_strict_reports_a_malformed_edits_file(tmp_path):
     scans = tmp_path / "scans"
     scans.mkdir()
     _scan(scans, "neutral")
     _scan(scans, "smile")
     (scans / "smile.edits.json").write_text("{not json")
     with pytest.raises(InputError) as info:
-        build(scans, tmp_path / "rig")
+        build(scans, tmp_path / "rig", strict=True)
     assert info.value.path.name == "smile.edits.json"
     assert not (tmp_path / "rig").exists()
 

@@ -42,7 +42,7 @@ head frame; :attr:`Alignment.matrix` maps the former to the latter.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -62,6 +62,7 @@ from ..core import (
     transform_points,
     vertex_normals,
 )
+from ..landmarks import landmark_outliers
 
 #: Landmarks used to initialise the alignment (iBUG 68-point indices).
 #:
@@ -88,9 +89,15 @@ RIGID_WEIGHTS: tuple[float, ...] = (1.0, 1.0, 1.0, 0.5, 1.0, 1.0, 1.0, 1.0)
 INLIER_DISTANCE_MM = 4.0
 #: Refuse a scan when less than this fraction of its upper face has an inlier.
 MIN_INLIER_FRACTION = 0.5
-#: Refuse a scan when its rigid landmarks are farther than this (RMS) from the
-#: neutral's after alignment: the landmarks or the geometry are wrong.
+#: Refuse a scan when its rigid landmarks (outliers left out) are farther than this (RMS) from
+#: the neutral's after an alignment the geometry is not sure of: the landmarks or the geometry are
+#: wrong.  Landmarks are evidence, not the judge: a confident alignment stands (below).
 MAX_LANDMARK_RMS_MM = 10.0
+#: An ICP alignment with at least this inlier fraction and at most this residual is confident: the
+#: forehead and nose bridge lie on the neutral's to a fraction of a millimetre, which wrong
+#: landmarks cannot fake.
+CONFIDENT_INLIER_FRACTION = 0.7
+CONFIDENT_RESIDUAL_MM = 1.0
 #: Fewer upper-face points than this (after downsampling) is not a face scan
 #: we can align.
 MIN_UPPER_FACE_POINTS = 150
@@ -127,13 +134,16 @@ class Alignment:
     residual_mm : float
         RMS point-to-plane distance of the upper-face inliers after ICP.
     landmark_rms_mm : float
-        RMS distance between the expression's rigid landmarks (aligned) and the
-        neutral's.
+        RMS distance between the expression's rigid landmarks (aligned, outliers
+        left out) and the neutral's.
     inlier_fraction : float
         Fraction of the expression's upper-face samples that lie on the
         neutral's surface (within :data:`INLIER_DISTANCE_MM`).
     iterations : int
         ICP iterations run.
+    landmark_outliers : (68,) bool
+        The expression's landmarks that disagree with the others once aligned
+        (:func:`scanrig.landmarks.landmark_outliers`): later stages leave them out.
     """
 
     matrix: np.ndarray
@@ -141,18 +151,21 @@ class Alignment:
     landmark_rms_mm: float
     inlier_fraction: float
     iterations: int
+    landmark_outliers: np.ndarray = field(default_factory=lambda: np.zeros(68, dtype=bool))
 
     def to_dict(self) -> dict:
         """JSON-able form (for rig.json and the cache)."""
         return {"matrix": np.asarray(self.matrix, dtype=float).tolist(), "residual_mm": float(self.residual_mm),
                 "landmark_rms_mm": float(self.landmark_rms_mm), "inlier_fraction": float(self.inlier_fraction),
-                "iterations": int(self.iterations)}
+                "iterations": int(self.iterations),
+                "landmark_outliers": np.flatnonzero(self.landmark_outliers).tolist()}
 
     @classmethod
     def from_dict(cls, d: dict) -> Alignment:
         return cls(matrix=np.asarray(d["matrix"], dtype=np.float64).reshape(4, 4),
                    residual_mm=float(d["residual_mm"]), landmark_rms_mm=float(d["landmark_rms_mm"]),
-                   inlier_fraction=float(d["inlier_fraction"]), iterations=int(d["iterations"]))
+                   inlier_fraction=float(d["inlier_fraction"]), iterations=int(d["iterations"]),
+                   landmark_outliers=np.isin(np.arange(68), d.get("landmark_outliers", [])))
 
 
 # --------------------------------------------------------------------------- landmark frame and masks
@@ -516,8 +529,9 @@ def align_to_neutral(vertices_mm: np.ndarray, faces: np.ndarray | None, landmark
         Naming ``path``: too few rigid landmarks, no upper face to align on
         (or less than :data:`MIN_COVERAGE` of the neutral's), too little
         overlap with the neutral's upper face, residual above
-        ``max_residual_mm``, or rigid landmarks farther than
-        ``max_landmark_rms_mm`` from the neutral's after alignment.
+        ``max_residual_mm``, or rigid landmarks (outliers left out) farther than
+        ``max_landmark_rms_mm`` from the neutral's after an alignment that is not
+        confident (:data:`CONFIDENT_INLIER_FRACTION`, :data:`CONFIDENT_RESIDUAL_MM`).
 
     Notes
     -----
@@ -587,8 +601,12 @@ def align_to_neutral(vertices_mm: np.ndarray, faces: np.ndarray | None, landmark
         residual = float(np.sqrt(np.mean(r ** 2)))
     else:
         residual = float("inf")
-    err = np.linalg.norm(transform_points(matrix, lm_src[common]) - lm_dst[common], axis=1)
+    outliers = landmark_outliers(transform_points(matrix, np.nan_to_num(lm_src)), lm_dst, ok_src & ok_dst,
+                                 rigid=RIGID_LANDMARKS)
+    kept = [i for i in common if not outliers[i]] or common
+    err = np.linalg.norm(transform_points(matrix, lm_src[kept]) - lm_dst[kept], axis=1)
     landmark_rms = float(np.sqrt(np.mean(err ** 2)))
+    confident = inlier_fraction >= CONFIDENT_INLIER_FRACTION and residual <= CONFIDENT_RESIDUAL_MM
 
     if inlier_fraction < min_inlier_fraction:
         raise fail(f"only {inlier_fraction:.0%} of its upper face (forehead, nose bridge) lies on the neutral's "
@@ -597,9 +615,9 @@ def align_to_neutral(vertices_mm: np.ndarray, faces: np.ndarray | None, landmark
     if residual > max_residual_mm:
         raise fail(f"upper-face residual {residual:.2f} mm after ICP exceeds {max_residual_mm:g} mm: "
                    "the scan does not match the neutral's forehead (different subject or badly wrong landmarks?)")
-    if landmark_rms > max_landmark_rms_mm:
+    if landmark_rms > max_landmark_rms_mm and not confident:
         raise fail(f"its rigid landmarks (eye corners, nose bridge) are {landmark_rms:.1f} mm RMS from the "
                    f"neutral's after alignment (limit {max_landmark_rms_mm:g} mm): the landmarks are wrong, "
                    "or the alignment is")
     return Alignment(matrix=matrix, residual_mm=residual, landmark_rms_mm=landmark_rms,
-                     inlier_fraction=inlier_fraction, iterations=int(iterations))
+                     inlier_fraction=inlier_fraction, iterations=int(iterations), landmark_outliers=outliers)

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.markup import escape
 
 from ..bench import run_bench
 from ..core import ScanrigError
@@ -21,6 +22,9 @@ from ..synth import synthesize, write_session
 from ..viewer import view
 from .capture import capture_command
 from .console import console, fail, progress_bar
+
+#: Exit status of ``scanrig build`` when some expressions failed and the rig holds the others.
+PARTIAL_RIG_EXIT = 3
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Turn 3D scans of facial expressions into a photoreal blendshape rig.")
@@ -36,23 +40,37 @@ def build(
     jobs: Annotated[int, typer.Option("--jobs", "-j", help="Expressions processed in parallel.")] = 1,
     no_cache: Annotated[bool, typer.Option("--no-cache", help="Recompute everything, ignoring RIG_DIR/.cache.")] = False,
     split_symmetric: Annotated[bool, typer.Option("--split-symmetric", help="Split symmetric expressions into <name>_L and <name>_R.")] = False,
+    strict: Annotated[bool, typer.Option("--strict", help="Stop at the first expression that fails, writing nothing (default: leave it out, build the rest, exit 3).")] = False,
 ) -> None:
-    """Build a rig: scans folder in, RIG_DIR with rig.glb, shapes/, textures/, maps/, rig.json, report.html out."""
+    """Build a rig: scans folder in, RIG_DIR with rig.glb, shapes/, textures/, maps/, rig.json, report.html out.
+
+    Exit status: 0 every expression built; 2 nothing written (bad input, or --strict and an
+    expression failed); 3 a partial rig: the expressions that failed are named, left out of the
+    rig and listed under "failed" in rig.json and in report.html.
+    """
     if artist_mesh is not None and vertices is not None:
         fail(ScanrigError("--artist-mesh and --vertices exclude each other"))
     try:
         with progress_bar("build") as progress:
             rig = run_build(scans_dir, out, neutral=neutral, resolution=resolution, artist_mesh=artist_mesh,
                             vertices=12000 if vertices is None else vertices, texture_size=texture_size, jobs=jobs, use_cache=not no_cache,
-                            split_symmetric=split_symmetric, progress=progress)
+                            split_symmetric=split_symmetric, progress=progress, strict=strict)
     except ScanrigError as exc:
         fail(exc)
     t = rig.metadata["timings"]
     cached = sum(q.get("cached", False) for q in rig.metadata["quality"].values())
     console.print(f"rig: {len(rig.names)} expressions, {len(rig.neutral)} vertices, unit {rig.unit}; "
                   f"{t['total_s']:.1f} s ({cached} expressions from the cache)")
+    failed = rig.metadata.get("failed") or {}
+    for name, why in failed.items():
+        console.print(f"[bold red]failed:[/] {escape(name)} ({why['stage']}): {escape(why['error'])}",
+                      highlight=False, soft_wrap=True)
     print(f"rig:    {out / 'rig.glb'}")
     print(f"report: {out / 'report.html'}")
+    if failed:
+        console.print(f"[bold yellow]partial rig:[/] {len(failed)} of {len(failed) + len(rig.names)} "
+                      "expressions left out (exit status 3); --strict stops at the first failure instead")
+        raise typer.Exit(PARTIAL_RIG_EXIT)
 
 
 @app.command()

@@ -19,6 +19,7 @@ from .errors import InputError, ScanrigError, StageError
 from .face68 import (
     BROWS,
     CHIN,
+    CONTOURS,
     EYE_CORNERS,
     INNER_EYE_CORNERS,
     INNER_LIPS,
@@ -52,7 +53,7 @@ from .obj_io import read_obj
 from .raster import GBuffer, interpolate, rasterize
 
 __all__ = [
-    "BROWS", "CHIN", "EYE_CORNERS", "GBuffer", "INNER_EYE_CORNERS", "INNER_LIPS", "InputError", "JAW", "LEFT_BROW",
+    "BROWS", "CHIN", "CONTOURS", "EYE_CORNERS", "GBuffer", "INNER_EYE_CORNERS", "INNER_LIPS", "InputError", "JAW", "LEFT_BROW",
     "LEFT_EYE", "MOUTH_AND_CHIN", "MOUTH_CORNERS", "NOSE_BOTTOM", "NOSE_BRIDGE", "NOSE_TIP", "N_LANDMARKS",
     "OUTER_EYE_CORNERS", "OUTER_LIPS", "RIGHT_BROW", "RIGHT_EYE", "ScanrigError", "StageError", "atomic_path",
     "cross_rows", "interpolate", "jsonable", "lazy_kernels", "png_bytes", "rasterize", "read_image", "read_obj",

@@ -30,8 +30,12 @@ INNER_EYE_CORNERS = (39, 42)
 EYE_CORNERS = (36, 39, 42, 45)
 MOUTH_CORNERS = (48, 54)
 MOUTH_AND_CHIN = OUTER_LIPS + INNER_LIPS + CHIN
+#: The layout's contours, ``(indices in order, closed)``: the jaw line, each brow, the nose bridge,
+#: the nostrils' line, each eye and each lip line (the eyes and lips are closed loops).
+CONTOURS = ((JAW, False), (RIGHT_BROW, False), (LEFT_BROW, False), (NOSE_BRIDGE, False), (NOSE_BOTTOM, False),
+            (RIGHT_EYE, True), (LEFT_EYE, True), (OUTER_LIPS, True), (INNER_LIPS, True))
 
-
-__all__ = ["BROWS", "CHIN", "EYE_CORNERS", "INNER_EYE_CORNERS", "INNER_LIPS", "JAW", "LEFT_BROW", "LEFT_EYE",
+__all__ = ["BROWS", "CHIN", "CONTOURS", "EYE_CORNERS", "INNER_EYE_CORNERS", "INNER_LIPS", "JAW", "LEFT_BROW",
+           "LEFT_EYE",
            "MOUTH_AND_CHIN", "MOUTH_CORNERS", "NOSE_BOTTOM", "NOSE_BRIDGE", "NOSE_TIP", "N_LANDMARKS",
            "OUTER_EYE_CORNERS", "OUTER_LIPS", "RIGHT_BROW", "RIGHT_EYE"]

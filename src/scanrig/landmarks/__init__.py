@@ -10,7 +10,9 @@ the eye corners' distance then gives the scan's unit in millimetres.
   :func:`shape_plausibility`, :func:`draw_landmarks`;
 * :mod:`.frontal`: :class:`FrontalView` and its camera convention, :func:`render_frontal`,
   :func:`lift_to_surface`;
-* :mod:`.search`: which way is frontal, the search over views (:func:`detect_in_view`).
+* :mod:`.search`: which way is frontal, the search over views (:func:`detect_in_view`);
+* :mod:`.outliers`: which of an expression's landmarks disagree with the others once aligned
+  (:func:`landmark_outliers`).
 
 The 68-point layout itself is :mod:`scanrig.core.face68`.
 """
@@ -39,9 +41,11 @@ from .frontal import (
     mean_normal,
     render_frontal,
 )
+from .outliers import MAX_NEIGHBOUR_DEVIATION_MM, MAX_RIGID_DISPLACEMENT_MM, landmark_outliers
 from .search import MIN_VALID, REFINE_ANGLE_DEG, detect_in_view
 
 __all__ = [
+    "MAX_NEIGHBOUR_DEVIATION_MM", "MAX_RIGID_DISPLACEMENT_MM", "landmark_outliers",
     "COMMON_UNITS", "DlibDetector", "FACE_FILL", "FACE_FILL_RANGE", "FrontalView", "INNER_EYE_DISTANCE_MM",
     "LandmarkDetector", "Landmarks", "MESH_FILL", "MIN_VALID", "OUTER_EYE_DISTANCE_MM", "REFINE_ANGLE_DEG",
     "UNIT_SNAP_FACTOR", "detect_in_view", "detect_landmarks", "draw_landmarks", "landmarks_to_json",

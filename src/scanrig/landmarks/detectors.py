@@ -33,14 +33,11 @@ import cv2
 import numpy as np
 
 from ..core import (
+    CONTOURS,
     INNER_EYE_CORNERS,
-    INNER_LIPS,
-    JAW,
     LEFT_BROW,
     LEFT_EYE,
     N_LANDMARKS,
-    NOSE_BOTTOM,
-    NOSE_BRIDGE,
     NOSE_TIP,
     OUTER_EYE_CORNERS,
     OUTER_LIPS,
@@ -283,10 +280,6 @@ def shape_plausibility(points2d: np.ndarray) -> float:
 # Report drawing
 # --------------------------------------------------------------------------------------
 
-_CONTOURS = (JAW, RIGHT_BROW, LEFT_BROW, NOSE_BRIDGE, NOSE_BOTTOM)
-_LOOPS = (RIGHT_EYE, LEFT_EYE, OUTER_LIPS, INNER_LIPS)
-
-
 def draw_landmarks(image: np.ndarray, points2d: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
     """Draw landmarks and their contours on a copy of an image (for the report).
 
@@ -315,7 +308,7 @@ def draw_landmarks(image: np.ndarray, points2d: np.ndarray, valid: np.ndarray | 
     fixed = np.round(np.nan_to_num(pts) * (1 << shift)).astype(np.int64)
     radius = max(2, round(min(out.shape[:2]) / 200))
     thick = max(1, radius // 2)
-    for group, closed in [(g, False) for g in _CONTOURS] + [(g, True) for g in _LOOPS]:
+    for group, closed in CONTOURS:
         idx = list(group) + ([group[0]] if closed else [])
         for a, b in zip(idx[:-1], idx[1:]):
             if ok[a] and ok[b]:

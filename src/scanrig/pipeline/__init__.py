@@ -9,7 +9,8 @@
 
 from .build import build, expression_scale
 from .report import status
+from .results import ExpressionFailure
 
 __all__ = [
-    "build", "expression_scale", "status",
+    "ExpressionFailure", "build", "expression_scale", "status",
 ]

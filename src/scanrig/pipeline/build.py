@@ -17,6 +17,7 @@ when the neutral or a parameter changes).
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import threading
 import time
 from collections.abc import Callable
@@ -29,13 +30,13 @@ from scipy.spatial import cKDTree
 
 from .. import align, correspond, extract, landmarks, masks, mesh, unwrap
 from .._version import __version__
-from ..core import InputError, transform_points
+from ..core import InputError, ScanrigError, StageError, transform_points
 from ..rig import Rig
 from ..scans import Scan, find_scans, load_scan
 from . import results
 from .cache import Cache, digest_files, make_key, scan_inputs
 from .outputs import write_outputs
-from .results import ExpressionResult, NeutralStage
+from .results import ExpressionFailure, ExpressionResult, NeutralStage
 
 #: Called as ``progress(description, done, total)`` while the build runs.
 ProgressCallback = Callable[[str, int, int], None]
@@ -65,7 +66,8 @@ class BuildOptions:
 def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral", resolution: int = 1024,
           artist_mesh: str | Path | None = None, vertices: int = 12000, texture_size: int | None = None,
           jobs: int = 1, use_cache: bool = True, split_symmetric: bool = False, correspondence: str = "both",
-          detector: landmarks.LandmarkDetector | None = None, progress: ProgressCallback | None = None) -> Rig:
+          detector: landmarks.LandmarkDetector | None = None, progress: ProgressCallback | None = None,
+          strict: bool = False) -> Rig:
     """Build a blendshape rig from a folder of expression scans.
 
     Parameters
@@ -96,20 +98,48 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
         only, optical flow only) used by the benchmark.
     detector : LandmarkDetector, optional
         Landmark detector (default dlib's 68-point predictor).
+    strict : bool
+        Stop at the first expression that fails, writing nothing.  By default
+        an expression that fails any stage is left out and reported
+        (``rig.metadata["failed"]``, ``rig.json``, ``report.html``) and the rig
+        is built from the others.
 
     Returns
     -------
     Rig
         Also written to ``out_dir`` (see README: output layout).
+        ``rig.metadata["failed"]`` maps each left-out expression to
+        :meth:`ExpressionFailure.to_dict`; empty when every expression was built.
+
+    Raises
+    ------
+    InputError
+        Bad options, a bad neutral scan, a bad ``masks.json``; with ``strict``,
+        any expression's bad input.
+    StageError
+        The neutral cannot be processed, or no expression could be built (every
+        failure is named); with ``strict``, the first expression that fails.
     """
 
     opts = BuildOptions(neutral=neutral, resolution=int(resolution),
                         artist_mesh=Path(artist_mesh) if artist_mesh else None, vertices=int(vertices),
                         texture_size=texture_size, jobs=max(1, int(jobs)), use_cache=use_cache,
                         split_symmetric=split_symmetric, correspondence=correspondence)
+    scans_dir, out_dir = Path(scans_dir), Path(out_dir)
+    created = not out_dir.exists()
+    try:
+        return _build(scans_dir, out_dir, opts, detector=detector, progress=progress, strict=strict)
+    except BaseException:
+        if created:  # a failed build leaves nothing behind (not even the cache it started)
+            shutil.rmtree(out_dir, ignore_errors=True)
+        raise
+
+
+def _build(scans_dir: Path, out_dir: Path, opts: BuildOptions, *, detector, progress: ProgressCallback | None,
+           strict: bool) -> Rig:
+    """:func:`build` once its options are checked; see there."""
     report = progress or (lambda *_: None)
     t_start = time.perf_counter()
-    scans_dir, out_dir = Path(scans_dir), Path(out_dir)
 
     # -- 1. validate every input before anything is computed or written ------
     paths = find_scans(scans_dir)
@@ -126,7 +156,25 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
         if not opts.artist_mesh.is_file():
             raise InputError(opts.artist_mesh, "artist mesh not found")
         artist_digest = digest_files([opts.artist_mesh])
-    edits = {name: _load_edits(path) for name, path in paths.items() if name != opts.neutral}
+    failed: dict[str, ExpressionFailure] = {}
+
+    def fail(name: str, stage: str, exc: Exception) -> None:
+        """Leave one expression out (or, with ``strict``, stop the build)."""
+        if strict:
+            raise exc
+        internal = not isinstance(exc, ScanrigError)
+        failed[name] = ExpressionFailure(name, stage, f"{type(exc).__name__}: {exc}" if internal else str(exc),
+                                         internal=internal)
+        report(f"expression {name} failed ({stage})", done, total)
+
+    done, total = 0, len(paths) + 2
+    edits = {}
+    for name, path in paths.items():
+        if name != opts.neutral:
+            try:
+                edits[name] = _load_edits(path)
+            except ScanrigError as exc:
+                fail(name, "inputs", exc)
     overrides_path = scans_dir / "masks.json"
     overrides = masks.load_overrides(overrides_path) if overrides_path.is_file() else None
     if overrides:
@@ -134,7 +182,7 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
     digests = {name: digest_files(scan_inputs(path)) for name, path in paths.items()}
     params = opts.key_params(artist_digest)
     cache = Cache(out_dir / ".cache", enabled=opts.use_cache)
-    names = [n for n in paths if n != opts.neutral]
+    names = [n for n in paths if n != opts.neutral and n not in failed]
     keys = {n: make_key("expression", digests[n], digests[opts.neutral], params) for n in names}
     neutral_key = make_key("neutral", digests[opts.neutral], params)
 
@@ -142,14 +190,18 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
     cached_expr = {n: c for n, c in cached_expr.items()
                    if c is not None and (out_dir / "maps" / f"{n}.exr").is_file()}
     cached_neutral = cache.load("neutral", opts.neutral, neutral_key)
-    to_load = [n for n in paths if n not in cached_expr and not (n == opts.neutral and cached_neutral)]
+    to_load = [n for n in [opts.neutral, *names] if n not in cached_expr and not (n == opts.neutral and cached_neutral)]
     total = len(to_load) + len(names) - len(cached_expr) + 2
-    done = 0
     scans: dict[str, Scan] = {}
     t0 = time.perf_counter()
     for n in to_load:
         report(f"loading {paths[n].name}", done, total)
-        scans[n] = load_scan(paths[n], name=n)
+        try:
+            scans[n] = load_scan(paths[n], name=n)
+        except ScanrigError as exc:
+            if n == opts.neutral:
+                raise
+            fail(n, "inputs", exc)
         done += 1
     load_time = time.perf_counter() - t0
 
@@ -171,27 +223,46 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
     by_name: dict[str, ExpressionResult] = {}
     for n, entry in cached_expr.items():
         by_name[n] = results.expression_from_cache(n, entry)
-    todo = [n for n in names if n not in by_name]
+    todo = [n for n in names if n not in by_name and n not in failed]
 
-    def work(name: str) -> ExpressionResult:
-        res = _process_expression(scans[name], neutral_stage, reference, edits[name], opts, detector,
-                                  regions=regions)
-        scans.pop(name, None)  # free the scan's memory early
-        return res
+    def work(name: str) -> tuple[str, ExpressionResult | None, str, Exception | None]:
+        stage = ["landmarks"]
+        try:
+            res = _process_expression(scans[name], neutral_stage, reference, edits[name], opts, detector,
+                                      regions=regions, stage=stage)
+            return name, res, stage[0], None
+        except Exception as exc:  # noqa: BLE001 - one expression's failure, bug or not, must not cost the rig
+            return name, None, stage[0], exc
+        finally:
+            scans.pop(name, None)  # free the scan's memory early
 
     with ThreadPoolExecutor(max_workers=opts.jobs) as pool:
-        for res in pool.map(work, todo):
-            by_name[res.name] = res
-            results.expression_to_cache(cache, res.name, keys[res.name], res)
-            done += 1
-            report(f"expression {res.name}", done, total)
+        try:
+            for name, res, stage, exc in pool.map(work, todo):
+                done += 1
+                if exc is not None:
+                    fail(name, stage, exc)
+                    continue
+                by_name[name] = res
+                results.expression_to_cache(cache, name, keys[name], res)
+                report(f"expression {name}", done, total)
+        except BaseException:  # strict mode's first failure, or Ctrl-C: do not compute the rest
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+    if not by_name:
+        raise StageError(scans_dir, "no expression could be built: " + "; ".join(
+            f"{f.name} ({f.stage}): {f.error}" for f in failed.values()))
 
     # -- 4. outputs ----------------------------------------------------------
     report("writing the rig", done, total)
-    ordered = [by_name[n] for n in names]
+    ordered = [by_name[n] for n in names if n in by_name]
+    if overrides:  # the overrides of left-out expressions have nothing to apply to
+        built = {r.name for r in ordered}
+        overrides = {k: v for k, v in overrides.items() if k in built or k[:-2] in built}
     rig = _assemble(neutral_stage, ordered, opts, overrides)
     rig.metadata = _manifest(rig, neutral_stage, ordered, load_time, opts)
-    write_outputs(out_dir, rig, neutral_stage, ordered)
+    rig.metadata["failed"] = {n: failed[n].to_dict() for n in paths if n in failed}
+    write_outputs(out_dir, rig, neutral_stage, ordered, failed=[failed[n] for n in paths if n in failed])
     rig.metadata["timings"]["total_s"] = round(time.perf_counter() - t_start, 3)
     report("done", total, total)
     return rig
@@ -316,13 +387,17 @@ def _process_neutral(scan: Scan, opts: BuildOptions, detector) -> NeutralStage:
 
 def _process_expression(scan: Scan, neutral: NeutralStage, reference: align.NeutralReference, edits,
                         opts: BuildOptions, detector,
-                        regions: tuple[np.ndarray, np.ndarray] | None = None) -> ExpressionResult:
+                        regions: tuple[np.ndarray, np.ndarray] | None = None,
+                        stage: list[str] | None = None) -> ExpressionResult:
+    """Stages 2-7 for one expression; ``stage[0]`` names the stage running (for failure reports)."""
+    stage = stage if stage is not None else [""]
     timings = {}
     t = time.perf_counter()
     lm = _detect(scan, detector)
     s = expression_scale(landmarks.estimate_mm_per_unit(lm), neutral.mm_per_unit)
     timings["landmarks_s"] = time.perf_counter() - t
 
+    stage[0] = "align"
     t = time.perf_counter()
     vertices_mm = scan.vertices * s
     points_mm = lm.points * s
@@ -333,18 +408,21 @@ def _process_expression(scan: Scan, neutral: NeutralStage, reference: align.Neut
     aligned_points = transform_points(alignment.matrix, np.where(lm.valid[:, None], points_mm, 0.0))
     timings["align_s"] = time.perf_counter() - t
 
+    stage[0] = "unwrap"
     t = time.perf_counter()
     maps = unwrap.unwrap(scan, aligned, cyl)
     lm_xy, _ = cyl.to_map(aligned_points)
     timings["unwrap_s"] = time.perf_counter() - t
 
+    stage[0] = "correspond"
     t = time.perf_counter()
-    both = lm.valid & neutral.landmarks_valid
+    both = lm.valid & neutral.landmarks_valid & ~alignment.landmark_outliers  # never pre-warp on an outlier
     corr = correspond.correspond(maps, neutral.maps, lm_xy, neutral.landmarks_xy, both, edits=edits,
                                  method=opts.correspondence)
     timings["correspond_s"] = time.perf_counter() - t
 
     # rigid refinement from the texture correspondence (ICP on the forehead is blind to yaw, roll, slide)
+    stage[0] = "refine"
     t = time.perf_counter()
     if regions is None:
         regions = align.correspondence_regions(neutral.maps, neutral.landmarks_mm, neutral.landmarks_valid)
@@ -353,6 +431,7 @@ def _process_expression(scan: Scan, neutral: NeutralStage, reference: align.Neut
     corr.warped = align.transform_maps(delta, corr.warped)  # the alignment is now delta @ alignment.matrix
     timings["refine_s"] = time.perf_counter() - t
 
+    stage[0] = "extract"
     t = time.perf_counter()
     trusted = dataclasses.replace(corr.warped, valid=extract.distrust_rims(corr.warped.valid))
     shape_mm, filled = extract.extract_shape(neutral.artist, trusted)
@@ -373,6 +452,8 @@ def _process_expression(scan: Scan, neutral: NeutralStage, reference: align.Neut
         "landmarks_found": int(lm.valid.sum()),
         "alignment_residual_mm": float(alignment.residual_mm),
         "alignment_landmark_rms_mm": float(alignment.landmark_rms_mm),
+        "alignment_inlier_fraction": float(alignment.inlier_fraction),
+        "landmarks_rejected": np.flatnonzero(alignment.landmark_outliers).tolist(),
         "alignment_refined": bool(refine["applied"]),
         "alignment_correction_mm": float(refine["correction_mm"]),
         "alignment_correction_deg": float(refine["rotation_deg"]),

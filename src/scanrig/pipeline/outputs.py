@@ -9,7 +9,7 @@ Layout::
 
     RIG_DIR/rig.glb              glTF 2.0, morph targets + per-expression textures
     RIG_DIR/rig.usda             USD with UsdSkel blend shapes
-    RIG_DIR/rig.json             manifest: names, unit, scale, timings, quality
+    RIG_DIR/rig.json             manifest: names, unit, scale, timings, quality, failed expressions
     RIG_DIR/report.html          visual quality report
     RIG_DIR/shapes/<name>.obj    neutral and every expression (+ .mtl)
     RIG_DIR/textures/<name>.png  matching textures
@@ -30,7 +30,7 @@ from ..rig import Rig
 from .report import write_report
 
 
-def write_outputs(out_dir: Path, rig: Rig, neutral, results) -> None:
+def write_outputs(out_dir: Path, rig: Rig, neutral, results, *, failed=()) -> None:
     """Write the rig, maps and report; see the module docstring for the layout.
 
     Parameters
@@ -41,6 +41,8 @@ def write_outputs(out_dir: Path, rig: Rig, neutral, results) -> None:
     results : list of pipeline.ExpressionResult
         In ``rig.names`` order; ``warped`` is None for cached results, whose
         map is already in ``out_dir/maps``.
+    failed : sequence of pipeline.ExpressionFailure
+        Expressions left out of the rig, shown at the top of the report.
     """
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -58,7 +60,7 @@ def write_outputs(out_dir: Path, rig: Rig, neutral, results) -> None:
         if rig.masks is not None:
             rig.metadata["masks"] = masks.write_masks(staging, rig.names, rig.masks)
         write_text(staging / "rig.json", json.dumps(rig.metadata, indent=2))
-        write_report(staging / "report.html", rig, neutral, results)
+        write_report(staging / "report.html", rig, neutral, results, failed=failed)
         _commit(staging, out_dir)
     finally:
         shutil.rmtree(staging, ignore_errors=True)

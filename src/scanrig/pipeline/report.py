@@ -1,6 +1,7 @@
 """The HTML quality report: what a person checks before trusting a rig.
 
-One self-contained page (images embedded as JPEG data URIs).  At the top, a
+One self-contained page (images embedded as JPEG data URIs).  At the top, the
+expressions that failed a stage and are not in the rig, with the stage and why; then a
 table with one row per expression and a status (ok / check / bad) from its
 quality figures, so a wrong expression stands out at a glance; below, per
 expression: the neutral and the expression texture side by side in the rig's
@@ -82,8 +83,9 @@ def difference_image(a: np.ndarray, b: np.ndarray, mask: np.ndarray, *, gain: fl
     return heatmap(diff, 1.0)
 
 
-def write_report(path: Path, rig, neutral, results) -> None:
-    """Write ``report.html`` for a rig (see module docstring)."""
+def write_report(path: Path, rig, neutral, results, *, failed=()) -> None:
+    """Write ``report.html`` for a rig (see module docstring); ``failed`` (``ExpressionFailure``
+    records) are listed first, as the expressions the rig is missing."""
     meta = rig.metadata
     vmax = max([float(np.nanmax(r.displacement)) for r in results if np.isfinite(r.displacement).any()] or [1.0])
     rows, sections = [], []
@@ -110,6 +112,15 @@ def write_report(path: Path, rig, neutral, results) -> None:
                         f'<span class="st">{level}</span></h2><div class="figs">{figures}</div>'
                         f'<ul class="q">{figs}</ul></section>')
     timings = meta.get("timings", {})
+    missing = ""
+    if failed:
+        items = "".join(f'<tr class="bad"><td>{html.escape(f.name)}</td><td class="st">failed</td>'
+                        f'<td>{html.escape(f.stage)}</td><td>{html.escape(f.error)}</td></tr>' for f in failed)
+        missing = (f'<h2 id="failed">Not in the rig: {len(failed)} expression{"s" if len(failed) > 1 else ""}</h2>'
+                   '<p>Each failed a stage; the rig was built from the others.  Fix the input (or give '
+                   'landmarks by hand, see the README) and build again: the other expressions come from the '
+                   'cache.</p><table><tr><th>expression</th><th>status</th><th>stage</th><th>why</th></tr>'
+                   f'{items}</table>')
     page = f"""<!doctype html><html lang="en"><head><meta charset="utf-8">
 <title>scanrig report: {html.escape(neutral.scan_name)} + {len(results)} expressions</title>
 <style>
@@ -125,6 +136,7 @@ section{{border-top:2px solid #ddd;margin-top:1em}} .st{{padding:0 6px;border-ra
 <p>{len(rig.neutral)} vertices, {len(rig.faces)} triangles, {len(results)} expressions; unit {html.escape(rig.unit)}
 ({rig.mm_per_unit:g} mm per unit); maps {meta.get("resolution")}&times;{meta.get("resolution")};
 {_timing_text(timings)}</p>
+{missing}
 <table><tr><th>expression</th><th>status</th><th>alignment residual (mm)</th><th>landmark residual (mm)</th>
 <th>flow confidence</th><th>filled vertices</th><th>texture PSNR (dB)</th><th>max displacement (mm)</th><th>why</th></tr>
 {''.join(rows)}</table>

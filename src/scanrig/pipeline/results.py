@@ -51,6 +51,25 @@ class ExpressionResult:
     cached: bool = False
 
 
+@dataclass
+class ExpressionFailure:
+    """Why one expression is not in the rig: the stage that failed and its message.
+
+    ``stage`` is one of ``"inputs"`` (its scan, landmarks or edits file could not be read),
+    ``"landmarks"``, ``"align"``, ``"unwrap"``, ``"correspond"``, ``"refine"``, ``"extract"``;
+    ``error`` names the file and what is wrong; ``internal`` marks an unexpected exception (a bug
+    to report) rather than a problem with the input.
+    """
+
+    name: str
+    stage: str
+    error: str
+    internal: bool = False
+
+    def to_dict(self) -> dict:
+        return {"stage": self.stage, "error": self.error, "internal": self.internal}
+
+
 def maps_arrays(prefix: str, maps: unwrap.FaceMaps) -> dict:
     return {f"{prefix}position": maps.position, f"{prefix}color": maps.color,
             f"{prefix}normal": maps.normal, f"{prefix}valid": maps.valid}
