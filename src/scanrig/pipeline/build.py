@@ -132,7 +132,14 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
     except BaseException:
         if created:  # a failed build leaves nothing behind (not even the cache it started)
             shutil.rmtree(out_dir, ignore_errors=True)
+        else:
+            shutil.rmtree(_spill_dir(out_dir), ignore_errors=True)
         raise
+
+
+def _spill_dir(out_dir: Path) -> Path:
+    """Where expressions' warped maps wait, written as soon as computed, for the outputs."""
+    return out_dir / ".cache" / "maps-in-progress"
 
 
 def _build(scans_dir: Path, out_dir: Path, opts: BuildOptions, *, detector, progress: ProgressCallback | None,
@@ -194,7 +201,9 @@ def _build(scans_dir: Path, out_dir: Path, opts: BuildOptions, *, detector, prog
     total = len(to_load) + len(names) - len(cached_expr) + 2
     scans: dict[str, Scan] = {}
     t0 = time.perf_counter()
-    for n in to_load:
+    # --strict reads every scan before computing anything; otherwise each expression's scan is read by
+    # its worker, so at most `jobs` of them are in memory at once
+    for n in (to_load if strict else [n for n in to_load if n == opts.neutral]):
         report(f"loading {paths[n].name}", done, total)
         try:
             scans[n] = load_scan(paths[n], name=n)
@@ -225,16 +234,28 @@ def _build(scans_dir: Path, out_dir: Path, opts: BuildOptions, *, detector, prog
         by_name[n] = results.expression_from_cache(n, entry)
     todo = [n for n in names if n not in by_name and n not in failed]
 
+    spill = _spill_dir(out_dir)
+
     def work(name: str) -> tuple[str, ExpressionResult | None, str, Exception | None]:
-        stage = ["landmarks"]
+        stage = ["inputs"]
         try:
-            res = _process_expression(scans[name], neutral_stage, reference, edits[name], opts, detector,
+            t = time.perf_counter()
+            scan = scans.pop(name, None)
+            if scan is None:
+                scan = load_scan(paths[name], name=name)
+            load_s = time.perf_counter() - t
+            stage[0] = "landmarks"
+            res = _process_expression(scan, neutral_stage, reference, edits[name], opts, detector,
                                       regions=regions, stage=stage)
+            res.timings["load_s"] = load_s
+            # the warped maps (40 MB at 1024x1024) wait on disk, not in memory, for the outputs
+            stage[0] = "outputs"
+            res.maps_file = spill / f"{name}.exr"
+            unwrap.write_maps(res.maps_file, res.warped)
+            res.warped = None
             return name, res, stage[0], None
         except Exception as exc:  # noqa: BLE001 - one expression's failure, bug or not, must not cost the rig
             return name, None, stage[0], exc
-        finally:
-            scans.pop(name, None)  # free the scan's memory early
 
     with ThreadPoolExecutor(max_workers=opts.jobs) as pool:
         try:
@@ -263,6 +284,7 @@ def _build(scans_dir: Path, out_dir: Path, opts: BuildOptions, *, detector, prog
     rig.metadata = _manifest(rig, neutral_stage, ordered, load_time, opts)
     rig.metadata["failed"] = {n: failed[n].to_dict() for n in paths if n in failed}
     write_outputs(out_dir, rig, neutral_stage, ordered, failed=[failed[n] for n in paths if n in failed])
+    shutil.rmtree(spill, ignore_errors=True)
     rig.metadata["timings"]["total_s"] = round(time.perf_counter() - t_start, 3)
     report("done", total, total)
     return rig

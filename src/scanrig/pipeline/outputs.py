@@ -40,7 +40,8 @@ def write_outputs(out_dir: Path, rig: Rig, neutral, results, *, failed=()) -> No
     neutral : pipeline.NeutralStage
     results : list of pipeline.ExpressionResult
         In ``rig.names`` order; ``warped`` is None for cached results, whose
-        map is already in ``out_dir/maps``.
+        map is already in ``out_dir/maps``, and for results whose maps were
+        written to ``maps_file`` as soon as computed.
     failed : sequence of pipeline.ExpressionFailure
         Expressions left out of the rig, shown at the top of the report.
     """
@@ -54,6 +55,8 @@ def write_outputs(out_dir: Path, rig: Rig, neutral, results, *, failed=()) -> No
         for r in results:
             if r.warped is not None:
                 unwrap.write_maps(staging / "maps" / f"{r.name}.exr", r.warped)
+            elif r.maps_file is not None:
+                _place(r.maps_file, staging / "maps" / f"{r.name}.exr")
         export.write_shapes(staging, rig)
         export.write_glb(staging / "rig.glb", rig)
         export.write_usd(staging / "rig.usda", rig)
@@ -72,6 +75,15 @@ def write_outputs(out_dir: Path, rig: Rig, neutral, results, *, failed=()) -> No
             for f in folder.iterdir():
                 if f.suffix in suffixes and f.stem not in keep:
                     f.unlink()
+
+
+def _place(src: Path, dst: Path) -> None:
+    """``src`` at ``dst`` too: a hard link where the file system allows one, else a copy."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copyfile(src, dst)
 
 
 def _commit(staging: Path, out_dir: Path) -> None:

@@ -8,6 +8,7 @@ Kept apart from :mod:`scanrig.pipeline` so the orchestration reads on its own;
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -43,12 +44,13 @@ class ExpressionResult:
     vertices_mm: np.ndarray  # (V, 3) head frame
     filled: np.ndarray  # (V,) bool: vertices filled from the surrounding displacement
     texture: np.ndarray  # (S, S, 3) float32
-    warped: unwrap.FaceMaps | None  # None when served from the cache (its EXR is already on disk)
+    warped: unwrap.FaceMaps | None  # None once on disk: served from the cache, or moved to ``maps_file``
     frontal: np.ndarray  # (h, w, 3) uint8 frontal render with landmarks drawn
     displacement: np.ndarray  # (H, W) float32 mm, |warped - neutral| over the face region, NaN elsewhere
     quality: dict
     timings: dict
     cached: bool = False
+    maps_file: Path | None = None  # the warped maps' EXR, written as soon as computed (out of memory)
 
 
 @dataclass
