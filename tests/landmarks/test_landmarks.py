@@ -155,6 +155,19 @@ def test_winding_and_vertex_colours_do_not_matter(base, base_landmarks, folder):
     assert lm.valid.sum() >= 66 and np.median(err) < 2.0, err
 
 
+def test_a_hole_under_the_nose_tip_does_not_hide_the_face(base, base_landmarks, folder):
+    """The nose tip off the surface (a scan hole, as in ICT's noseSneer_L): another nose point tells front."""
+    tip = base_landmarks.points[L.NOSE_POINTS[0]]
+    centres = base.vertices[base.faces].mean(axis=1)
+    kept = np.linalg.norm(centres - tip, axis=1) > 4.0
+    holed = Scan(name="holed", path=folder / "holed.obj", vertices=base.vertices, faces=base.faces[kept],
+                 uv=base.uv, texture=base.texture, vertex_colors=base.vertex_colors)
+    lm = L.detect_landmarks(holed)
+    assert not lm.valid[L.NOSE_POINTS[0]] and lm.valid.sum() >= 60
+    err = np.linalg.norm(lm.points - base_landmarks.points, axis=1)[lm.valid & base_landmarks.valid]
+    assert np.median(err) < 1.0, err
+
+
 def test_view_from_behind_is_rejected(base):
     """Through an open scan the face seen from behind is a mirror image: dlib finds it with
     left and right swapped; it must not be accepted."""

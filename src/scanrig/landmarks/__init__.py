@@ -42,12 +42,12 @@ from .frontal import (
     render_frontal,
 )
 from .outliers import MAX_NEIGHBOUR_DEVIATION_MM, MAX_RIGID_DISPLACEMENT_MM, landmark_outliers
-from .search import MIN_VALID, REFINE_ANGLE_DEG, detect_in_view
+from .search import MIN_VALID, NOSE_POINTS, REFINE_ANGLE_DEG, detect_in_view
 
 __all__ = [
     "MAX_NEIGHBOUR_DEVIATION_MM", "MAX_RIGID_DISPLACEMENT_MM", "landmark_outliers",
     "COMMON_UNITS", "DlibDetector", "FACE_FILL", "FACE_FILL_RANGE", "FrontalView", "INNER_EYE_DISTANCE_MM",
-    "LandmarkDetector", "Landmarks", "MESH_FILL", "MIN_VALID", "OUTER_EYE_DISTANCE_MM", "REFINE_ANGLE_DEG",
+    "LandmarkDetector", "Landmarks", "MESH_FILL", "MIN_VALID", "NOSE_POINTS", "OUTER_EYE_DISTANCE_MM", "REFINE_ANGLE_DEG",
     "UNIT_SNAP_FACTOR", "detect_in_view", "detect_landmarks", "draw_landmarks", "landmarks_to_json",
     "lift_to_surface", "load_manual_landmarks", "look_rotation", "manual_landmarks_path", "mean_normal",
     "estimate_mm_per_unit", "predictor_model_path", "render_frontal", "shape_plausibility", "unit_name",

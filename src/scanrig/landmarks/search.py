@@ -35,6 +35,10 @@ import math
 import numpy as np
 
 from ..core import INNER_EYE_CORNERS, MOUTH_CORNERS, N_LANDMARKS, NOSE_TIP, OUTER_EYE_CORNERS
+
+#: The nose points that tell the front of a face from its back (the tip first; a scan may have a
+#: hole under the tip, or the detector put it a little off the surface, as in ICT's noseSneer_L).
+NOSE_POINTS = (NOSE_TIP, 33, 29, 32, 34)
 from ..scans import Scan
 from .detectors import LandmarkDetector
 from .frontal import FrontalView, _unit, _up_candidates, lift_to_surface, look_rotation, mean_normal, render_frontal
@@ -101,29 +105,31 @@ def detect_in_view(scan: Scan, view: FrontalView, detect):
     points, valid, face_ids = lift_to_surface(scan, view, xy)
     # Scans often have holes at the eyes (dark, shiny): one eye corner may miss the surface.
     corners = list(OUTER_EYE_CORNERS + INNER_EYE_CORNERS)
-    if valid.sum() < MIN_VALID or not valid[NOSE_TIP] or valid[corners].sum() < 3:
+    nose = next((i for i in NOSE_POINTS if valid[i]), None)
+    if valid.sum() < MIN_VALID or nose is None or valid[corners].sum() < 3:
         return "rejected"
-    if not _seen_from_front(scan, view, points, face_ids):
+    if not _seen_from_front(scan, view, points, face_ids, nose):
         return "rejected"
     return xy, points, valid
 
 
-def _seen_from_front(scan: Scan, view: FrontalView, points: np.ndarray, face_ids: np.ndarray) -> bool:
+def _seen_from_front(scan: Scan, view: FrontalView, points: np.ndarray, face_ids: np.ndarray, nose: int) -> bool:
     """Is the camera in front of the face (not behind an open scan, which mirrors it)?
 
-    The nose tip is nearer to the camera than the eye corners on a face seen
+    The nose (landmark ``nose``: the tip, else the first of :data:`NOSE_POINTS`
+    on the surface) is nearer to the camera than the eye corners on a face seen
     from the front; when the relief is too small to tell (a flat scan), the
     triangle winding (counter-clockwise = outward, the OBJ/glTF convention) at
-    the nose tip decides.
+    that nose point decides.
     """
     _, depth = view.project(np.nan_to_num(points))
     corners = [i for i in OUTER_EYE_CORNERS + INNER_EYE_CORNERS if np.isfinite(points[i]).all()]
     eyes = float(np.mean(depth[corners]))
     width = float(np.ptp(points[corners], axis=0).max())
-    relief = (eyes - depth[NOSE_TIP]) / max(width, 1e-12)
+    relief = (eyes - depth[nose]) / max(width, 1e-12)
     if abs(relief) > 0.05:
         return relief > 0
-    a, b, c = scan.vertices[scan.faces[face_ids[NOSE_TIP]]]
+    a, b, c = scan.vertices[scan.faces[face_ids[nose]]]
     return float(np.cross(b - a, c - a) @ view.direction) >= 0
 
 
