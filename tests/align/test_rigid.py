@@ -279,3 +279,14 @@ def test_refuses_scan_without_forehead(face):
     assert "upper face" in msg
 
 
+def test_a_sparsely_sampled_scan_covers_as_much_as_a_dense_one(face):
+    """Coverage is area, not sampling density: a Kinect-like mesh (2x coarser) of the same head aligns."""
+    v, f, lm, _ = face
+    coarse_v, coarse_f, coarse_lm, _ = head(nt=160, nh=120)
+    rng = np.random.default_rng(5)
+    m = _random_motion(rng)
+    a = align.align_to_neutral(transform(m, coarse_v), coarse_f, transform(m, coarse_lm), OK, v, f, lm, OK,
+                               path="coarse.obj")
+    rot_err, trans_err = _errors(a.matrix, m)
+    assert rot_err < 0.1 and trans_err < 0.2, (rot_err, trans_err)
+

@@ -395,6 +395,13 @@ def test_mm_per_unit_snaps_and_estimates(base_landmarks):
     inner = _scaled(base_landmarks, 1e-3)
     inner.valid[[36, 45]] = False
     assert L.estimate_mm_per_unit(inner) == 1000.0
+    # the outer corners unknown and the inner ones misplaced 1.55x apart (a Kinect v1 scan in metres):
+    # the whole face's spread keeps the estimate on the unit
+    wrong = _scaled(base_landmarks, 1e-3)
+    wrong.valid[[36, 45]] = False
+    mid = 0.5 * (wrong.points[39] + wrong.points[42])
+    wrong.points[[39, 42]] = mid + 1.55 * (wrong.points[[39, 42]] - mid)
+    assert L.estimate_mm_per_unit(wrong) == 1000.0
     none = _scaled(base_landmarks, 1.0)
     none.valid[[36, 39, 42, 45]] = False
     with pytest.raises(StageError, match="landmarks.json"):

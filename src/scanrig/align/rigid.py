@@ -107,6 +107,10 @@ MIN_UPPER_FACE_POINTS = 150
 MIN_COVERAGE = 0.5
 #: Voxel size (mm) of the expression's upper-face samples for ICP.
 SOURCE_VOXEL_MM = 1.4
+#: Voxel size (mm) at which the upper face's coverage is compared with the neutral's: coarser than
+#: any scanner's point spacing (a Kinect v1 scan samples the face every ~1.8 mm, a map every ~0.3),
+#: so the count measures area, not sampling density.
+COVERAGE_VOXEL_MM = 4.0
 #: Extra margin (mm) around the neutral's upper-face region used as the ICP
 #: target, so the expression's region (from its own, noisy landmarks) always
 #: finds surface under it.
@@ -434,7 +438,7 @@ class NeutralReference:
     tree : scipy.spatial.cKDTree
         On ``points``.
     n_reference : int
-        Number of :data:`SOURCE_VOXEL_MM` voxels of the neutral's upper-face
+        Number of :data:`COVERAGE_VOXEL_MM` voxels of the neutral's upper-face
         region (the coverage an expression is compared with).
     """
 
@@ -471,9 +475,10 @@ def prepare_neutral(vertices_mm: np.ndarray, faces: np.ndarray | None, landmarks
         raise StageError(path, f"cannot place the upper-face region: {exc}") from None
     idx = np.flatnonzero(mask)
     core = idx[upper_face_mask(v[idx], lm, ok)] if len(idx) else idx
-    n_ref = len(_voxel_representatives(v[core], SOURCE_VOXEL_MM)) if len(core) else 0
-    if n_ref < MIN_UPPER_FACE_POINTS:
-        raise StageError(path, f"too little upper face ({n_ref} samples of {SOURCE_VOXEL_MM:g} mm, need "
+    n_samples = len(_voxel_representatives(v[core], SOURCE_VOXEL_MM)) if len(core) else 0
+    n_ref = len(_voxel_representatives(v[core], COVERAGE_VOXEL_MM)) if len(core) else 0
+    if n_samples < MIN_UPPER_FACE_POINTS:
+        raise StageError(path, f"too little upper face ({n_samples} samples of {SOURCE_VOXEL_MM:g} mm, need "
                          f"{MIN_UPPER_FACE_POINTS}): the forehead and nose bridge must be scanned")
     if faces is None:
         pts, nrm = _cloud_samples(v[idx], TARGET_CLOUD_VOXEL_MM, origin + 400.0 * rot[:, 2])
@@ -570,8 +575,9 @@ def align_to_neutral(vertices_mm: np.ndarray, faces: np.ndarray | None, landmark
     if len(sel) < MIN_UPPER_FACE_POINTS:
         raise fail(f"too little upper face ({len(sel)} samples of {SOURCE_VOXEL_MM:g} mm, need "
                    f"{MIN_UPPER_FACE_POINTS}): the forehead and nose bridge must be scanned")
-    if len(sel) < MIN_COVERAGE * ref.n_reference:
-        raise fail(f"its upper face (forehead, nose bridge) covers only {len(sel) / ref.n_reference:.0%} of the "
+    coverage = len(_voxel_representatives(v_src[src_all], COVERAGE_VOXEL_MM)) / max(ref.n_reference, 1)
+    if coverage < MIN_COVERAGE:
+        raise fail(f"its upper face (forehead, nose bridge) covers only {coverage:.0%} of the "
                    f"area the neutral's does (need {MIN_COVERAGE:.0%}): the forehead is missing or hidden "
                    "(hair, a cap, a crop), or its landmarks are misplaced")
     if faces is None:

@@ -6,6 +6,9 @@ then judges the results against the product's targets (:mod:`scanrig.bench.verdi
 ``TARGETS``, and ``QUICK_FLOOR`` for ``--quick``).  Results go to ``OUT/bench.json``
 (everything) and ``OUT/bench.md`` (tables, :mod:`scanrig.bench.report`).
 
+:func:`run_population_bench` runs the population benchmark (:mod:`scanrig.bench.population`):
+many subjects drawn from seeds, a tuning set and a sealed set.
+
 :func:`main` is the command line, and also starts the benchmark's child processes:
 ``_build`` (:func:`~scanrig.bench.runners.build_child_main`) and ``_peer``
 (:func:`~scanrig.bench.peer.peer_worker_main`).
@@ -28,6 +31,7 @@ from rich.console import Console
 from ..core import InputError, ScanrigError, jsonable, write_text
 from .machine import machine_info
 from .peer import peer_worker_main
+from .population import population_markdown, population_seeds, run_population
 from .report import markdown
 from .runners import build_child_main
 from .subject import bench_subject
@@ -114,6 +118,52 @@ def run_bench(out: str | Path, *, quick: bool = False, subject: str = "all", run
 
 
 #: The child processes the benchmark starts (``python -m scanrig.bench NAME ...``): name -> entry point.
+def run_population_bench(out: str | Path, *, n: int, sealed: bool = False, quick: bool = False, peer: bool = True,
+                         console=None, keep: bool = False, work_dir: str | Path | None = None) -> dict:
+    """The population benchmark (:mod:`scanrig.bench.population`) of ``n`` subjects.
+
+    Writes ``out/population.json`` (everything) and ``out/population.md`` (the verdict, one row
+    per subject) and returns ``{"verdict", "passed", "summary", "files", "total_s"}``.
+
+    Parameters
+    ----------
+    n : int
+        Subjects, the first ``n`` seeds of the set.
+    sealed : bool
+        Use :data:`~scanrig.bench.population.SEALED_SEEDS` (for reporting; never for tuning)
+        instead of :data:`~scanrig.bench.population.TUNING_SEEDS`.
+    quick : bool
+        CI size: 4 expressions per subject, 512x512 maps.
+    peer : bool
+        Also fit the template-fitting peer to every subject's scans.
+    """
+    if console is None:
+        console = Console(stderr=True)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if n < 1:
+        raise InputError(None, f"--population {n}: give at least one subject")
+    seeds = population_seeds(n, sealed=sealed)
+    start = time.perf_counter()
+
+    def log(msg: str) -> None:
+        console.print(f"population [{time.perf_counter() - start:6.1f} s] {msg}", highlight=False)
+
+    with _work_folder(out, keep=keep, work_dir=work_dir) as work:
+        report = run_population(work, seeds=seeds, quick=quick, peer=peer, log=log)
+    report.update(sealed=sealed, quick=quick, machine=machine_info(), total_s=time.perf_counter() - start)
+    files = [out / "population.json", out / "population.md"]
+    write_text(files[0], json.dumps(jsonable(report), indent=1))
+    write_text(files[1], population_markdown(report))
+    v = report["summary"].get("verdict", {})
+    passed = bool(v) and all(x["pass"] for x in v.values())
+    log(f"done in {report['total_s']:.0f} s: {files[1]} ({'passed' if passed else 'FAILED'})")
+    for k, x in v.items():
+        console.print(f"  {'PASS' if x['pass'] else 'FAIL'}  {k}: {x['value']}", highlight=False)
+    return {"verdict": v, "passed": passed, "summary": report["summary"], "total_s": report["total_s"],
+            "files": [str(f) for f in files]}
+
+
 CHILDREN = {"_build": build_child_main, "_peer": peer_worker_main}
 
 
@@ -131,9 +181,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--subject", default="all", help="builtin, ict or all")
     p.add_argument("--runs", type=int, default=3, help="timed repetitions of the build")
     p.add_argument("--keep", action="store_true", help="keep scans and rigs in OUT/work")
+    p.add_argument("--population", type=int, default=0, help="benchmark N subjects drawn from seeds instead")
+    p.add_argument("--sealed", action="store_true", help="with --population: the sealed seeds (reporting only)")
+    p.add_argument("--no-peer", action="store_true", help="with --population: no template fitting")
     a = p.parse_args(argv)
     try:
-        summary = run_bench(a.out, quick=a.quick, subject=a.subject, runs=a.runs, keep=a.keep)
+        if a.population:
+            summary = run_population_bench(a.out, n=a.population, sealed=a.sealed, quick=a.quick,
+                                           peer=not a.no_peer, keep=a.keep)
+        else:
+            summary = run_bench(a.out, quick=a.quick, subject=a.subject, runs=a.runs, keep=a.keep)
     except ScanrigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

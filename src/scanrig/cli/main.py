@@ -14,7 +14,7 @@ from typing import Annotated
 import typer
 from rich.markup import escape
 
-from ..bench import run_bench
+from ..bench import run_bench, run_population_bench
 from ..core import ScanrigError
 from ..pipeline import build as run_build
 from ..puppet import puppet
@@ -111,10 +111,17 @@ def bench(
     quick: Annotated[bool, typer.Option(help="Small and fast (CI): fewer expressions, lower resolution.")] = False,
     subject: Annotated[str, typer.Option(help="builtin, ict or all.")] = "all",
     runs: Annotated[int, typer.Option(help="Timed repetitions of the build (median reported).")] = 3,
+    population: Annotated[int, typer.Option(help="Benchmark N virtual subjects drawn from seeds instead (population.md).")] = 0,
+    sealed: Annotated[bool, typer.Option("--sealed", help="With --population: the sealed seeds, for reporting (never tune on them).")] = False,
+    no_peer: Annotated[bool, typer.Option("--no-peer", help="With --population: skip template fitting.")] = False,
 ) -> None:
     """Benchmark accuracy and speed against ground truth and the template-fitting peer."""
     try:
-        summary = run_bench(out, quick=quick, subject=subject, runs=runs, console=console)
+        if population:
+            summary = run_population_bench(out, n=population, sealed=sealed, quick=quick, peer=not no_peer,
+                                           console=console)
+        else:
+            summary = run_bench(out, quick=quick, subject=subject, runs=runs, console=console)
     except ScanrigError as exc:
         fail(exc)
     print(json.dumps(summary.get("verdict", {}), indent=2))

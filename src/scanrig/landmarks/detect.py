@@ -57,6 +57,12 @@ __all__ = [
 OUTER_EYE_DISTANCE_MM = 95.0
 #: Adult inner eye-corner distance, mm (intercanthal width, about 30-35 mm).
 INNER_EYE_DISTANCE_MM = 32.5
+#: RMS distance (mm) of the 68 landmarks from their centroid: 57.5 median, 51-65 over the tuning
+#: population of virtual subjects (seeds 100-111: ICT identity mixes and the built-in head, head
+#: scale +-8 %).  Unlike one pair of corners, it does not hang on two points a detector may misplace.
+LANDMARK_SPREAD_MM = 57.5
+#: Landmarks needed for :data:`LANDMARK_SPREAD_MM` to count (most of the face).
+MIN_SPREAD_LANDMARKS = 50
 #: Common units, millimetres per unit.
 COMMON_UNITS = {"m": 1000.0, "cm": 10.0, "mm": 1.0, "in": 25.4}
 #: An estimate within this factor of a common unit snaps to it.  Neighbouring
@@ -277,13 +283,15 @@ def _use_manual(scan: Scan, manual: Path, size: int) -> Landmarks:
 # --------------------------------------------------------------------------------------
 
 def estimate_mm_per_unit(landmarks: Landmarks) -> float:
-    """Millimetres per scan unit, from the eye-corner distances.
+    """Millimetres per scan unit, from the face's size.
 
     The outer (36-45, about 95 mm in adults) and inner (39-42, about 32.5 mm)
-    eye-corner distances each give an estimate; their weighted geometric mean
-    (outer counts twice) snaps to the nearest of m (1000), cm (10), mm (1) and
-    inch (25.4) when within a factor :data:`UNIT_SNAP_FACTOR`; otherwise the
-    continuous estimate is returned (a scan in an arbitrary unit).
+    eye-corner distances and, with at least :data:`MIN_SPREAD_LANDMARKS` known
+    landmarks, their spread (:data:`LANDMARK_SPREAD_MM`) each give an
+    estimate; their weighted geometric mean (outer corners and spread count
+    twice) snaps to the nearest of m (1000), cm (10), mm (1) and inch (25.4)
+    when within a factor :data:`UNIT_SNAP_FACTOR`; otherwise the continuous
+    estimate is returned (a scan in an arbitrary unit).
 
     Parameters
     ----------
@@ -308,6 +316,12 @@ def estimate_mm_per_unit(landmarks: Landmarks) -> float:
             if dist > 0 and np.isfinite(dist):
                 logs.append(math.log(mm / dist))
                 weights.append(weight)
+    known = landmarks.points[landmarks.valid & np.isfinite(landmarks.points).all(axis=1)]
+    if logs and len(known) >= MIN_SPREAD_LANDMARKS:
+        spread = float(np.sqrt(np.mean(np.sum((known - known.mean(axis=0)) ** 2, axis=1))))
+        if spread > 0:
+            logs.append(math.log(LANDMARK_SPREAD_MM / spread))
+            weights.append(2.0)
     if not logs:
         raise StageError(landmarks.path, "cannot infer the scan's unit: the eye corners (landmarks 36, 39, 42, 45) "
                          f"are not known. {_manual_hint(landmarks.path)}")

@@ -6,12 +6,16 @@
 * :mod:`.albedo` - the astronaut photo, its dlib landmarks, warps and baking.
 * :mod:`.scanner` - fused cylindrical-map scans of a posed expression.
 * :mod:`.writer` - :func:`synthesize`: scans + ground truth to a folder.
+* :mod:`.population` - :class:`Variation`, :func:`draw_variation`: a population of subjects and capture
+  set-ups drawn from a seed; :func:`make_subject`, :func:`synthesize_variation`.
 
 A raw-frame sensor (``synth/sensor.py``) can build on :func:`pose_subject`,
 :func:`surface_color` and :func:`random_pose`.
 """
 
+from .population import BakedLight, Variation, draw_variation, make_subject, synthesize_variation
 from .scanner import (
+    MAX_POSE_DEG,
     MM_PER_UNIT,
     SENSORS,
     SensorModel,
@@ -29,8 +33,8 @@ from .subject import CORE_EXPRESSIONS, Subject, resolve_expression_name
 from .writer import SynthResult, get_subject, synthesize, write_scan, write_subject
 
 __all__ = [
-    "CORE_EXPRESSIONS", "MM_PER_UNIT", "SENSORS", "SensorModel", "Subject", "SynthResult", "SynthScan",
-    "get_sensor", "get_subject", "pose_subject", "random_pose", "resolve_expression_name", "rotation_matrix",
-    "scan_expression", "scan_subject", "surface_color", "synthesize", "write_scan",
-    "write_session", "write_subject",
+    "CORE_EXPRESSIONS", "MAX_POSE_DEG", "MM_PER_UNIT", "SENSORS", "BakedLight", "SensorModel", "Subject",
+    "SynthResult", "SynthScan", "Variation", "draw_variation", "get_sensor", "get_subject", "make_subject",
+    "pose_subject", "random_pose", "resolve_expression_name", "rotation_matrix", "scan_expression", "scan_subject",
+    "surface_color", "synthesize", "synthesize_variation", "write_scan", "write_session", "write_subject",
 ]

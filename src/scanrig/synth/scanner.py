@@ -125,7 +125,12 @@ def rotation_matrix(yaw_deg: float, pitch_deg: float, roll_deg: float) -> np.nda
     return rz @ ry @ rx
 
 
-def random_pose(rng: np.random.Generator, *, max_deg=(8.0, 6.0, 4.0), max_translation_mm: float = 20.0) -> np.ndarray:
+#: Default head-pose range of a scan, (yaw, pitch, roll) degrees: a subject asked to
+#: face the scanner turns a few degrees, and nods and tilts less.
+MAX_POSE_DEG = (8.0, 6.0, 4.0)
+
+
+def random_pose(rng: np.random.Generator, *, max_deg=MAX_POSE_DEG, max_translation_mm: float = 20.0) -> np.ndarray:
     """A random rigid head pose (4x4, millimetres): yaw/pitch/roll uniform in
     +-max_deg, translation uniform in +-max_translation_mm per axis."""
     ang = rng.uniform(-1, 1, 3) * np.asarray(max_deg, float)
@@ -223,8 +228,30 @@ def _smooth_noise(rng, shape, sigma_px):
 
 
 def scan_expression(subject: Subject, expression: str, *, sensor: str | SensorModel = "structure", seed: int = 0,
-                    unit: str = "mm", lighting: bool = False, noise: bool = True) -> SynthScan:
-    """Fused textured scan of one expression (see the module docstring)."""
+                    unit: str = "mm", lighting: bool = False, noise: bool = True, max_pose_deg=MAX_POSE_DEG,
+                    hide_above_mm: float | None = None) -> SynthScan:
+    """Fused textured scan of one expression (see the module docstring).
+
+    Parameters
+    ----------
+    subject : Subject
+    expression : str
+        Expression name (any spelling :meth:`Subject.select` accepts).
+    sensor, seed, unit, lighting, noise
+        As for :func:`scanrig.synth.synthesize`.
+    max_pose_deg : (3,) float
+        Head-pose range (yaw, pitch, roll), degrees: each angle is uniform in
+        +-``max_pose_deg`` (:func:`random_pose`; the default :data:`MAX_POSE_DEG`).
+    hide_above_mm : float, optional
+        Canonical height (mm, the subject's frame, before the pose): map cells
+        whose surface point on the expression lies above it get no geometry,
+        as under a hair fringe.  Only the scan surface loses them; the ground
+        truth of the cells kept is unchanged.  None (default): nothing hidden.
+
+    Returns
+    -------
+    SynthScan
+    """
 
     timings = {}
     t0 = time.perf_counter()
@@ -235,7 +262,7 @@ def scan_expression(subject: Subject, expression: str, *, sensor: str | SensorMo
     noisy = model.noise
 
     # ---- pose
-    pose_mm = random_pose(rng)
+    pose_mm = random_pose(rng, max_deg=max_pose_deg)
     R, t = pose_mm[:3, :3], pose_mm[:3, 3]
     P = np.asarray(subject.expressions[name], np.float64) @ R.T + t
     faces = np.asarray(subject.faces)
@@ -299,6 +326,11 @@ def scan_expression(subject: Subject, expression: str, *, sensor: str | SensorMo
 
     rows, cols = np.nonzero(valid)
     drop = np.zeros(len(tri), bool)
+    if hide_above_mm is not None:
+        # canonical height of each cell's point on the unposed expression (no random draw: the stream is unchanged)
+        E = np.asarray(subject.expressions[name], np.float64)
+        y_canon = E[vt[:, 0], 1] * b[:, 0] + E[vt[:, 1], 1] * b[:, 1] + E[vt[:, 2], 1] * b[:, 2]
+        drop |= y_canon > float(hide_above_mm)
     disp = np.zeros(len(tri))
     if noisy:
         # missing data at grazing angles and in random blobs
@@ -401,6 +433,8 @@ def scan_expression(subject: Subject, expression: str, *, sensor: str | SensorMo
                 grid_phase=[float(ph_th), float(ph_y)], window_theta_deg=[float(np.degrees(th_lo)),
                                                                           float(np.degrees(th_hi))],
                 window_y_mm=[y_lo, y_hi], cylinder_centre_mm=centre.tolist(), pose_mm=pose_mm.tolist(),
+                max_pose_deg=[float(a) for a in max_pose_deg],
+                hide_above_mm=None if hide_above_mm is None else float(hide_above_mm),
                 noise=bool(noisy), lighting=bool(lighting), seconds={k: round(v, 4) for k, v in timings.items()})
     return SynthScan(name=name, vertices=vmm / mpu, faces=faces_s.astype(np.int64), uv=uv, texture=tex, pose=pose,
                      unit=unit, mm_per_unit=mpu, triangle=tri, bary=b, skin_points=skin_points,
@@ -408,13 +442,15 @@ def scan_expression(subject: Subject, expression: str, *, sensor: str | SensorMo
 
 
 def scan_subject(subject: Subject, expressions=None, *, sensor: str | SensorModel = "structure", seed: int = 0,
-                 unit: str = "mm", lighting: bool = False, noise: bool = True, progress=None) -> list[SynthScan]:
-    """Scans of several expressions, in memory (None: the core set, ``"all"``: all of the subject's)."""
+                 unit: str = "mm", lighting: bool = False, noise: bool = True, max_pose_deg=MAX_POSE_DEG,
+                 hide_above_mm: float | None = None, progress=None) -> list[SynthScan]:
+    """Scans of several expressions, in memory (None: the core set, ``"all"``: all of the subject's);
+    the options are :func:`scan_expression`'s."""
     names = subject.select(expressions)
     out = []
     for i, name in enumerate(names):
         out.append(scan_expression(subject, name, sensor=sensor, seed=seed, unit=unit, lighting=lighting,
-                                   noise=noise))
+                                   noise=noise, max_pose_deg=max_pose_deg, hide_above_mm=hide_above_mm))
         if progress is not None:
             progress(name, i + 1, len(names))
     return out

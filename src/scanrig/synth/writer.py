@@ -7,6 +7,7 @@ Layout of ``OUT``::
     groundtruth/subject.npz                 the subject (neutral, faces, uv, masks, landmarks, expressions)
     groundtruth/albedo.png                  the subject's albedo
     synth.json                              subject, sensor, seed, unit, expressions, per-scan facts, timings
+                                            (and, when given, max_pose_deg, hide_above_mm, extra_info's keys)
 
 Every file is written atomically (temporary file + rename).
 """
@@ -25,8 +26,12 @@ from ..core import atomic_path, jsonable, write_png, write_text
 from ..scans import write_textured_obj
 from .builtin import builtin_subject
 from .ict import ict_npz_path, ict_subject
-from .scanner import SynthScan, get_sensor, scan_expression, unit_to_mm
+from .scanner import MAX_POSE_DEG, SynthScan, get_sensor, scan_expression, unit_to_mm
 from .subject import Subject
+
+#: Top-level keys :func:`synthesize` writes into ``synth.json`` (``extra_info`` may not reuse them).
+_SYNTH_JSON_KEYS = frozenset({"subject", "sensor", "noise", "seed", "unit", "mm_per_unit", "lighting", "expressions",
+                              "subject_meta", "scans", "timings", "max_pose_deg", "hide_above_mm"})
 
 
 @dataclass
@@ -94,7 +99,8 @@ def write_subject(out_dir: str | Path, subject: Subject) -> Path:
 
 def synthesize(out_dir: str | Path, *, subject: str | Subject = "builtin", expressions=None,
                sensor: str = "structure", seed: int = 0, unit: str = "mm", lighting: bool = False,
-               ict_dir=None, noise: bool = True, progress=None) -> SynthResult:
+               ict_dir=None, noise: bool = True, max_pose_deg=MAX_POSE_DEG, hide_above_mm: float | None = None,
+               extra_info: dict | None = None, progress=None) -> SynthResult:
     """Write fused scans of a virtual subject with ground truth (layout in the module docstring).
 
     Parameters
@@ -109,6 +115,11 @@ def synthesize(out_dir: str | Path, *, subject: str | Subject = "builtin", expre
     unit : ``"mm"``, ``"cm"`` or ``"m"`` for the scan coordinates.
     lighting : bake a fixed directional Lambert light (scan frame) into the textures.
     noise : False: exact resampling (no noise, holes, smoothing or colour noise) at the sensor's resolution.
+    max_pose_deg : head-pose range (yaw, pitch, roll) in degrees (default :data:`MAX_POSE_DEG`).
+    hide_above_mm : canonical height (mm) above which the scans have no geometry (a hair fringe); the ground
+        truth keeps the whole subject.  None: nothing hidden.
+    extra_info : more JSON-able facts for ``synth.json``, each under its own top-level key (e.g. the
+        population's ``variation``); a key ``synthesize`` writes itself is refused.
     progress : optional callable ``progress(name, done, total)`` after each scan.
 
     Raises
@@ -116,9 +127,12 @@ def synthesize(out_dir: str | Path, *, subject: str | Subject = "builtin", expre
     scanrig.errors.InputError
         ICT data missing (names the path).
     ValueError
-        Unknown subject, sensor, unit or expression.
+        Unknown subject, sensor, unit or expression; an ``extra_info`` key that ``synth.json`` already has.
     """
     t0 = time.perf_counter()
+    clash = sorted(set(extra_info or {}) & _SYNTH_JSON_KEYS)
+    if clash:
+        raise ValueError(f"extra_info keys {', '.join(clash)} are keys synth.json already has")
     out_dir = Path(out_dir)
     model = get_sensor(sensor, noise=noise)
     mpu = unit_to_mm(unit)
@@ -130,7 +144,8 @@ def synthesize(out_dir: str | Path, *, subject: str | Subject = "builtin", expre
     t_scan = t_write = 0.0
     for i, name in enumerate(names):
         ta = time.perf_counter()
-        sc = scan_expression(subj, name, sensor=model, seed=seed, unit=unit, lighting=lighting, noise=noise)
+        sc = scan_expression(subj, name, sensor=model, seed=seed, unit=unit, lighting=lighting, noise=noise,
+                             max_pose_deg=max_pose_deg, hide_above_mm=hide_above_mm)
         tb = time.perf_counter()
         scans[name], gts[name] = write_scan(out_dir, sc)
         tc = time.perf_counter()
@@ -150,6 +165,12 @@ def synthesize(out_dir: str | Path, *, subject: str | Subject = "builtin", expre
     info = dict(subject=subj.name, sensor=model.name, noise=bool(model.noise), seed=int(seed), unit=unit,
                 mm_per_unit=mpu, lighting=bool(lighting), expressions=names, subject_meta=jsonable(subj.meta),
                 scans=per_scan, timings=timings)
+    # the new options are recorded only when set, so a default run's synth.json is what it always was
+    if tuple(float(a) for a in max_pose_deg) != MAX_POSE_DEG:
+        info["max_pose_deg"] = [float(a) for a in max_pose_deg]
+    if hide_above_mm is not None:
+        info["hide_above_mm"] = float(hide_above_mm)
+    info.update({key: jsonable(value) for key, value in (extra_info or {}).items()})
     write_text(out_dir / "synth.json", json.dumps(info, indent=2) + "\n")
     return SynthResult(out_dir=out_dir, subject=subj.name, sensor=model.name, seed=int(seed), unit=unit,
                        expressions=names, scans=scans, groundtruth=gts, timings=timings)
