@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.scanrig-installed
 DEMO   := demo
 
-.PHONY: setup demo test bench bench-quick bench-capture bench-play clean
+.PHONY: setup demo test bench bench-quick bench-population bench-population-quick bench-capture bench-play clean
 
 setup: $(STAMP)
 
@@ -29,6 +29,14 @@ test: setup
 
 bench: setup
 	$(VENV)/bin/scanrig bench --out bench-results
+	$(VENV)/bin/scanrig bench --population 12 --sealed --out bench-results
+
+# The population benchmark alone: 12 subjects of the sealed seeds (full size), or a quick look.
+bench-population: setup
+	$(VENV)/bin/scanrig bench --population 12 --sealed --out bench-results
+
+bench-population-quick: setup
+	$(VENV)/bin/scanrig bench --population 12 --sealed --quick --out bench-results
 
 bench-quick: setup
 	$(VENV)/bin/scanrig bench --quick --out bench-results
