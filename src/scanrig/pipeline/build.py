@@ -186,7 +186,13 @@ def _build(scans_dir: Path, out_dir: Path, opts: BuildOptions, *, detector, prog
     overrides = masks.load_overrides(overrides_path) if overrides_path.is_file() else None
     if overrides:
         _check_overrides(overrides_path, overrides, [n for n in paths if n != opts.neutral])
-    digests = {name: digest_files(scan_inputs(path)) for name, path in paths.items()}
+    digests = {opts.neutral: digest_files(scan_inputs(paths[opts.neutral]))}
+    for name, path in paths.items():
+        if name not in digests and name not in failed:
+            try:
+                digests[name] = digest_files(scan_inputs(path))
+            except OSError as exc:  # unreadable: the expression's input is bad, not the build
+                fail(name, "inputs", InputError(path, f"cannot be read ({exc.strerror or exc})"))
     params = opts.key_params(artist_digest)
     cache = Cache(out_dir / ".cache", enabled=opts.use_cache)
     names = [n for n in paths if n != opts.neutral and n not in failed]
@@ -198,12 +204,13 @@ def _build(scans_dir: Path, out_dir: Path, opts: BuildOptions, *, detector, prog
                    if c is not None and (out_dir / "maps" / f"{n}.exr").is_file()}
     cached_neutral = cache.load("neutral", opts.neutral, neutral_key)
     to_load = [n for n in [opts.neutral, *names] if n not in cached_expr and not (n == opts.neutral and cached_neutral)]
-    total = len(to_load) + len(names) - len(cached_expr) + 2
-    scans: dict[str, Scan] = {}
-    t0 = time.perf_counter()
     # --strict reads every scan before computing anything; otherwise each expression's scan is read by
     # its worker, so at most `jobs` of them are in memory at once
-    for n in (to_load if strict else [n for n in to_load if n == opts.neutral]):
+    preload = to_load if strict else [n for n in to_load if n == opts.neutral]
+    total = len(preload) + len(names) - len(cached_expr) + 2
+    scans: dict[str, Scan] = {}
+    t0 = time.perf_counter()
+    for n in preload:
         report(f"loading {paths[n].name}", done, total)
         try:
             scans[n] = load_scan(paths[n], name=n)
