@@ -17,7 +17,7 @@ import pytest
 
 from _facesurf import head, rigid, rotation, surface_points, transform
 from scanrig import align
-from scanrig.core import rigid_from_points
+from scanrig.core import rigid_from_points, rotation_angle_deg
 from scanrig.unwrap import Cylinder, FaceMaps
 
 RES = 256
@@ -105,7 +105,8 @@ def test_regions_on_the_face(face):
     assert np.array_equal(depth, up)
     mid = align.mid_face_mask(pos.reshape(-1, 3), lms, None).reshape(depth.shape)
     assert not (mid & up).any()
-    assert np.array_equal(texture, mid | up)
+    sides = align.skull_sides_mask(pos.reshape(-1, 3), lms, None).reshape(depth.shape)
+    assert np.array_equal(texture, mid | up | sides)
 
     def frac(mask, t0, h0, dt=0.05, dh=3.0):
         sel = (np.abs(th - t0) < dt) & (np.abs(hh - h0) < dh)
@@ -309,3 +310,64 @@ def test_real_size_maps_are_subsampled():
     assert stats["applied"], stats
     assert stats["stride"] > 1 and 0.5 * align.REFINE_MAX_POINTS <= stats["points"] <= 1.2 * align.REFINE_MAX_POINTS
     assert _error_mm(delta, err, pos[texture]) < 0.1
+
+
+# --------------------------------------------------------------------------- skin that moves over the face
+
+def _smoothstep(x, a, b):
+    t = np.clip((x - a) / (b - a), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def _sneer_slide(th, hh):
+    """Slide (mm, up positive, along the surface) of a strong sneer with lowered brows: the brows and
+    the forehead above them pulled down (5 mm at the brows, still 1 mm at the top of the forehead
+    band), the nose bridge wrinkled up (3 mm) and the cheeks lifted (3 mm).  The temples, the sides
+    of the head and the top of the forehead stay; most of the upper face and the mid face move."""
+    at = np.abs(th)
+    brows = -5.0 * _smoothstep(hh, 8.0, 16.0) * (1.0 - 0.8 * _smoothstep(hh, 30.0, 80.0)) \
+        * (1.0 - _smoothstep(at, 0.6, 0.75))
+    nose = 3.0 * (1.0 - _smoothstep(at, 0.1, 0.2)) * _smoothstep(hh, -48.0, -40.0) * (1.0 - _smoothstep(hh, 8.0, 16.0))
+    cheeks = 3.0 * _smoothstep(at, 0.15, 0.25) * (1.0 - _smoothstep(at, 0.6, 0.75)) \
+        * _smoothstep(hh, -62.0, -50.0) * (1.0 - _smoothstep(hh, -14.0, -6.0))
+    return brows + nose + cheeks
+
+
+def test_regions_reach_the_skull_fixed_temples(face):
+    cyl, th, hh, pos, maps, lms, texture, depth = face
+    sides = align.skull_sides_mask(pos.reshape(-1, 3), lms, None).reshape(texture.shape)
+    assert (texture & sides).sum() == sides.sum()
+    assert (sides & ~depth).any()  # the temples' depth is not used
+    # temples (beyond the outer eye corners, at and above eye level) and the top of the forehead: in
+    assert sides[(np.abs(th) > 0.8) & (np.abs(th) < 1.1) & (hh > 5.0) & (hh < 60.0)].all()
+    assert sides[(np.abs(th) < 0.3) & (hh > 50.0) & (hh < 70.0)].all()
+    # eyes, brows, cheeks, mouth: not
+    for t0, h0 in ((-0.37, 0.0), (0.37, 0.0), (0.35, 18.0), (-0.4, -30.0), (0.0, -72.0)):
+        assert not sides[(np.abs(th - t0) < 0.05) & (np.abs(hh - h0) < 3.0)].any(), (t0, h0)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_sneer_moving_most_of_the_face_does_not_bias(face, seed):
+    """A sneer with lowered brows moves ~85 % of the upper and mid face (brows and forehead down, nose
+    bridge and cheeks up): on those regions alone the largest rigid consensus is the moving skin
+    (~2 deg off).  With the skull-fixed temples and top of the forehead in the region the
+    correction holds to a small fraction of the 0.2 deg / 0.3 mm targets."""
+    cyl, th, hh, pos, maps, lms, texture, depth = face
+    rng = np.random.default_rng(20 + seed)
+    slide = _sneer_slide(th, hh)
+    face_only = (align.upper_face_mask(pos.reshape(-1, 3), lms, None)
+                 | align.mid_face_mask(pos.reshape(-1, 3), lms, None)).reshape(texture.shape)
+    assert (np.abs(slide[face_only]) > 0.3).mean() > 0.8  # most of the face moves
+    err = _error_motion()
+    neutral = _maps(_noisy(pos, rng, depth_mm=0.25, across_mm=0.0))
+    warped = _maps(transform(err, _noisy(surface_points(th, hh + slide), rng, depth_mm=0.25, across_mm=0.1)))
+    pts = pos[texture]
+
+    delta, stats = align.refine_with_correspondence(neutral, warped, texture, depth_region=depth, cylinder=cyl)
+    assert stats["applied"], stats
+    assert rotation_angle_deg((delta @ err)[:3, :3]) < 0.1, stats
+    assert _error_mm(delta, err, pts) < 0.1, stats
+
+    # the face regions alone (today's fixed region before the temples): the moving skin wins
+    delta_f, _ = align.refine_with_correspondence(neutral, warped, face_only, depth_region=depth, cylinder=cyl)
+    assert rotation_angle_deg((delta_f @ err)[:3, :3]) > 0.5

@@ -12,6 +12,7 @@ from .refine import (
     correspondence_regions,
     mid_face_mask,
     refine_with_correspondence,
+    skull_sides_mask,
     transform_maps,
 )
 from .rigid import (
@@ -27,5 +28,5 @@ from .rigid import (
 __all__ = [
     "Alignment", "NeutralReference", "REFINE_MAX_CORRECTION_MM", "REFINE_MAX_POINTS", "RIGID_LANDMARKS",
     "align_to_neutral", "correspondence_regions", "landmark_frame", "mid_face_mask", "prepare_neutral",
-    "refine_with_correspondence", "transform_maps", "upper_face_mask",
+    "refine_with_correspondence", "skull_sides_mask", "transform_maps", "upper_face_mask",
 ]

@@ -9,7 +9,11 @@ After stage 5 every neutral pixel has its corresponding expression point
 from the *texture* (`Correspondence.warped`), which fixes the motion in all
 directions.  :func:`refine_with_correspondence` turns those pairs into a
 corrective rigid motion; see its Notes for the noise model and the
-robustness to skin that really slides (raised brows).
+robustness to skin that really slides (raised brows).  Which skin is rigid is
+left to the data: the region (:func:`correspondence_regions`) spans the upper
+face, the mid face and the skull-fixed temples and sides of the head
+(:func:`skull_sides_mask`), and the redescending kernel settles on the largest
+part of it that moved rigidly.
 
 This runs after stage 5 (:mod:`scanrig.correspond`) because it needs its
 output; :mod:`scanrig.align` holds the landmark + ICP half it corrects.
@@ -83,6 +87,33 @@ def mid_face_mask(vertices: np.ndarray, landmarks: np.ndarray, valid: np.ndarray
     return _nose_and_cheekbones(vertices, landmarks, valid) & ~upper_face_mask(vertices, landmarks, valid)
 
 
+def skull_sides_mask(vertices: np.ndarray, landmarks: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
+    """(N,) bool: the temples and the sides of the head, skin fixed to the skull in every expression.
+
+    Same face frame as :func:`upper_face_mask` (``s`` the outer eye-corner distance, ~90 mm):
+    ``|u| >= 0.55 s`` (outside the outer eye corners, ~5 mm beyond them, and on round the head as
+    far as the maps reach), from ``0.1 s`` below the eye corners up to ``0.85 s`` above them, plus the
+    top of the forehead (``0.45 s`` to ``0.85 s`` above the eye corners) at any ``u`` and depth.
+
+    No expression moves this skin much (the brows, the lids, the cheeks and the nose all lie
+    outside it; a strong smile's crow's feet reach its edge by the outer eye corners), so when an expression deforms the fixed upper face (brows raised or lowered, a sneer
+    wrinkling the nose bridge) or the mid face (a smile lifting the cheekbones), it still holds
+    the largest rigid consensus for the redescending kernel of
+    :func:`refine_with_correspondence`.  Its depth is not used (the sides of a scan are seen
+    obliquely, their depth is the noisiest).
+
+    Raises
+    ------
+    ValueError
+        When the landmarks needed (both eyes, some below the nose) are missing.
+    """
+    p, q, ok, s, v_eye, w_outer, w_inner = face_coordinates(vertices, landmarks, valid)
+    u, v = p[:, 0], p[:, 1]
+    temples = (np.abs(u) >= 0.55 * s) & (v >= v_eye - 0.1 * s) & (v <= v_eye + 0.85 * s)
+    top = (v >= v_eye + 0.45 * s) & (v <= v_eye + 0.85 * s)
+    return temples | top
+
+
 def _nose_and_cheekbones(vertices: np.ndarray, landmarks: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
     """:func:`mid_face_mask` before removing :func:`upper_face_mask`."""
     p, q, ok, s, v_eye, w_outer, w_inner = face_coordinates(vertices, landmarks, valid)
@@ -116,10 +147,16 @@ def correspondence_regions(neutral_maps, landmarks_mm: np.ndarray,
     Returns
     -------
     texture_region : (H, W) bool
-        :func:`upper_face_mask` or :func:`mid_face_mask` of the pixels'
-        positions (forehead, temples, nose, cheekbones), valid pixels only.
-        The upper face alone is not enough when the brows rise: only its
-        lower nose bridge (~10 % of it) keeps still then.
+        :func:`upper_face_mask`, :func:`mid_face_mask` or :func:`skull_sides_mask`
+        of the pixels' positions (forehead, nose, cheekbones, temples and the
+        sides of the head), valid pixels only.  The upper face alone is not
+        enough when the brows rise: only its lower nose bridge (~10 % of it)
+        keeps still then; the face alone is not enough when an expression moves
+        both the brows and the mid face (a sneer lowers the brows, wrinkles the
+        nose bridge and lifts the cheeks): the skull-fixed temples and top of
+        the forehead then hold the largest rigid part, which the redescending
+        kernel finds (population benchmark, tuning seeds, quick: residual rigid
+        rotation on the static skin worst 1.29 -> 0.96 deg, median 0.25 -> 0.14 deg).
     depth_region : (H, W) bool
         :func:`upper_face_mask` only: where the along-ray (depth) residual is
         used too (a cheek puffs out: its depth is never trusted).
@@ -138,9 +175,10 @@ def correspondence_regions(neutral_maps, landmarks_mm: np.ndarray,
     pts = np.asarray(neutral_maps.position, dtype=np.float64)[valid]
     up = upper_face_mask(pts, landmarks_mm, landmarks_valid)
     mid = _nose_and_cheekbones(pts, landmarks_mm, landmarks_valid) & ~up
+    sides = skull_sides_mask(pts, landmarks_mm, landmarks_valid) & ~up
     texture = np.zeros(valid.shape, dtype=bool)
     depth = np.zeros(valid.shape, dtype=bool)
-    texture[valid] = up | mid
+    texture[valid] = up | mid | sides
     depth[valid] = up
     return texture, depth
 

@@ -26,7 +26,9 @@ regions of each face"):
    about its centre, and a scan's slowly varying depth error drags it along
    them (~1 deg, ~1 mm).  The texture correspondence pins every skin point
    in all directions; a robust fit of the neutral/expression point pairs
-   over the upper face, nose and cheekbones gives the corrective motion,
+   over the upper face, nose, cheekbones, temples and sides of the head (the
+   redescending kernel keeps whichever part moved rigidly: the skull-fixed
+   temples when an expression moves both the brows and the mid face) gives the corrective motion,
    applied to the warped maps (:func:`scanrig.align_refine.transform_maps`).
 
 Why not ``small_gicp.align``?  Its Python binding exposes no robust kernel and
