@@ -387,6 +387,41 @@ def test_jaw_open_does_not_tear_or_fold():
     assert mm.mean() < 0.15 and (mm > 1.0).mean() < 0.01, (mm.mean(), (mm > 1.0).mean())
 
 
+
+def test_jaw_contour_landmarks_that_slide_do_not_crush_the_chin():
+    """The jaw contour (0-16) is the face's outline, not skin: when the jaw drops it may slide.
+
+    Here the skin around the mouth and chin moves down by up to 40 px (the
+    ``bump``) while the detected chin outline "moves" up by 12 px (as dlib's
+    contour does on some ICT subjects' jawOpen); pre-warping on it would crush
+    the chin between it and the lower lip, and the flow cannot undo a 40 px
+    error.  A chin that does not follow the lower lip leaves the contour out
+    of the pre-warp, and the flow follows the chin.
+    """
+    source, target, s_lm, t_lm, valid, truth = make_pair(n=512, bump=40.0, amp=3.0)
+    slid = s_lm.copy()
+    slid[0:17] = t_lm[0:17] + (0.0, -12.0)
+    region = interior(target, truth, source)
+    xx, yy = _grid(512, 512)
+    chin = region & ((xx - 256) ** 2 + ((yy - 420) * 1.6) ** 2 < 80 ** 2)
+    r = cs.correspond(source, target, slid, t_lm, valid)
+    trusted = chin & r.warped.valid
+    e = epe(r, truth, trusted)
+    assert trusted.sum() > 0.5 * chin.sum(), (trusted.sum(), chin.sum())
+    assert e.mean() < 1.0 and np.percentile(e, 95) < 3.0, (e.mean(), np.percentile(e, 95))
+    assert np.percentile(epe(r, truth, chin), 95) < 3.0  # the untrusted rest is filled close to the truth
+    assert not r.stats["landmarks"]["jaw_contour"]
+    assert r.stats["landmarks"]["used"] <= int(valid.sum()) - 17
+    # a chin that follows the lower lip down is used (the contour carries the jaw's motion)
+    follows = s_lm.copy()
+    follows[0:17] += (0.0, 0.8 * np.median(s_lm[56:59, 1] - t_lm[56:59, 1]))
+    assert cs.correspond(source, target, follows, t_lm, valid).stats["landmarks"]["jaw_contour"]
+    # the ablation that pre-warps on the contour is what the default avoids: most of the chin is lost
+    # (untrusted, to be filled from the still skin around it) and what is filled is far off
+    r_jaw = cs.correspond(source, target, slid, t_lm, valid, jaw_contour=True)
+    assert (chin & r_jaw.warped.valid).sum() < 0.5 * trusted.sum()
+    assert np.percentile(epe(r_jaw, truth, chin), 95) > 10.0
+
 # --------------------------------------------------------------------------- (5) pins and occlusions
 
 
@@ -414,7 +449,9 @@ def test_painted_occlusions_are_filled_smoothly_and_untrusted(pair):
     box_t = np.array([[380, 640], [644, 640], [644, 760], [380, 760]], float)  # painted a little wider
     box_s = sample_texture(truth, box_t, outside="nan")
     edits = cs.Edits(occlusion_source=[box_s / N], occlusion_target=[box_t / N])
-    r = cs.correspond(source, target, s_lm, t_lm, valid, edits=edits, sigma=None)
+    # inside the painted box only the pre-warp decides; this pair's jaw contour points are exact skin
+    # points (a detector's are outline points, left out of the pre-warp unless the jaw opens), so use them
+    r = cs.correspond(source, target, s_lm, t_lm, valid, edits=edits, sigma=None, jaw_contour=True)
     inside = np.zeros((N, N), np.uint8)
     cv2.fillPoly(inside, [box_t.astype(np.int32)], 1)
     inside = inside > 0

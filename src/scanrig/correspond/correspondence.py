@@ -60,7 +60,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core import sample_texture
+from ..core import CHIN, JAW, sample_texture
 from ..unwrap import FaceMaps
 from .edits import Edits, _draw_dots, _polygon_mask
 from .flow import _flow_pass, flow_image
@@ -68,6 +68,34 @@ from .prewarp import _vet_landmarks, eye_closure_weight, prewarp
 from .warp import _kernels, _remap, warp_maps
 
 __all__ = ["Correspondence", "correspond"]
+
+#: The jaw contour (dlib 0-16): points of the face's outline in a frontal view, not of its skin.  They
+#: slide along the skin as the outline changes, and add only noise where the jaw does not move (blink,
+#: smile: on the tuning population leaving them out lowers those errors by up to 0.9 mm).  When the jaw
+#: opens they carry its motion, but dlib often misses it: on some ICT subjects the chin point "moves" up
+#: by a few pixels while its skin moves down by ~35 px at 512, and the pre-warp then crushes the chin
+#: between it and the lower lip, where the flow locks onto the crushed field and calls it confident
+#: (mean 4 mm, p95 21 mm on jawOpen).  So they are used only when the lower lip drops by more than
+#: ``_JAW_OPEN_PX`` (px at 1024) and the chin points drop at least ``_CHIN_FOLLOWS`` of that (the chin is
+#: farther from the hinge than the lip; its skin's drop in map rows is 0.4-0.9 of the lip's on the
+#: tuning subjects, foreshortened under the chin).
+_CONTOUR = np.array(JAW)
+_LOWER_LIP = np.array([56, 57, 58])
+_JAW_OPEN_PX = 20.0
+_CHIN_FOLLOWS = 0.4
+
+
+def _contour_follows_jaw(source_lm: np.ndarray, target_lm: np.ndarray, ok: np.ndarray, scale: float) -> bool:
+    """Whether the jaw contour landmarks may pre-warp: the jaw opens and the chin follows the lower lip."""
+    if len(ok) <= int(max(_LOWER_LIP.max(), max(CHIN))):
+        return False
+    lip = _LOWER_LIP[ok[_LOWER_LIP]]
+    chin = np.array(CHIN)[ok[np.array(CHIN)]]
+    if lip.size == 0 or chin.size == 0:
+        return False
+    lip_drop = float(np.median(source_lm[lip, 1] - target_lm[lip, 1]))
+    chin_drop = float(np.median(source_lm[chin, 1] - target_lm[chin, 1]))
+    return lip_drop > _JAW_OPEN_PX * scale and chin_drop >= _CHIN_FOLLOWS * lip_drop
 
 
 @dataclass
@@ -102,7 +130,8 @@ class Correspondence:
         ``flow_px`` (magnitude of the last pass's flow: what the pre-warp left);
         ``pins`` (count, residual max/RMS px, dropped); ``landmarks`` (valid,
         used, ``rejected`` as isolated blunders, ``dropped`` to avoid
-        fold-overs, residual RMS over all valid and over used ones);
+        fold-overs, ``jaw_contour`` whether the jaw contour pre-warped, residual
+        RMS over all valid and over used ones);
         ``triangles`` of the pre-warp.
 
     Convention
@@ -120,7 +149,8 @@ class Correspondence:
 
 def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_landmarks, valid, *,
                edits: Edits | None = None, method: str = "both", anchors=8, finest_scale: int | None = None,
-               passes: int = 1, min_confidence: float = 0.2, sigma: float | None = None) -> Correspondence:
+               passes: int = 1, min_confidence: float = 0.2, sigma: float | None = None,
+               jaw_contour: bool | None = None) -> Correspondence:
     """Dense correspondence of an expression (source) to the neutral (target).
 
     Parameters
@@ -150,6 +180,12 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
         ``warped.valid`` needs at least this confidence.
     sigma : float, optional
         Local-normalisation width of the flow images (:func:`flow_image`).
+    jaw_contour : bool, optional
+        Pre-warp on the jaw contour landmarks (0-16) too.  By default only when
+        the jaw opens and the detected chin follows the lower lip: they are
+        outline points, not skin points, and slide along the skin (see
+        ``_CONTOUR``); otherwise the flow follows the jaw and chin.  Always
+        with ``method="landmarks"``, where there is no flow.
 
     Returns
     -------
@@ -202,7 +238,12 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
 
     # 2. vet the landmarks against a coarse independent flow, then the pre-warp field from
     #    pins (protected) + landmarks + border anchors
-    lm_idx = np.flatnonzero(lm_ok) if method != "flow" else np.zeros(0, dtype=np.int64)
+    prewarp_ok = lm_ok.copy()
+    if jaw_contour is None:  # without the flow (the ablation) nothing else would follow the jaw
+        jaw_contour = method == "landmarks" or _contour_follows_jaw(src_lm, tgt_lm, lm_ok, scale)
+    if not jaw_contour:
+        prewarp_ok[_CONTOUR[_CONTOUR < len(prewarp_ok)]] = False
+    lm_idx = np.flatnonzero(prewarp_ok) if method != "flow" else np.zeros(0, dtype=np.int64)
     rejected = _vet_landmarks(src_img, tgt_img, src_lm[lm_idx], tgt_lm[lm_idx])
     rejected_idx = lm_idx[rejected]
     lm_idx = lm_idx[~rejected]
@@ -248,7 +289,7 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
     lm_res = np.linalg.norm(sample_texture(source_xy, tgt_lm[all_idx], outside="nan") - src_lm[all_idx], axis=1)
     fin = np.isfinite(lm_res)
     landmark_rms = float(np.sqrt(np.mean(lm_res[fin] ** 2))) if fin.any() else float("nan")
-    used = fin & ~np.isin(all_idx, rejected_idx)
+    used = fin & ~np.isin(all_idx, rejected_idx) & prewarp_ok[all_idx]
     used_rms = float(np.sqrt(np.mean(lm_res[used] ** 2))) if used.any() else float("nan")
     pin_res = (np.linalg.norm(sample_texture(source_xy, pins_px[:, 1], outside="nan") - pins_px[:, 0], axis=1)
                if n_pins else np.zeros(0))
@@ -278,7 +319,7 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
                  "residual_rms_px": float(np.sqrt(np.nanmean(pin_res**2))) if n_pins else 0.0,
                  "dropped": int(n_pins - np.count_nonzero(info["kept"] < n_pins))},
         "landmarks": {"valid": int(lm_ok.sum()), "used": int(np.count_nonzero(info["kept"] >= n_pins)),
-                      "rejected": rejected_idx.tolist(), "dropped": dropped,
+                      "rejected": rejected_idx.tolist(), "dropped": dropped, "jaw_contour": bool(jaw_contour),
                       "residual_rms_px": landmark_rms, "residual_rms_used_px": used_rms},
         "triangles": int(len(info["triangles"])),
     }
