@@ -335,6 +335,26 @@ def _voxel_representatives(points: np.ndarray, voxel: float) -> np.ndarray:
     return np.sort(first)
 
 
+def _oriented_samples(vertices: np.ndarray, faces: np.ndarray | None, mask: np.ndarray, idx: np.ndarray,
+                      cloud_voxel: float, origin: np.ndarray, forward: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """ICP samples of a region and their outward unit normals, (M, 3) each.
+
+    With ``faces``: the vertices ``idx`` and their mesh normals (of the faces touching ``mask``),
+    turned outwards (towards ``forward``, out of the face) whatever the winding.  Without: voxel-
+    averaged samples of the cloud ``vertices[idx]`` (``cloud_voxel`` mm) with PCA normals facing a
+    point 400 mm in front of ``origin``.  Samples without a usable normal are dropped.
+    """
+    if faces is None:
+        pts, nrm = _cloud_samples(vertices[idx], cloud_voxel, origin + 400.0 * forward)
+    else:
+        pts = vertices[idx]
+        nrm = vertex_normals(vertices, faces, mask, smooth=NORMAL_SMOOTHING)[idx]
+        if np.mean(nrm @ forward) < 0:
+            nrm = -nrm
+    keep = np.einsum("ij,ij->i", nrm, nrm) > 0.5
+    return pts[keep], nrm[keep]
+
+
 def _cloud_samples(points: np.ndarray, voxel: float, viewpoint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Voxel-averaged samples of a point cloud and PCA normals (small_gicp), turned towards ``viewpoint``.
 
@@ -482,15 +502,8 @@ def prepare_neutral(vertices_mm: np.ndarray, faces: np.ndarray | None, landmarks
     if n_samples < MIN_UPPER_FACE_POINTS:
         raise StageError(path, f"too little upper face ({n_samples} samples of {SOURCE_VOXEL_MM:g} mm, need "
                          f"{MIN_UPPER_FACE_POINTS}): the forehead and nose bridge must be scanned")
-    if faces is None:
-        pts, nrm = _cloud_samples(v[idx], TARGET_CLOUD_VOXEL_MM, origin + 400.0 * rot[:, 2])
-    else:
-        pts = v[idx]
-        nrm = vertex_normals(v, faces, mask, smooth=NORMAL_SMOOTHING)[idx]
-        if np.mean(nrm @ rot[:, 2]) < 0:  # whatever the winding, outwards
-            nrm = -nrm
-    keep = np.einsum("ij,ij->i", nrm, nrm) > 0.5
-    pts, nrm = np.ascontiguousarray(pts[keep]), np.ascontiguousarray(nrm[keep])
+    pts, nrm = _oriented_samples(v, faces, mask, idx, TARGET_CLOUD_VOXEL_MM, origin, rot[:, 2])
+    pts, nrm = np.ascontiguousarray(pts), np.ascontiguousarray(nrm)
     lm = lm.copy()
     lm[~ok] = np.nan
     return NeutralReference(landmarks=lm, valid=ok, points=pts, normals=nrm, tree=cKDTree(pts), n_reference=n_ref)
@@ -583,14 +596,9 @@ def align_to_neutral(vertices_mm: np.ndarray, faces: np.ndarray | None, landmark
                    f"area the neutral's does (need {MIN_COVERAGE:.0%}): the forehead is missing or hidden "
                    "(hair, a cap, a crop), or its landmarks are misplaced")
     if faces is None:
-        src, n_src = _cloud_samples(v_src[src_all], SOURCE_VOXEL_MM, o_s + 400.0 * rot_s[:, 2])
+        src, n_src = _oriented_samples(v_src, None, src_mask, src_all, SOURCE_VOXEL_MM, o_s, rot_s[:, 2])
     else:
-        src = v_src[sel]
-        n_src = vertex_normals(v_src, faces, src_mask, smooth=NORMAL_SMOOTHING)[sel]
-        if np.mean(n_src @ rot_s[:, 2]) < 0:  # whatever the winding, outwards
-            n_src = -n_src
-    keep = np.einsum("ij,ij->i", n_src, n_src) > 0.5
-    src, n_src = src[keep], n_src[keep]
+        src, n_src = _oriented_samples(v_src, faces, src_mask, sel, SOURCE_VOXEL_MM, o_s, rot_s[:, 2])
     tgt, n_dst, tree = ref.points, ref.normals, ref.tree
 
     d_start = float(np.clip(3.0 * init_rms, 10.0, 25.0))
