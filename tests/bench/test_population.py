@@ -67,7 +67,8 @@ def test_summary_names_the_worst_subject_and_pair_and_judges_every_target():
 
 
 @pytest.mark.slow
-def test_one_drawn_subject_end_to_end(tmp_path):
+def test_one_drawn_subject_end_to_end(tmp_path, ict_dir, monkeypatch):
+    monkeypatch.setenv("SCANRIG_ICT_DIR", str(ict_dir))  # the first tuning subject is an ICT identity
     out = run_population_bench(tmp_path / "out", n=1, quick=True, peer=False)
     report = json.loads((tmp_path / "out" / "population.json").read_text())
     assert (tmp_path / "out" / "population.md").read_text().startswith("# scanrig population benchmark")

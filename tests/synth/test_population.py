@@ -161,13 +161,14 @@ def _eye_frame(subject):
 
 @pytest.mark.parametrize("base", ["builtin", "ict"])
 def test_glasses_darken_around_the_eyes_not_the_cheeks(base, request):
+    ict = None
     if base == "ict":
-        request.getfixturevalue("ict_dir")
+        ict = request.getfixturevalue("ict_dir")
         v = Variation(seed=11, identity_seed=3, identity_scale=1.0)
     else:
         v = builtin_variation()
-    plain = make_subject(v)
-    worn = make_subject(replace(v, glasses=True))
+    plain = make_subject(v, ict_dir=ict)
+    worn = make_subject(replace(v, glasses=True), ict_dir=ict)
     lm, eyes, width = _eye_frame(plain)
     p = plain.vertices
     front = plain.skin & (p[:, 2] > lm[[0, 16], 2].mean())
