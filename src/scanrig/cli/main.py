@@ -111,7 +111,7 @@ def bench(
     quick: Annotated[bool, typer.Option(help="Small and fast (CI): fewer expressions, lower resolution.")] = False,
     subject: Annotated[str, typer.Option(help="builtin, ict or all.")] = "all",
     runs: Annotated[int, typer.Option(help="Timed repetitions of the build (median reported).")] = 3,
-    population: Annotated[int, typer.Option(help="Benchmark N virtual subjects drawn from seeds instead (population.md).")] = 0,
+    population: Annotated[int, typer.Option(help="Benchmark N > 0 virtual subjects drawn from seeds instead (population.md); 0: the two-subject benchmark.")] = 0,
     sealed: Annotated[bool, typer.Option("--sealed", help="With --population: the sealed seeds, for reporting (never tune on them).")] = False,
     no_peer: Annotated[bool, typer.Option("--no-peer", help="With --population: skip template fitting.")] = False,
 ) -> None:

@@ -120,17 +120,16 @@ def landmark_outliers(moved_mm: np.ndarray, reference_mm: np.ndarray, valid: np.
 
 def _remove_inconsistent(disp: np.ndarray, ok: np.ndarray, outlier: np.ndarray, limit: float) -> None:
     """Flag (in place) landmarks one at a time until every other one agrees with its neighbours."""
-    max_neighbour_deviation_mm = limit
     while True:
         usable = ok & ~outlier
         dev = _deviations(disp, usable)
-        if not (dev > max_neighbour_deviation_mm).any():
+        if not (dev > limit).any():
             return
         # remove the landmark whose removal leaves the others most consistent: a miss between two
         # good neighbours, not a good landmark between two misses
-        suspects = {int(i) for i in np.flatnonzero(dev > max_neighbour_deviation_mm)}
+        suspects = {int(i) for i in np.flatnonzero(dev > limit)}
         suspects |= {j for i in list(suspects) for j in NEIGHBOURS[i] if usable[j]}
-        excess = {c: _excess(disp, usable & (np.arange(N_LANDMARKS) != c), max_neighbour_deviation_mm)
+        excess = {c: _excess(disp, usable & (np.arange(N_LANDMARKS) != c), limit)
                   for c in sorted(suspects)}
         outlier[min(excess, key=lambda c: (excess[c], -dev[c]))] = True
 
