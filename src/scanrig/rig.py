@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .core import InputError, read_image, read_obj
+from .core import InputError, canonical_name, read_image, read_obj
 from .masks import load_masks
 
 
@@ -335,24 +335,6 @@ class Rig:
 
 
 _SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]*")
-_LEFT = re.compile(r"(?:[\s_.\-]+(?:l|left)|left)$")
-_RIGHT = re.compile(r"(?:[\s_.\-]+(?:r|right)|right)$")
-
-
-def canonical_name(name: str) -> str:
-    """A spelling-independent key for an expression name.
-
-    Case, separators and the side suffix's spelling are ignored, so ARKit's
-    Swift constants, raw strings and Live Link's capitalised names meet:
-    ``eyeBlinkLeft``, ``eyeBlink_L``, ``EyeBlinkLeft`` and ``eyeblink_left``
-    all give ``"eyeblinkleft"``.
-    """
-    s = str(name).strip().lower()
-    s = _LEFT.sub("left", s)
-    s = _RIGHT.sub("right", s)
-    return re.sub(r"[^a-z0-9]", "", s)
-
-
 def _read_obj_vertices(path: Path, n_expected: int) -> np.ndarray:
     """The ``v`` lines of an OBJ as (N, 3) float32 (fast path for the rig's shapes)."""
 

@@ -10,7 +10,8 @@ import pytest
 
 from _synthrig import make_grid_rig
 from scanrig.core import InputError
-from scanrig.rig import Rig, canonical_name
+from scanrig.core import canonical_name
+from scanrig.rig import Rig
 
 
 @pytest.fixture(scope="module")

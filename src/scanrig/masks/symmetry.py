@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..core import interpolate, rasterize
+from ..core import ARKIT_BILATERAL, ARKIT_CENTRAL, interpolate, rasterize
 from ..extract import fill_invalid
 from ..scans import uv_to_pixels
 from .regions import MIDLINE_LANDMARKS, _smoothstep
@@ -119,15 +119,6 @@ def split_texture(neutral_texture: np.ndarray, texture: np.ndarray, left: np.nda
     s = np.asarray(left, np.float32)[..., None]
     return t0 + s * d, t0 + (1.0 - s) * d
 
-
-#: ARKit expressions that come in subject-left/right pairs (the base name, without the side).
-ARKIT_BILATERAL = ("eyeBlink", "eyeLookDown", "eyeLookIn", "eyeLookOut", "eyeLookUp", "eyeSquint", "eyeWide",
-                   "mouthSmile", "mouthFrown", "mouthDimple", "mouthStretch", "mouthPress", "mouthLowerDown",
-                   "mouthUpperUp", "browDown", "browOuterUp", "cheekSquint", "noseSneer")
-#: ARKit expressions on the midline, never split.
-ARKIT_CENTRAL = ("jawForward", "jawOpen", "jawLeft", "jawRight", "mouthClose", "mouthFunnel", "mouthPucker",
-                 "mouthLeft", "mouthRight", "mouthRollLower", "mouthRollUpper", "mouthShrugLower",
-                 "mouthShrugUpper", "browInnerUp", "cheekPuff", "tongueOut")
 
 _SIDE_SUFFIX = re.compile(r"(_L|_R|Left|Right|_left|_right|\.L|\.R)$")
 

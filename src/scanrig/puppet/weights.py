@@ -15,7 +15,7 @@ maps names and records.
 Mapping
 -------
 :class:`NameMap` maps source names to the rig's expressions: by name, with
-ARKit's spellings unified (:func:`scanrig.rig.canonical_name`), an unsplit
+ARKit's spellings unified (:func:`scanrig.core.canonical_name`), an unsplit
 source name driving both halves of a split rig expression (``mouthSmile`` ->
 ``mouthSmile_L`` and ``mouthSmile_R``) and the two sides of a source driving an
 unsplit rig expression (their mean).  A mapping file overrides that (JSON
@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core import InputError, write_bytes, write_text
-from ..rig import canonical_name
+from ..core import canonical_name
 
 __all__ = ["NameMap", "Recorder", "add_weights_animation", "load_mapping", "map_dict"]
 
