@@ -21,6 +21,7 @@ by the build (``rig.json``, ``shapes/*.obj``, ``textures/*.png``, ``masks/``).
 
 from __future__ import annotations
 
+import difflib
 import json
 import re
 from collections.abc import Mapping
@@ -196,7 +197,9 @@ class Rig:
         Raises
         ------
         ValueError
-            Wrong array length, or unknown names when ``strict``.
+            Wrong array length, a weight that is not a finite number (NaN
+            would otherwise spread through every vertex), or unknown names
+            when ``strict`` (with the closest names the rig has).
         """
         k = len(self.names)
         if isinstance(weights, Mapping):
@@ -208,15 +211,19 @@ class Rig:
                 if i is None:
                     unknown.append(str(name))
                 else:
-                    w[i] = float(value)
+                    w[i] = _finite_weight(value, name)
             if unknown and strict:
-                raise ValueError(f"unknown expression(s) {', '.join(map(repr, unknown))}; "
-                                 f"the rig has: {', '.join(self.names)}")
+                hints = [f"{u!r} (did you mean {', '.join(map(repr, close))}?)" if close else repr(u)
+                         for u in unknown for close in [difflib.get_close_matches(u, self.names, n=2, cutoff=0.6)]]
+                raise ValueError(f"unknown expression(s) {', '.join(hints)}; the rig has: {', '.join(self.names)}")
         else:
             w = np.asarray(weights, dtype=np.float32).reshape(-1)
             if w.shape != (k,):
                 raise ValueError(f"expected {k} weights (one per expression, in rig.names order), got {w.size}")
-        return np.clip(np.nan_to_num(w, nan=0.0), 0.0, 1.0).astype(np.float32)
+            bad = np.flatnonzero(~np.isfinite(w))
+            if bad.size:
+                raise ValueError(f"weight of {self.names[bad[0]]!r} is {w[bad[0]]}: weights must be finite numbers")
+        return np.clip(w, 0.0, 1.0).astype(np.float32)
 
     def vertex_masks(self) -> np.ndarray:
         """(K, V) float32 per-vertex masks ``m_k`` (all ones for an unmasked rig)."""
@@ -353,6 +360,17 @@ def _read_obj_vertices(path: Path, n_expected: int) -> np.ndarray:
     if not np.isfinite(verts).all():
         raise InputError(path, "vertices with NaN or infinite coordinates")
     return verts.astype(np.float32)
+
+
+def _finite_weight(value, name) -> float:
+    """``value`` as a float, refusing NaN, infinities and non-numbers (naming expression ``name``)."""
+    try:
+        w = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"weight of {name!r} is {value!r}: weights must be numbers") from None
+    if not np.isfinite(w):
+        raise ValueError(f"weight of {name!r} is {w}: weights must be finite numbers")
+    return w
 
 
 def face_view(rig) -> dict:

@@ -26,3 +26,18 @@ def test_png_round_trip_in_rgb_order(tmp_path):
     back = read_image(tmp_path / "x.png")
     np.testing.assert_array_equal(back, image)
     assert png_bytes(image) == (tmp_path / "x.png").read_bytes()
+
+
+def test_atomic_writes_get_the_umask_mode_not_mkstemps_0600(tmp_path):
+    import os
+
+    from scanrig.core import write_text
+
+    umask = os.umask(0)
+    os.umask(umask)
+    out = tmp_path / "rig.json"
+    write_text(out, "{}")
+    assert out.stat().st_mode & 0o777 == 0o666 & ~umask
+    out.chmod(0o640)  # replacing a file keeps the mode its owner gave it
+    write_text(out, "{ }")
+    assert out.stat().st_mode & 0o777 == 0o640

@@ -57,7 +57,14 @@ def test_weights_by_name_any_spelling_and_clamped(rig):
     assert np.array_equal(rig.evaluate({"EyeBlinkLeft": 0.5}), a)
     assert np.array_equal(rig.evaluate({"eyeBlink_L": 3.0}), rig.evaluate({"eyeBlink_L": 1.0}))
     assert np.array_equal(rig.evaluate({"eyeBlink_L": -1.0}), rig.neutral)
-    assert np.array_equal(rig.evaluate({"eyeBlink_L": float("nan")}), rig.neutral)
+    for bad in (float("nan"), float("inf"), "half"):
+        with pytest.raises(ValueError, match="eyeBlink_L"):
+            rig.evaluate({"eyeBlink_L": bad})
+    with pytest.raises(ValueError, match="finite"):
+        rig.evaluate([np.nan, 0, 0, 0, 0])
+    assert np.array_equal(rig.evaluate({"eyeblink_l": 0.5}), a)  # case and spelling are not misspellings
+    with pytest.raises(ValueError, match=r"'eyeBlnk_L' \(did you mean 'eyeBlink_L'"):
+        rig.evaluate({"eyeBlnk_L": 0.5})
     w = rig.weight_vector([2, -1, 0.5, 0, 0])
     np.testing.assert_array_equal(w, [1, 0, 0.5, 0, 0])
     with pytest.raises(ValueError, match="unknown expression"):

@@ -19,13 +19,33 @@ import numpy as np
 from .errors import InputError
 
 
+def _process_umask() -> int:
+    """The process's umask, read without changing it (``/proc``), else by setting and restoring it."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except OSError:
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+#: Read once at import: umask changes while running are not followed (reading it is not thread-safe
+#: where /proc is missing).
+_UMASK = _process_umask()
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
 
     The temporary file keeps ``path``'s suffix so libraries that pick a format
     from the extension (OpenCV, trimesh, OpenEXR) still work.  On error the
-    temporary file is removed and ``path`` is left untouched.
+    temporary file is removed and ``path`` is left untouched.  The file gets
+    the mode an ordinary ``open(path, "w")`` would give it (0666 less the
+    umask; an existing file's own mode when replacing one), not ``mkstemp``'s 0600.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -34,6 +54,11 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        try:
+            mode = path.stat().st_mode & 0o7777
+        except FileNotFoundError:
+            mode = 0o666 & ~_UMASK
+        os.chmod(tmp_path, mode)
         os.replace(tmp_path, path)
     except BaseException:
         tmp_path.unlink(missing_ok=True)
