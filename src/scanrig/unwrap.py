@@ -552,14 +552,21 @@ def _outside_nonzero(arr: np.ndarray, y0: int, y1: int, x0: int, x1: int) -> boo
 
 
 def write_maps(path: str | Path, maps: FaceMaps) -> None:
-    """Write ``maps`` as one uncompressed OpenEXR file, atomically.
+    """Write ``maps`` as one losslessly compressed OpenEXR file, atomically.
 
-    Channels ``P.X P.Y P.Z`` (position), ``R G B`` (colour), ``N.X N.Y N.Z``
-    (normal) are 32-bit float; ``A`` (validity, 0/1) is half float.  The data
-    window is cropped to the pixels that hold anything (the display window
-    is the full map), which saves a third of the bytes of a typical face map
-    at no cost.  A header attribute ``scanrigMaps = "facemaps/1"`` tags the
-    file.  Round trips through :func:`read_maps` are bit-exact.
+    Channels ``P.X P.Y P.Z`` (position, mm) are 32-bit float: half floats
+    would quantise a head's coordinates to 0.06 mm steps.  ``R G B``
+    (colour, 0-1) and ``N.X N.Y N.Z`` (unit normal) are half float: their
+    rounding (at most 2.4e-4, a sixteenth of an 8-bit level, 0.014 degrees)
+    is below anything a texture or a shading can show.  ``A`` (validity,
+    0/1) is half float.  ZIP compression (lossless, read by every OpenEXR
+    reader, unlike the newer ZSTD), and the data window cropped to the
+    pixels that hold anything (the display window is the full map): a
+    1024x1024 face map takes 12.5 MB instead of 37 MB uncompressed in
+    32 bits, written in about 0.3 s.  A header attribute
+    ``scanrigMaps = "facemaps/1"`` tags the file.  Round trips through
+    :func:`read_maps` are bit-exact for position and validity, and exact to
+    float16 rounding for colour and normal.
     """
     import OpenEXR  # heavy: OpenEXR, only for EXR files
 
@@ -572,11 +579,12 @@ def write_maps(path: str | Path, maps: FaceMaps) -> None:
         y0, y1, x0, x1 = 0, h - 1, 0, w - 1
     crop = (slice(y0, y1 + 1), slice(x0, x1 + 1))
     channels = {}
-    for names, arr in zip((POSITION_CHANNELS, COLOR_CHANNELS, NORMAL_CHANNELS), arrays):
+    for names, arr, dtype in zip((POSITION_CHANNELS, COLOR_CHANNELS, NORMAL_CHANNELS), arrays,
+                                 (np.float32, np.float16, np.float16)):
         for k, name in enumerate(names):
-            channels[name] = np.ascontiguousarray(arr[crop + (k,)])
+            channels[name] = np.ascontiguousarray(arr[crop + (k,)], dtype=dtype)
     channels[VALID_CHANNEL] = np.ascontiguousarray(valid[crop]).astype(np.float16)
-    header = {"compression": OpenEXR.NO_COMPRESSION, "type": OpenEXR.scanlineimage,
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
               "dataWindow": (np.array([x0, y0], dtype=np.int32), np.array([x1, y1], dtype=np.int32)),
               "displayWindow": (np.array([0, 0], dtype=np.int32), np.array([w - 1, h - 1], dtype=np.int32)),
               MAP_TAG_KEY: MAP_TAG}

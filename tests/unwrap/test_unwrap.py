@@ -318,36 +318,46 @@ def _random_maps(h=64, w=80, seed=0):
     return U.FaceMaps(position=pos, color=col, normal=nrm, valid=valid)
 
 
-def _assert_bit_equal(a, b):
-    for name in ("position", "color", "normal"):
-        x, y = getattr(a, name), getattr(b, name)
+def _assert_round_trip(read, written):
+    """Position bit-exact; colour and normal exact to float16 rounding (stored as half floats)."""
+    for name, dtype in (("position", np.float32), ("color", np.float16), ("normal", np.float16)):
+        x, y = getattr(read, name), getattr(written, name)
         assert x.dtype == y.dtype == np.float32 and x.shape == y.shape
-        np.testing.assert_array_equal(x.view(np.uint32), y.view(np.uint32))
-    np.testing.assert_array_equal(a.valid, b.valid)
+        np.testing.assert_array_equal(x.view(np.uint32), y.astype(dtype).astype(np.float32).view(np.uint32))
+    np.testing.assert_array_equal(read.valid, written.valid)
 
 
-def test_exr_round_trip_bit_exact(tmp_path):
+def test_exr_round_trip_exact_to_the_stored_precision(tmp_path):
     maps = _random_maps()
     path = tmp_path / "maps" / "smile.exr"
     U.write_maps(path, maps)
-    _assert_bit_equal(U.read_maps(path), maps)
+    _assert_round_trip(U.read_maps(path), maps)
     # non-zero data where invalid (not what unwrap writes) survives too: the data window is not cropped then
     maps.color[0, 0] = [0.25, 0.5, 1.0]
     maps.position[-1, -1, 2] = -0.0
     U.write_maps(path, maps)
-    _assert_bit_equal(U.read_maps(path), maps)
+    _assert_round_trip(U.read_maps(path), maps)
     # an empty map
     empty = U.FaceMaps(*(np.zeros((8, 8, 3), np.float32) for _ in range(3)), valid=np.zeros((8, 8), bool))
     U.write_maps(path, empty)
-    _assert_bit_equal(U.read_maps(path), empty)
+    _assert_round_trip(U.read_maps(path), empty)
     assert sorted(p.name for p in path.parent.iterdir()) == ["smile.exr"]
 
 
 def test_exr_round_trip_of_real_maps(unwrapped, tmp_path):
+    import OpenEXR
+
     _, _, maps = unwrapped
     path = tmp_path / "neutral.exr"
     U.write_maps(path, maps)
-    _assert_bit_equal(U.read_maps(path), maps)
+    back = U.read_maps(path)
+    _assert_round_trip(back, maps)
+    assert np.abs(back.color - maps.color).max() <= 2.5e-4  # far below an 8-bit level (3.9e-3)
+    assert np.abs(back.normal - maps.normal).max() <= 2.5e-4
+    f = OpenEXR.File(str(path))
+    assert f.header()["compression"] == OpenEXR.ZIP_COMPRESSION
+    raw = sum(a.nbytes for a in (maps.position, maps.color, maps.normal)) + maps.valid.size * 2
+    assert path.stat().st_size < 0.5 * raw  # half-float colour and normal, lossless compression
 
 
 def test_exr_write_is_atomic(tmp_path, monkeypatch):
@@ -373,7 +383,7 @@ def test_exr_write_is_atomic(tmp_path, monkeypatch):
     monkeypatch.undo()
     assert path.read_bytes() == before  # the old map is intact
     assert [p.name for p in tmp_path.iterdir()] == ["smile.exr"]  # no partial new.exr, no temporary file
-    _assert_bit_equal(U.read_maps(path), _random_maps(seed=1))
+    _assert_round_trip(U.read_maps(path), _random_maps(seed=1))
 
 
 def test_read_maps_rejects_non_maps(tmp_path):
