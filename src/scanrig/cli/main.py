@@ -14,6 +14,7 @@ from typing import Annotated
 import typer
 from rich.markup import escape
 
+from .._version import __version__
 from ..bench import run_bench, run_population_bench
 from ..core import ScanrigError
 from ..pipeline import build as run_build
@@ -26,8 +27,25 @@ from .console import console, fail, progress_bar
 #: Exit status of ``scanrig build`` when some expressions failed and the rig holds the others.
 PARTIAL_RIG_EXIT = 3
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+# Plain help (not rich's panels): flags then read "--no-cache  Recompute ..." without a "<bool>" metavar.
+app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,
                   help="Turn 3D scans of facial expressions into a photoreal blendshape rig.")
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        print(f"scanrig {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    version: Annotated[bool | None, typer.Option("--version", callback=_print_version, is_eager=True,
+                                                 help="Print the version and exit.")] = None,
+) -> None:
+    """Turn 3D scans of facial expressions into a photoreal blendshape rig."""
+
+
 @app.command()
 def build(
     scans_dir: Annotated[Path, typer.Argument(help="Folder with one scan per expression (neutral.obj, jawOpen.obj, ...).")],
