@@ -3,17 +3,19 @@
 One self-contained page (images embedded as JPEG data URIs).  At the top, the
 expressions that failed a stage and are not in the rig, with the stage and why; then a
 table with one row per expression and a status (ok / check / bad) from its
-quality figures, so a wrong expression stands out at a glance; below, per
-expression: the neutral and the expression texture side by side in the rig's
-UV layout (misregistration shows as features that do not line up), their
-difference, a heatmap of displacement magnitude, and the frontal renders with
-the detected landmarks.
+quality figures, so a wrong expression stands out at a glance, and a key: what
+each figure measures, the limits behind the status and what to do when an
+expression is flagged.  Below, per expression: the neutral and the expression
+texture side by side in the rig's UV layout (misregistration shows as features
+that do not line up), their difference, a heatmap of displacement magnitude
+(with its colour bar), and the frontal renders with the detected landmarks.
 """
 
 from __future__ import annotations
 
 import base64
 import html
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -21,34 +23,89 @@ import numpy as np
 
 from ..core import to_uint8, write_text
 
-#: (name, key in quality, "check" limit, "bad" limit, True when larger is worse).  The limits
-#: were set on the virtual subject, whose rigs are within 0.3-0.6 mm of the truth: an
-#: expression past a "bad" limit is one to look at before trusting.
+
+@dataclass(frozen=True)
+class Check:
+    """One quality figure of ``rig.json`` and the limits of the report's verdict on it.
+
+    An expression whose figure is past ``check`` is marked "check", past ``bad`` "bad".
+    """
+
+    label: str
+    key: str  # in rig.json's quality.<expression>
+    unit: str
+    check: float
+    bad: float
+    larger_is_worse: bool
+    means: str  # what the figure measures
+    next_step: str  # what to do about an expression flagged on it
+
+    def level(self, value: float) -> int:
+        """0 (ok), 1 (check) or 2 (bad) for ``value``."""
+        sign = 1.0 if self.larger_is_worse else -1.0
+        return 2 if sign * (value - self.bad) > 0 else 1 if sign * (value - self.check) > 0 else 0
+
+    def limit_text(self, level: int) -> str:
+        limit = self.bad if level == 2 else self.check
+        return f"{'>' if self.larger_is_worse else '<'} {limit:g}{self.unit}"
+
+
+#: The verdict's figures and limits, calibrated on the population benchmark's tuning subjects
+#: (``scanrig bench --population 8``, seeds 100-107, 1024x1024 maps, nine expressions each; the
+#: sealed seeds were not used): of the 54 (subject, expression) pairs of the six subjects that
+#: built, the 34 within 1 mm mean and 3 mm p95 of the truth get 33 "ok" and 1 "check"; the 14
+#: clearly off (mean > 1.5 mm or p95 > 5 mm) get 5 "bad", 6 "check" and 3 "ok".  The landmark
+#: residual is shown but takes no part: it does not predict the error (ROC area 0.44 on those
+#: pairs; 1.9-21 mm among the accurate ones, since landmarks on lids and lips are not the same
+#: skin points in every expression).
 CHECKS = (
-    ("alignment residual (mm)", "alignment_residual_mm", 0.8, 1.5, True),
-    # Landmarks on moving features (eyelids, lip contours) are not the same skin
-    # points in every expression, so some disagreement with the flow is normal.
-    ("landmark residual (mm)", "landmark_residual_mm", 6.0, 12.0, True),
-    ("flow confidence", "flow_confidence", 0.5, 0.3, False),
-    # Includes the vertices outside the expression scan's coverage.
-    ("filled vertices (fraction)", "filled_fraction", 0.3, 0.5, True),
-    ("texture PSNR vs neutral (dB)", "texture_psnr_db", 28.0, 24.0, False),
+    Check("alignment residual", "alignment_residual_mm", " mm", 0.75, 0.9, True,
+          "distance between this scan's forehead and nose bridge and the neutral's after the rigid "
+          "alignment (scan noise included)",
+          "the scan moved or deformed where the face should be rigid: check that the forehead is uncovered "
+          "(hair, glasses off) and the frown relaxed in both scans, and that the landmarks (below) sit on the "
+          "eye corners; give them by hand in <name>.landmarks.json if not, or rescan"),
+    Check("flow confidence", "flow_confidence", "", 0.62, 0.5, False,
+          "mean agreement (0-1) of the forward and backward optical flow between the two textures",
+          "the textures differ beyond what flow can follow (shadows, lighting, hair, an open mouth): compare "
+          "the two textures, mask what is not the same skin in <name>.edits.json (occlusion) and pin a few "
+          "features that do not line up (pins)"),
+    Check("filled vertices", "filled_fraction", "", 0.3, 0.45, True,
+          "share of the rig's vertices that the expression scan does not cover (or where its correspondence "
+          "is not trusted), filled from the surrounding motion",
+          "the scan misses part of the face: rescan covering forehead to chin and ear to ear"),
+    Check("texture PSNR vs neutral", "texture_psnr_db", " dB", 26.0, 22.0, False,
+          "similarity of the warped expression texture to the neutral's (high: the same skin in the same "
+          "place)",
+          "lighting or exposure changed between the scans, or the texture drifted: look at the difference "
+          "image; rescan under the same light, or pin the features that drift"),
 )
+#: One sentence for the report's key: how the limits were set and what they catch.
+CALIBRATION_SUMMARY = ("of 34 expressions within 1 mm mean and 3 mm p95 of the truth, 33 were ok; of 14 "
+                       "clearly off (mean above 1.5 mm or p95 above 5 mm), 11 were flagged (5 bad, 6 check).")
 
 
 def status(quality: dict) -> tuple[str, list[str]]:
-    """``("ok" | "check" | "bad", reasons)`` for one expression's quality figures."""
+    """``("ok" | "check" | "bad", reasons)`` for one expression's quality figures.
+
+    Each reason names the figure, its value and the limit it passed, e.g.
+    ``"alignment residual 1.2 mm > 0.8 mm"``.
+    """
     level, reasons = 0, []
-    for label, key, check, bad, larger_is_worse in CHECKS:
-        value = quality.get(key)
+    for c in CHECKS:
+        value = quality.get(c.key)
         if value is None:
             continue
-        sign = 1.0 if larger_is_worse else -1.0
-        this = 2 if sign * (value - bad) > 0 else 1 if sign * (value - check) > 0 else 0
+        this = c.level(value)
         if this:
-            reasons.append(f"{label} {value:.3g}")
+            reasons.append(f"{c.label} {value:.3g}{c.unit} {c.limit_text(this)}")
         level = max(level, this)
     return ("ok", "check", "bad")[level], reasons
+
+
+def flagged_checks(quality: dict) -> list[Check]:
+    """The :data:`CHECKS` an expression's ``quality`` figures fail (check or bad)."""
+    return [c for c in CHECKS if quality.get(c.key) is not None and c.level(quality[c.key])]
 
 
 def _img(image: np.ndarray, *, width: int = 360, title: str = "") -> str:
@@ -83,12 +140,50 @@ def difference_image(a: np.ndarray, b: np.ndarray, mask: np.ndarray, *, gain: fl
     return heatmap(diff, 1.0)
 
 
+def colour_bar(vmax: float, unit: str, *, width: int = 360, height: int = 14) -> str:
+    """An HTML colour bar for :func:`heatmap`: the turbo ramp from 0 to ``vmax`` ``unit``, grey = no data."""
+    ramp = heatmap(np.tile(np.linspace(0.0, vmax, width, dtype=np.float32), (height, 1)), vmax)
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(ramp, cv2.COLOR_RGB2BGR))
+    data = base64.b64encode(buf.tobytes()).decode() if ok else ""
+    return (f'<div class="bar"><img src="data:image/png;base64,{data}" alt="colour bar, 0 to {vmax:.3g} {unit}">'
+            f'<span>0</span><span>{vmax / 2:.3g}</span><span>{vmax:.3g} {html.escape(unit)}</span>'
+            '<span class="nodata">grey: no data</span></div>')
+
+
+def _key() -> str:
+    """The report's key: the figures, what each measures, the limits and the next step."""
+    rows = "".join(
+        f"<tr><td>{html.escape(c.label)}</td><td>{html.escape(c.means)}</td>"
+        f"<td>{c.limit_text(1)}</td><td>{c.limit_text(2)}</td><td>{html.escape(c.next_step)}</td></tr>"
+        for c in CHECKS)
+    return f"""<details open id="key"><summary><b>How to read this report</b></summary>
+<p><b>ok</b>: every figure within the limits below; <b>check</b>: one figure past its first limit, look at
+that expression's images before trusting it; <b>bad</b>: past the second limit, the expression is likely
+wrong somewhere. The limits were set on the population benchmark's tuning subjects (many faces, sensors
+and poses with exact ground truth), where {html.escape(CALIBRATION_SUMMARY)}</p>
+<table class="key"><tr><th>figure</th><th>what it measures</th><th>check if</th><th>bad if</th><th>what to do</th></tr>
+{rows}</table>
+<p>The <b>landmark residual</b> (how far the detected landmarks lie from where the flow puts the same
+points) and the <b>max displacement</b> are shown for information only: landmarks on lids and lips are not
+the same skin points in every expression, and on the benchmark the residual did not predict the error.</p>
+<p>Per expression, below: <b>neutral texture</b> and <b>expression texture warped to the neutral UV</b>
+(features must line up: eyes, nostrils, lip corners, moles); <b>difference</b> (x4; bright where the skin
+really changed colour, e.g. inside an open mouth, or where the correspondence drifted); <b>displacement
+magnitude</b> (how far each point of the skin moved from the neutral, colour bar beside it: motion where
+the face does not move is an alignment error); <b>landmarks</b> on the frontal renders of both scans
+(misplaced points there mislead the pre-warp: give them by hand in <code>&lt;name&gt;.landmarks.json</code>).
+Hand edits (<code>&lt;name&gt;.edits.json</code>: occlusion masks, pinned points) and hand landmarks are
+described in the README; after editing, run the same <code>scanrig build</code> again: the other
+expressions come from the cache.</p></details>"""
+
+
 def write_report(path: Path, rig, neutral, results, *, failed=()) -> None:
     """Write ``report.html`` for a rig (see module docstring); ``failed`` (``ExpressionFailure``
     records) are listed first, as the expressions the rig is missing."""
     meta = rig.metadata
     vmax = max([float(np.nanmax(r.displacement)) for r in results if np.isfinite(r.displacement).any()] or [1.0])
     rows, sections = [], []
+    bar = colour_bar(vmax, "mm")
     for r in results:
         level, reasons = status(r.quality)
         q = r.quality
@@ -96,20 +191,23 @@ def write_report(path: Path, rig, neutral, results, *, failed=()) -> None:
             f'<tr class="{level}"><td><a href="#{html.escape(r.name)}">{html.escape(r.name)}</a></td>'
             f'<td class="st">{level}</td><td>{q["alignment_residual_mm"]:.2f}</td>'
             f'<td>{q["landmark_residual_mm"]:.2f}</td><td>{q["flow_confidence"]:.2f}</td>'
-            f'<td>{q["filled_vertices"]}</td><td>{q["texture_psnr_db"]:.1f}</td>'
+            f'<td>{q["filled_fraction"]:.2f}</td><td>{q["texture_psnr_db"]:.1f}</td>'
             f'<td>{q["max_displacement_mm"]:.1f}</td><td>{html.escape("; ".join(reasons))}</td></tr>')
         figures = "".join([
             _img(neutral.texture, title="neutral texture"),
             _img(r.texture, title=f"{r.name} texture, warped to the neutral UV"),
             _img(difference_image(r.texture, neutral.texture, neutral.texture_region),
                  title="difference (x4): bright = texture drift or a real change"),
-            _img(heatmap(r.displacement, vmax), title=f"displacement magnitude, 0 to {vmax:.1f} mm"),
+            _img(heatmap(r.displacement, vmax), title=f"displacement magnitude, 0 to {vmax:.1f} mm") + bar,
             _img(neutral.frontal, width=240, title="neutral: landmarks"),
             _img(r.frontal, width=240, title=f"{r.name}: landmarks"),
         ])
         figs = "".join(f"<li><b>{html.escape(k)}</b>: {_fmt(v)}</li>" for k, v in q.items())
+        todo = "".join(f"<li><b>{html.escape(c.label)}</b>: {html.escape(c.next_step)}</li>"
+                       for c in flagged_checks(q))
+        todo = f'<div class="todo"><b>Next steps</b><ul>{todo}</ul></div>' if todo else ""
         sections.append(f'<section id="{html.escape(r.name)}" class="{level}"><h2>{html.escape(r.name)} '
-                        f'<span class="st">{level}</span></h2><div class="figs">{figures}</div>'
+                        f'<span class="st">{level}</span></h2>{todo}<div class="figs">{figures}</div>'
                         f'<ul class="q">{figs}</ul></section>')
     timings = meta.get("timings", {})
     missing = ""
@@ -131,6 +229,9 @@ tr.ok .st,section.ok .st{{background:#cfc}} tr.check .st,section.check .st{{back
 tr.bad .st,section.bad .st{{background:#f88}}
 .figs{{display:flex;flex-wrap:wrap;gap:8px}} figure{{margin:0}} figcaption{{font-size:12px;max-width:360px}}
 section{{border-top:2px solid #ddd;margin-top:1em}} .st{{padding:0 6px;border-radius:4px}}
+table.key td,table.key th{{text-align:left;vertical-align:top;font-size:13px}} .todo{{background:#fff4dd;padding:4px 10px}}
+.bar{{display:flex;gap:6px;align-items:center;font-size:12px}} .bar img{{width:240px;height:12px}}
+.nodata{{background:#404040;color:#fff;padding:0 4px}}
 </style></head><body>
 <h1>scanrig rig report</h1>
 <p>{len(rig.neutral)} vertices, {len(rig.faces)} triangles, {len(results)} expressions; unit {html.escape(rig.unit)}
@@ -138,8 +239,9 @@ section{{border-top:2px solid #ddd;margin-top:1em}} .st{{padding:0 6px;border-ra
 {_timing_text(timings)}</p>
 {missing}
 <table><tr><th>expression</th><th>status</th><th>alignment residual (mm)</th><th>landmark residual (mm)</th>
-<th>flow confidence</th><th>filled vertices</th><th>texture PSNR (dB)</th><th>max displacement (mm)</th><th>why</th></tr>
+<th>flow confidence</th><th>filled vertices (share)</th><th>texture PSNR (dB)</th><th>max displacement (mm)</th><th>why</th></tr>
 {''.join(rows)}</table>
+{_key()}
 {''.join(sections)}
 </body></html>
 """
