@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.scanrig-installed
 DEMO   := demo
 
-.PHONY: setup demo test bench bench-quick bench-population bench-population-quick bench-capture bench-play clean
+.PHONY: setup demo view test bench bench-quick bench-population bench-population-quick bench-capture bench-play clean
 
 setup: $(STAMP)
 
@@ -23,6 +23,12 @@ $(STAMP): pyproject.toml package.json package-lock.json
 demo: setup
 	$(VENV)/bin/scanrig synth $(DEMO)/scans --subject builtin --seed 0
 	$(VENV)/bin/scanrig build $(DEMO)/scans -o $(DEMO)/rig --jobs 2
+	@echo "next: make view   (or: .venv/bin/scanrig view $(DEMO)/rig; source .venv/bin/activate puts scanrig on the PATH)"
+
+# The demo rig in the web browser (after `make demo`).
+view: setup
+	@test -f $(DEMO)/rig/rig.json || { echo "error: no demo rig in $(DEMO)/rig: run make demo first" >&2; exit 1; }
+	$(VENV)/bin/scanrig view $(DEMO)/rig
 
 test: setup
 	$(PY) -m pytest -q
