@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from _ci import unavailable
+
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run", "--use-angle=swiftshader",
                  "--enable-unsafe-swiftshader", "--disable-dev-shm-usage"]
@@ -25,9 +27,7 @@ def chromium_path() -> str:
         if cand and Path(cand).is_file():
             return cand
     message = "Chromium not found (apt-get install chromium, or set SCANRIG_CHROMIUM)"
-    if os.environ.get("CI", "").lower() == "true":
-        pytest.fail(f"CI=true but {message}", pytrace=False)
-    pytest.skip(message)
+    unavailable(message)
 
 
 def launch(playwright):
@@ -39,9 +39,7 @@ def sync_playwright():
         from playwright.sync_api import sync_playwright as sp
     except ImportError:
         message = "Playwright for Python is not installed (pip install -e '.[test]')"
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(f"CI=true but {message}", pytrace=False)
-        pytest.skip(message)
+        unavailable(message)
     return sp()
 
 

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from _ci import unavailable
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("SCANRIG_SHARED_DIR", REPO.parent / "shared"))
 ICT_DIR = Path(os.environ.get("SCANRIG_ICT_DIR", SHARED / "data" / "ict-facekit"))
@@ -21,9 +23,7 @@ def _require(path: Path, what: str) -> Path:
     if path.exists():
         return path
     message = f"{what} not found at {path} (set SCANRIG_SHARED_DIR or place ../shared beside the checkout)"
-    if os.environ.get("CI", "").lower() == "true":
-        pytest.fail(f"CI=true but {message}", pytrace=False)
-    pytest.skip(message)
+    unavailable(message)
 
 
 @pytest.fixture(scope="session")
@@ -40,6 +40,4 @@ def require_module(name: str):
         return importlib.import_module(name)
     except ImportError:
         message = f"{name} is not installed (pip install -e '.[test]')"
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(f"CI=true but {message}", pytrace=False)
-        pytest.skip(message)
+        unavailable(message)

@@ -1,0 +1,19 @@
+"""What a test does when something it needs is missing: skip on a user's machine, fail under ``CI=true``.
+
+CI must never let a test skip silently (the brief): there, a missing browser, data folder,
+optional package or Blender fails the run loudly, with the same message a user sees as the skip reason.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import NoReturn
+
+import pytest
+
+
+def unavailable(message: str) -> NoReturn:
+    """Skip the calling test with ``message``; under ``CI=true``, fail it with the same message."""
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail(f"CI=true but {message}", pytrace=False)
+    pytest.skip(message)
