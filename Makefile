@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.scanrig-installed
 DEMO   := demo
 
-.PHONY: setup demo view test bench bench-quick bench-population bench-population-quick bench-capture bench-play clean
+.PHONY: setup blender demo view test bench bench-quick bench-population bench-population-quick bench-capture bench-play clean
 
 setup: $(STAMP)
 
@@ -19,6 +19,21 @@ $(STAMP): pyproject.toml package.json package-lock.json
 	$(PY) -m pip install --quiet -e ".[test]"
 	npm ci --no-audit --no-fund --loglevel=error
 	@touch $(STAMP)
+
+# Blender as a Python module (bpy 4.5 LTS) in its own venv: it pins numpy<2, so it cannot share .venv.
+# `scanrig export --format fbx` and the Blender round-trip tests run it as a subprocess
+# (override its interpreter with SCANRIG_BLENDER_PYTHON). The bpy wheel is ~370 MB.
+BLENDER_VENV  := .venv-blender
+BLENDER_STAMP := $(BLENDER_VENV)/.bpy-installed
+
+blender: $(BLENDER_STAMP)
+
+$(BLENDER_STAMP):
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (bpy 4.5 needs Python 3.11; set PYTHON=...)" >&2; exit 1; }
+	$(PYTHON) -m venv $(BLENDER_VENV)
+	$(BLENDER_VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(BLENDER_VENV)/bin/python -m pip install --quiet "bpy==4.5.*"
+	@touch $(BLENDER_STAMP)
 
 demo: setup
 	$(VENV)/bin/scanrig synth $(DEMO)/scans --subject builtin --seed 0

@@ -29,6 +29,15 @@ sampler: linear / mipmapped, clamp to edge):
   ``colour = T0 + sum_k w_k (T_{k+1} - T0)``.  (The expression textures are
   not bound to any material, which the Khronos validator reports as
   ``UNUSED_OBJECT`` *information*, not an error.)
+
+Masked or raw deltas (``masked``, :func:`.prepare.prepared_rig`): with
+``masked=True`` each morph target is ``Rig.evaluate({name: 1}) - neutral`` (the
+region masks baked in, what the viewer and recordings play) and its texture
+``T0 + M_k (T_k - T0)``; with ``masked=False`` the raw, unmasked ones (the
+build's ``rig.glb``, which the viewer masks itself).  ``mesh.extras.deltas``
+and ``asset.extras.deltas`` say which (``"masked"`` / ``"raw"``);
+``mesh.extras.names`` the name scheme (``"scan"`` / ``"arkit"``) and
+``mesh.extras.sourceNames`` the rig's own name of each target.
 """
 
 from __future__ import annotations
@@ -45,7 +54,7 @@ import numpy as np
 from .._version import __version__
 from ..core import png_bytes, write_bytes
 from ..rig import Rig
-from .prepare import check_rig, export_normals
+from .prepare import export_normals, prepared_rig
 
 # glTF constants
 _FLOAT = 5126
@@ -98,8 +107,17 @@ class _BinBuilder:
 
 
 
-def glb_bytes(rig: Rig) -> bytes:
-    """The GLB file of ``rig`` as bytes (see the module docstring for the layout)."""
+def glb_bytes(rig: Rig, *, masked: bool = False, names: str = "scan") -> bytes:
+    """The GLB file of ``rig`` as bytes (see the module docstring for the layout).
+
+    Parameters
+    ----------
+    rig : Rig
+    masked : bool
+        Bake the region masks into the targets and textures (module docstring).
+    names : {"scan", "arkit"}
+        Target names (:func:`.names.arkit_names`).
+    """
     from pygltflib import (
         GLTF2,
         Asset,
@@ -117,7 +135,7 @@ def glb_bytes(rig: Rig) -> bytes:
         TextureInfo,
     )  # heavy: pygltflib, only when writing glTF
 
-    check_rig(rig)
+    rig, info = prepared_rig(rig, masked=masked, names=names)
     scale = float(rig.mm_per_unit) / 1000.0
     neutral = np.asarray(rig.neutral, dtype=np.float64)
     faces = np.asarray(rig.faces, dtype=np.int64)
@@ -131,6 +149,7 @@ def glb_bytes(rig: Rig) -> bytes:
         "metresPerSourceUnit": scale,
         "note": f"positions are in metres (glTF); the rig's own unit is {rig.unit!r}: divide by "
                 f"{scale:g} to get it back",
+        "deltas": info["deltas"],
     }
     b = _BinBuilder(gltf)
     indices = b.accessor(faces.reshape(-1, 1).astype(np.uint32), kind="SCALAR", target=_ELEMENT_ARRAY_BUFFER,
@@ -167,7 +186,9 @@ def glb_bytes(rig: Rig) -> bytes:
                      material=0, mode=4, targets=targets or None)
     mesh = Mesh(name="face", primitives=[prim], weights=[0.0] * k or None)
     mesh.extras = {"targetNames": list(rig.names), "neutralTexture": 0,
-                   "targetTextures": list(range(1, k + 1))}
+                   "targetTextures": list(range(1, k + 1)), **info,
+                   "textureBlend": "colour = T[neutralTexture] + sum_k weights[k] * (T[targetTextures[k]] - "
+                                   "T[neutralTexture]), in stored (sRGB) values"}
     gltf.meshes.append(mesh)
     gltf.nodes.append(Node(name="face", mesh=0))
     gltf.scenes.append(Scene(nodes=[0]))
@@ -187,7 +208,8 @@ def _patch_empty_extras(data: bytes) -> bytes:
 
     json_len = struct.unpack_from("<I", data, 12)[0]
     doc = json.loads(data[20:20 + json_len])
-    doc["meshes"][0].setdefault("extras", {}).update({"targetNames": [], "targetTextures": [], "neutralTexture": 0})
+    doc["meshes"][0].setdefault("extras", {}).update({"targetNames": [], "targetTextures": [], "neutralTexture": 0,
+                                                      "sourceNames": []})
     text = json.dumps(doc, separators=(",", ":")).encode("utf-8")
     text += b" " * (-len(text) % 4)
     rest = data[20 + json_len:]
@@ -195,9 +217,10 @@ def _patch_empty_extras(data: bytes) -> bytes:
     return b"glTF" + struct.pack("<II", 2, total) + struct.pack("<I", len(text)) + b"JSON" + text + rest
 
 
-def write_glb(path: str | Path, rig: Rig) -> None:
-    """Write ``rig`` as a glTF 2.0 binary (layout and units: module docstring), atomically."""
-    write_bytes(path, glb_bytes(rig))
+def write_glb(path: str | Path, rig: Rig, *, masked: bool = False, names: str = "scan") -> None:
+    """Write ``rig`` as a glTF 2.0 binary (layout, units, ``masked`` and ``names``: :func:`glb_bytes`),
+    atomically."""
+    write_bytes(path, glb_bytes(rig, masked=masked, names=names))
 
 
 _SETUP_HINT = "run `make setup` (it runs `npm ci` in the scanrig checkout)"

@@ -1,4 +1,5 @@
-"""What every exporter does to a rig before writing it: check its arrays, and give unit normals."""
+"""What every exporter does to a rig before writing it: check its arrays, bake the masks in (or
+not), name the targets, and give unit normals."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import numpy as np
 
 from ..core import vertex_normals
 from ..rig import Rig
+from .names import name_table
 
 
 def check_rig(rig: Rig) -> None:
@@ -37,3 +39,40 @@ def export_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     n[~(np.einsum("ij,ij->i", n, n) > 0.25)] = (0.0, 0.0, 1.0)
     n = n.astype(np.float32)
     return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def prepared_rig(rig: Rig, *, masked: bool, names: str = "scan") -> tuple[Rig, dict]:
+    """The rig an exporter writes, and what to record about it in the file's metadata.
+
+    Parameters
+    ----------
+    rig : Rig
+    masked : bool
+        True: every target's delta is ``Rig.evaluate({name: 1}) - neutral`` (the
+        region masks applied, what the viewer, :meth:`Rig.evaluate` and
+        recordings play) and each expression texture is ``T0 + M_k (T_k - T0)``
+        (:meth:`Rig.baked`).  False: the raw, unmasked deltas and textures.  A
+        rig without masks is the same either way.
+    names : {"scan", "arkit"}
+        Target names: the rig's own, or Apple ARKit's (:func:`.names.arkit_names`).
+
+    Returns
+    -------
+    rig : Rig
+        Masks baked in (or not), expressions renamed; ``masks`` is None.
+    info : dict
+        ``{"deltas": "masked" | "raw", "names": names, "sourceNames": [...]}``
+        (``sourceNames``: the rig's own name of each target, same order).
+        ``"masked"``: every target equals ``Rig.evaluate({name: 1})`` with the
+        masks on, which a rig without masks (or one already :meth:`Rig.baked`)
+        also is; ``"raw"``: the unmasked deltas of a rig that has masks.
+    """
+    check_rig(rig)
+    table = name_table(rig.names, names)
+    out = rig.baked(masks=masked)
+    out.masks = None
+    out.names = list(table.exported)
+    # "masked" means "equal to Rig.evaluate with masks on": also true of a rig without masks (or baked already).
+    info = {"deltas": "raw" if (not masked and rig.masks is not None) else "masked", "names": names,
+            "sourceNames": list(table.source)}
+    return out, info
