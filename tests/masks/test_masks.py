@@ -7,6 +7,7 @@ import pytest
 
 from _synthrig import make_grid_rig, template_landmarks
 from scanrig import masks
+from scanrig.extract import clean_shapes, flipped_faces
 from scanrig.rig import Rig
 
 
@@ -162,3 +163,32 @@ def test_auto_split_names_shapes_and_textures():
     assert origin["mouthSmile_R"] == "mouthSmile"
     np.testing.assert_allclose(texs[0] + texs[1] - t0, tex[0], atol=1e-5)
     assert texs[0][16, 30].mean() > 0.85 and texs[0][16, 1].mean() < 0.55  # u right = +x = subject's left
+
+
+def test_noise_gives_every_region_until_the_deltas_are_cleaned(tmp_path):
+    """Scan noise over the whole face holds more displacement energy than a blink: the raw
+    noisy shapes get every region; the cleaned ones (extract.clean_shapes) only their own."""
+    rig = make_grid_rig(tmp_path / "rig", n=41, size=64, mask_size=64)
+    region = masks.make_region_masks(_uv(template_landmarks()), size=64)
+    rng = np.random.default_rng(5)
+    noisy = rig.shapes.astype(np.float64) + rng.normal(0.0, 0.25, rig.shapes.shape)
+    names = rig.names
+    raw = masks.assign_masks(rig.neutral, noisy, rig.uv, region, names=names).region_lists(names)
+    assert {"eye_L", "upper", "lower"} <= set(raw["eyeBlink_L"])  # the noise of the forehead and the cheeks
+    cleaned = clean_shapes(rig.neutral, rig.faces, noisy).vertices
+    lists = masks.assign_masks(rig.neutral, cleaned, rig.uv, region, names=names).region_lists(names)
+    assert lists["eyeBlink_L"] == ["eye_L"]
+    assert lists["mouthSmile"] == ["lower"] and lists["jawOpen"] == ["lower"]
+
+
+def test_localize_shapes_zero_outside_the_mask_exact_inside_and_unfolded(tmp_path):
+    rig = make_grid_rig(tmp_path / "rig", n=41, size=64, mask_size=64)
+    k = rig.names.index("leaky")  # moves the eye and the mouth, masked to the eye
+    m = rig.masks.vertex[k]
+    out = masks.localize_shapes(rig.neutral, rig.faces, rig.shapes, rig.masks)
+    delta = out[k] - rig.neutral
+    assert np.abs(rig.shapes[k] - rig.neutral)[m == 0].max() > 1.0  # the mouth moved before
+    assert np.all(delta[m == 0] == 0.0)
+    np.testing.assert_array_equal(out[k][m == 1], rig.shapes[k][m == 1])
+    np.testing.assert_allclose(delta, m[:, None] * (rig.shapes[k] - rig.neutral), atol=1e-5)
+    assert not any(flipped_faces(rig.neutral, rig.faces, s).any() for s in out)

@@ -12,6 +12,7 @@ from .maskset import (
     assign_masks,
     load_masks,
     load_overrides,
+    localize_shapes,
     sample_image,
     vertex_masks,
     write_masks,
@@ -32,7 +33,7 @@ from .symmetry import (
 
 __all__ = [
     "ARKIT_BILATERAL", "ARKIT_CENTRAL", "FaceFrame2D", "MIDLINE_LANDMARKS", "MIN_SHARE", "MaskSet", "Midline",
-    "REGIONS", "assign_masks", "auto_split", "load_masks", "load_overrides", "make_region_masks", "region_values",
+    "REGIONS", "assign_masks", "auto_split", "load_masks", "load_overrides", "localize_shapes", "make_region_masks", "region_values",
     "sample_image", "should_split", "side_weight_image", "split_left_right", "split_names", "split_texture",
     "symmetry", "vertex_masks", "write_masks",
 ]

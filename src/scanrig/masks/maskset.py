@@ -51,11 +51,12 @@ import cv2
 import numpy as np
 
 from ..core import InputError, sample_texture, write_bytes
+from ..extract import repair_folds
 from ..scans import uv_to_pixels
 
 __all__ = [
-    "MIN_SHARE", "MaskSet", "assign_masks", "load_masks", "load_overrides", "sample_image", "vertex_masks",
-    "write_masks",
+    "MIN_SHARE", "MaskSet", "assign_masks", "load_masks", "load_overrides", "localize_shapes", "sample_image",
+    "vertex_masks", "write_masks",
 ]
 
 #: Share of an expression's displacement energy a region needs to be part of its mask.
@@ -217,6 +218,45 @@ def assign_masks(neutral: np.ndarray, shapes: np.ndarray, uv: np.ndarray, region
                    vertex=vert, shares=shares.astype(np.float32), overridden=overridden)
 
 
+def localize_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, masks: MaskSet, *,
+                    source_index: np.ndarray | None = None) -> np.ndarray:
+    """The shapes with each delta multiplied by its expression's mask, and then free of folds.
+
+    ``shape_k = b0 + m_k (b_k - b0)``: the motion an expression has outside
+    its regions (noise that passed the noise floor, a mis-matched patch) is
+    removed from the target itself, so a client that plays the targets
+    without the masks (any glTF or USD player) sees the same localised motion
+    as the viewer.  The masks fall off smoothly (:func:`make_region_masks`),
+    so the localised delta has no step; the corners of any triangle the
+    falloff folds are relaxed by :func:`scanrig.extract.repair_folds`.
+    Evaluating a localised rig with its masks multiplies the falloff once
+    more (``m_k^2``): the same zeros and ones, a slightly steeper band.
+
+    Parameters
+    ----------
+    neutral : (V, 3) float
+    faces : (F, 3) int
+    shapes : (K, V, 3) float
+        Each expression's vertices, same frame and unit as ``neutral``.
+    masks : MaskSet
+        Their masks (``masks.vertex`` is (K, V)).
+    source_index : (V,) int, optional
+        Copies of one vertex (UV seams), welded in the fold repair.
+
+    Returns
+    -------
+    (K, V, 3) float64
+    """
+    neutral = np.asarray(neutral, dtype=np.float64)
+    shapes = np.asarray(shapes, dtype=np.float64).reshape(-1, *neutral.shape)
+    weight = np.asarray(masks.vertex, dtype=np.float64).reshape(len(shapes), len(neutral))
+    w = weight[:, :, None]
+    out = np.where(w == 1.0, shapes, neutral[None] + w * (shapes - neutral[None]))  # exact inside the mask
+    for k in range(len(out)):
+        out[k] = repair_folds(neutral, faces, out[k], source_index=source_index)[0]
+    return out
+
+
 # --------------------------------------------------------------------------------------
 # RIG_DIR files
 # --------------------------------------------------------------------------------------
@@ -269,12 +309,29 @@ def load_masks(rig_dir: str | Path, manifest: dict, names: list[str], uv: np.nda
         return None
     rig_dir = Path(rig_dir)
     where = rig_dir / "rig.json"
+    if not isinstance(entry, dict):
+        raise InputError(where, f"'masks' must be an object, not {type(entry).__name__} (rebuild the rig)")
     try:
-        regions = list(entry["regions"])
-        files = dict(entry["files"])
-        lists = dict(entry["assignment"])
-    except (KeyError, TypeError) as exc:
+        regions, files, lists = entry["regions"], entry["files"], entry["assignment"]
+    except KeyError as exc:
         raise InputError(where, f"'masks' entry is malformed (missing {exc})") from None
+    shares_entry = entry.get("shares") or {}
+    overrides = entry.get("overrides") or []
+
+    def str_list(value) -> bool:
+        return isinstance(value, list) and all(isinstance(x, str) for x in value)
+
+    malformed = ("regions must be a list of names" if not str_list(regions) else
+                 "files must map region names to files" if not isinstance(files, dict) else
+                 "assignment must map expression names to lists of regions"
+                 if not (isinstance(lists, dict) and all(str_list(v) for v in lists.values())) else
+                 "overrides must be a list of expression names" if not str_list(overrides) else
+                 "shares must map expression names to {region: number}"
+                 if not (isinstance(shares_entry, dict) and all(
+                     isinstance(v, dict) and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                 for x in v.values()) for v in shares_entry.values())) else None)
+    if malformed:
+        raise InputError(where, f"'masks' entry is malformed: {malformed} (rebuild the rig)")
     images = []
     for r in regions:
         rel = files.get(r)
@@ -297,10 +354,19 @@ def load_masks(rig_dir: str | Path, manifest: dict, names: list[str], uv: np.nda
                 raise InputError(where, f"masks: expression {n!r} uses unknown region {r!r}")
             assignment[k, regions.index(r)] = 1.0
     stack = np.stack(images) if images else np.zeros((0, 1, 1), np.float32)
-    shares_entry = entry.get("shares") or {}
-    shares = np.array([[float(shares_entry.get(n, {}).get(r, 0.0)) for r in regions] for n in names],
-                      np.float32).reshape(len(names), len(regions))
-    overrides = set(entry.get("overrides") or [])
+
+    def share(n: str, r: str) -> float:
+        try:
+            return float(shares_entry.get(n, {}).get(r, 0.0))
+        except OverflowError:  # an integer too large for a float: refused below
+            return np.inf
+
+    with np.errstate(over="ignore"):  # a share beyond float32 becomes inf, refused below
+        shares = np.array([[share(n, r) for r in regions] for n in names], np.float32).reshape(len(names),
+                                                                                                len(regions))
+    if not np.isfinite(shares).all():
+        raise InputError(where, "'masks' entry is malformed: shares must be finite numbers (rebuild the rig)")
+    overrides = set(overrides)
     return MaskSet(regions=regions, images=stack, assignment=assignment,
                    vertex=vertex_masks(assignment, stack, uv) if len(regions) else
                    np.ones((len(names), len(uv)), np.float32),
@@ -312,9 +378,12 @@ def load_overrides(path: str | Path) -> dict[str, list[str]]:
 
     path = Path(path)
     try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:  # JSONDecodeError: also bad UTF-8 BOMs
         raise InputError(path, f"not a readable JSON mask override file ({exc})") from None
-    if not isinstance(data, dict) or not all(isinstance(v, (list, str)) for v in data.values()):
-        raise InputError(path, 'must map expression names to lists of regions, e.g. {"eyeBlink_L": ["eye_L"]}')
-    return {k: (v if isinstance(v, str) else [str(x) for x in v]) for k, v in data.items()}
+    ok = isinstance(data, dict) and all(
+        v == "all" or (isinstance(v, list) and all(isinstance(x, str) for x in v)) for v in data.values())
+    if not ok:
+        raise InputError(path, 'must map expression names to lists of region names or "all", '
+                         'e.g. {"eyeBlink_L": ["eye_L"], "jawOpen": "all"}')
+    return dict(data)

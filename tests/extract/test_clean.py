@@ -1,0 +1,153 @@
+"""Clean deltas (extract.py): the noise floor, fold detection and repair, on known inputs.
+
+The mesh is a domed grid (2 mm spacing, head-frame mm), the expressions are
+Gaussian bumps of known extent, the noise is seeded, so "where the skin does
+not move" and "where it does" are known exactly.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scanrig.extract import clean_shapes, flipped_faces, noise_weights, repair_folds
+
+SPACING = 2.0  # mm between grid vertices
+SIGMA = 0.1  # mm, per-axis scan noise of the known inputs
+
+
+def grid(n: int = 61):
+    """(V, 3) domed grid in mm (spacing ``SPACING``, centred on 0) and its (F, 3) triangles."""
+    xs = (np.arange(n) - (n - 1) / 2) * SPACING
+    gx, gy = np.meshgrid(xs, xs[::-1])
+    z = 40.0 * np.sqrt(np.clip(1 - (gx / 150) ** 2 - (gy / 150) ** 2, 0, None))
+    ids = np.arange(n * n).reshape(n, n)
+    a, b, c, d = ids[:-1, :-1], ids[:-1, 1:], ids[1:, :-1], ids[1:, 1:]
+    faces = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)])
+    return np.stack([gx.ravel(), gy.ravel(), z.ravel()], 1), faces
+
+
+def bump(v, centre, *, radius=8.0, amount=(0.0, -4.0, -1.5)):
+    """A smooth local motion: ``amount`` (mm) times a Gaussian of ``radius`` mm around ``centre`` (x, y)."""
+    g = np.exp(-((v[:, 0] - centre[0]) ** 2 + (v[:, 1] - centre[1]) ** 2) / (2 * radius**2))
+    return g[:, None] * np.asarray(amount)[None]
+
+
+def noise(v, rng):
+    """Scan noise as measured on real rigs: mostly a smooth drift, a little speckle (mm)."""
+    drift = 0.15 * np.stack([np.sin(v[:, 0] / 17 + rng.uniform(0, 6)) * np.cos(v[:, 1] / 23),
+                             np.cos(v[:, 0] / 19) * np.sin(v[:, 1] / 13 + rng.uniform(0, 6)),
+                             np.sin((v[:, 0] + v[:, 1]) / 29 + rng.uniform(0, 6))], 1)
+    return drift + rng.normal(0.0, SIGMA, v.shape)
+
+
+@pytest.fixture(scope="module")
+def noisy_set():
+    v, f = grid()
+    rng = np.random.default_rng(7)
+    centres = [(-30, 25), (30, 25), (0, -30), (-25, -20), (25, -5)]
+    true = np.stack([bump(v, c) for c in centres])
+    shapes = v[None] + true + np.stack([noise(v, rng) for _ in centres])
+    return v, f, true, shapes
+
+
+def test_noise_floor_zero_where_still_exact_where_moving(noisy_set):
+    v, f, true, shapes = noisy_set
+    res = clean_shapes(v, f, shapes)
+    motion = np.linalg.norm(true, axis=2)
+    delta = res.vertices - v[None]
+    still = motion < 1e-3  # the skin does not move: farther than ~30 mm from the bump centre
+    moving = motion > 2.0
+    assert still.sum() > 0.5 * still.size and moving.sum() > 200
+    # exactly zero where the skin is still (before: every vertex moves by the noise)
+    assert np.mean(np.linalg.norm(shapes - v[None], axis=2)[still] > 0.1) > 0.5
+    assert np.all(delta[still] == 0.0)
+    # exactly the input where it moves, so within the noise of the truth
+    np.testing.assert_array_equal(res.vertices[moving], shapes[moving])
+    assert np.abs(delta[moving] - true[moving]).max() < 0.15 + 5 * SIGMA
+    # the noise level found is the inputs' (|noise| ~ 0.1-0.3 mm), far below the motion
+    assert 0.05 < np.median(res.noise) < 0.5
+    # smooth falloff: no step between neighbouring vertices
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    assert np.abs(res.weight[:, edges[:, 0]] - res.weight[:, edges[:, 1]]).max() < 0.4  # over >= 5 mm
+    assert res.flips_after.tolist() == [0] * len(shapes)
+
+
+def test_noise_weights_do_not_read_common_motion_as_noise():
+    """A vertex that moves in most expressions (a mouth corner) keeps its motion: the noise
+    level is capped at twice its median over the mesh."""
+    v, f = grid(41)
+    rng = np.random.default_rng(3)
+    shapes = np.stack([v + bump(v, (0, 0), amount=(0, 2.0 + k, 0)) + rng.normal(0, SIGMA, v.shape)
+                       for k in range(4)])
+    weight, sigma = noise_weights(v, f, shapes)
+    centre = np.argmin(np.linalg.norm(v[:, :2], axis=1))
+    assert np.all(weight[:, centre] == 1.0)
+    assert sigma[centre] <= 2.0 * np.median(sigma) + 1e-12
+
+
+def test_flipped_faces_against_the_neutral():
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
+    f = np.array([[0, 1, 2], [1, 3, 2]])
+    assert not flipped_faces(v, f, v).any()
+    moved = v.copy()
+    moved[2] = [0.0, -1.0, 0.0]  # the apex of the first triangle crosses its base
+    np.testing.assert_array_equal(flipped_faces(v, f, moved), [True, False])
+    flat = v.copy()
+    flat[2] = [0.5, 0.0, 0.0]  # degenerate: not folded
+    assert not flipped_faces(v, f, flat)[0]
+
+
+def test_repair_folds_unfolds_planted_folds_locally():
+    v, f = grid()
+    smooth = v + bump(v, (0, 0), radius=15.0, amount=(1.0, -6.0, -2.0))
+    assert not flipped_faces(v, f, smooth).any()
+    folded = smooth.copy()
+    planted = [int(np.argmin(np.linalg.norm(v[:, :2] - p, axis=1))) for p in [(-30, 20), (10, 0), (24, -30)]]
+    for i in planted:
+        folded[i, 0] += 1.6 * SPACING  # across its right-hand neighbour
+        folded[i, 1] -= 0.8 * SPACING
+    assert flipped_faces(v, f, folded).sum() >= 6
+    out, repaired = repair_folds(v, f, folded)
+    assert flipped_faces(v, f, out).sum() == 0
+    # only the neighbourhood of the folds changed, by no more than the planted offsets
+    dist = np.min(np.linalg.norm(v[:, None, :2] - v[planted][None, :, :2], axis=2), axis=1)
+    changed = np.any(out != folded, axis=1)
+    assert changed.any() and np.all(dist[changed] < 6 * SPACING)
+    np.testing.assert_array_equal(changed & ~repaired, np.zeros(len(v), bool))
+    assert np.linalg.norm(out - folded, axis=1).max() < 2.0 * SPACING
+    # the repaired vertices are close to the smooth field the folds were planted into
+    assert np.linalg.norm(out[planted] - smooth[planted], axis=1).max() < 1.2 * SPACING
+
+
+def test_repair_folds_leaves_a_fold_free_shape_alone():
+    v, f = grid(21)
+    shape = v + bump(v, (3, -2), radius=6.0)
+    out, repaired = repair_folds(v, f, shape)
+    np.testing.assert_array_equal(out, shape)
+    assert not repaired.any()
+
+
+def test_repair_folds_moves_copies_of_a_vertex_together():
+    """UV-seam copies (``source_index``) are one vertex: the repair gives them one delta."""
+    v, f = grid(21)
+    n = len(v)
+    seam = int(np.argmin(np.linalg.norm(v[:, :2], axis=1)))
+    # a copy of the centre vertex takes over the triangles on its right (x > 0)
+    v2 = np.concatenate([v, v[seam][None]])
+    f2 = f.copy()
+    right = np.any(f == seam, axis=1) & (v[f].mean(axis=1)[:, 0] > v[seam, 0])
+    f2[right] = np.where(f[right] == seam, n, f[right])
+    source = np.concatenate([np.arange(n), [seam]])
+    shape = v2 + bump(v2, (0, 0), radius=6.0)
+    shape[[seam, n], 0] += 1.6 * SPACING
+    assert flipped_faces(v2, f2, shape).any()
+    out, _ = repair_folds(v2, f2, shape, source_index=source)
+    assert not flipped_faces(v2, f2, out).any()
+    np.testing.assert_array_equal(out[seam] - v2[seam], out[n] - v2[n])
+
+
+def test_clean_shapes_of_no_expressions():
+    v, f = grid(5)
+    res = clean_shapes(v, f, np.zeros((0, len(v), 3)))
+    assert res.vertices.shape == (0, len(v), 3) and res.weight.shape == (0, len(v))
