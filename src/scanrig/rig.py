@@ -115,10 +115,16 @@ class Rig:
         if not manifest_path.is_file():
             raise InputError(manifest_path, "not found: not a scanrig rig folder (build one with `scanrig build`)")
         try:
-            meta = json.loads(manifest_path.read_text())
-            names = [str(n) for n in meta["expressions"]]
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise InputError(manifest_path, f"unreadable rig manifest ({exc})") from None
+            meta = json.loads(manifest_path.read_text(encoding="utf-8"))
+            names = meta["expressions"]
+            if not (isinstance(names, list) and all(isinstance(n, str) for n in names)):
+                raise TypeError("'expressions' must be a list of names")
+            mm_per_unit = meta.get("mm_per_unit", 1.0)
+            if isinstance(mm_per_unit, bool) or not (isinstance(mm_per_unit, (int, float))
+                                                     and 0 < mm_per_unit < 1e300):
+                raise ValueError("'mm_per_unit' must be a positive number")
+        except (OSError, ValueError, KeyError, TypeError) as exc:  # ValueError: bad UTF-8 or JSON too
+            raise InputError(manifest_path, f"unreadable rig manifest ({str(exc)[:200]})") from None
         if len(set(names)) != len(names):
             raise InputError(manifest_path, "expression names are not unique")
         for n in names:
@@ -158,14 +164,17 @@ class Rig:
         landmark_vertices = None
         if lmv is not None:
             try:
-                landmark_vertices = np.array([-1 if i is None else int(i) for i in lmv], np.int64)
-            except (TypeError, ValueError):
+                if not isinstance(lmv, list) or not all(i is None or type(i) is int for i in lmv):
+                    raise TypeError
+                landmark_vertices = np.array([-1 if i is None else i for i in lmv], np.int64)
+            except (TypeError, ValueError, OverflowError):
                 raise InputError(manifest_path, "'landmark_vertices' must be 68 vertex indices (or null)") from None
-            if landmark_vertices.shape != (68,) or landmark_vertices.max() >= len(verts):
+            if (landmark_vertices.shape != (68,) or landmark_vertices.max() >= len(verts)
+                    or landmark_vertices.min() < -1):
                 raise InputError(manifest_path, f"'landmark_vertices' must be 68 indices below {len(verts)}")
         rig = cls(names=names, neutral=verts.astype(np.float32), shapes=shapes, faces=faces.astype(np.int32),
                   uv=uv.astype(np.float32), neutral_texture=t0, textures=texs,
-                  unit=str(meta.get("unit", "unit")), mm_per_unit=float(meta.get("mm_per_unit", 1.0)),
+                  unit=str(meta.get("unit", "unit")), mm_per_unit=float(mm_per_unit),
                   metadata=meta, landmark_vertices=landmark_vertices)
         rig.masks = load_masks(rig_dir, meta, names, rig.uv)
         return rig
@@ -342,6 +351,11 @@ class Rig:
 
 
 _SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]*")
+#: The expression and scan names a rig accepts (``fullmatch``): ASCII letters, digits and ``_``,
+#: then also ``.`` and ``-``; the build checks scan names against it before any work.
+SAFE_NAME_PATTERN = _SAFE_NAME
+
+
 def _read_obj_vertices(path: Path, n_expected: int) -> np.ndarray:
     """The ``v`` lines of an OBJ as (N, 3) float32 (fast path for the rig's shapes)."""
 
@@ -351,9 +365,12 @@ def _read_obj_vertices(path: Path, n_expected: int) -> np.ndarray:
         text = path.read_text()
         rows = [line[2:] for line in text.splitlines() if line.startswith("v ")]
         vals = np.array(" ".join(rows).split(), dtype=np.float64)
-        verts = vals.reshape(len(rows), -1)[:, :3]
-    except (OSError, ValueError) as exc:
-        raise InputError(path, f"cannot read its vertices ({exc})") from None
+    except (OSError, ValueError) as exc:  # ValueError: not UTF-8, or a field that is not a number
+        raise InputError(path, f"cannot read its vertices ({str(exc)[:200]})") from None
+    if rows and (vals.size % len(rows) or vals.size // len(rows) < 3):
+        raise InputError(path, f"damaged or truncated: its {len(rows)} 'v' lines hold {vals.size} numbers, "
+                         "not 3 (x y z) each")
+    verts = vals.reshape(len(rows), -1)[:, :3] if rows else np.zeros((0, 3))
     if len(verts) != n_expected:
         raise InputError(path, f"has {len(verts)} vertices, the neutral {n_expected}: every shape must share "
                          "the neutral's vertex count and order")

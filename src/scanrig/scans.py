@@ -16,6 +16,7 @@ integers, see :mod:`scanrig.core.raster`).
 from __future__ import annotations
 
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -90,36 +91,72 @@ def find_scans(scans_dir: str | Path) -> dict[str, Path]:
 def load_scan(path: str | Path, *, name: str | None = None) -> Scan:
     """Read and validate one scan file (OBJ+MTL+image, PLY, glTF/GLB).
 
+    A truncated or damaged OBJ is reported as such, with the line at fault,
+    rather than as whatever trimesh makes of it: its last record is always
+    checked, and every ``v``, ``vt`` and ``f`` record when trimesh fails or
+    its mesh does not add up (:func:`_check_obj_records`; the good path pays
+    nothing for it).  trimesh's own warnings on malformed files are kept
+    inside this function: what they mean is checked on the mesh it returns.
+
     Raises
     ------
     InputError
-        No geometry, non-finite coordinates, a referenced texture file that is
-        missing or unreadable, or neither texture nor vertex colours.
+        Naming the file: unreadable or damaged (a record with too few
+        numbers, a file ending mid-record, faces naming vertices that do not
+        exist), no geometry, non-finite coordinates, a referenced texture file
+        that is missing or unreadable, or neither texture nor vertex colours.
     """
     import trimesh  # heavy: trimesh (and its optional deps) on first use
 
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "scan file not found")
-    obj_has_texture = _check_obj_textures(path) if path.suffix.lower() == ".obj" else True
+    obj_text = _read_text(path) if path.suffix.lower() == ".obj" else None
+    obj_has_texture = True
+    if obj_text is not None:
+        _check_obj_records(path, obj_text, last_only=True)
+        obj_has_texture = _check_obj_textures(path, obj_text)
+
+    def damaged(problem: str) -> InputError:
+        """The error for a mesh that does not add up: the OBJ line at fault if there is one."""
+        if obj_text is not None:
+            _check_obj_records(path, obj_text)
+            if obj_text and not obj_text.endswith(("\n", "\r")):  # cut off at a record boundary
+                lineno = obj_text.count("\n") + 1
+                return InputError(path, f"truncated: the file ends in the middle of line {lineno} (no final line "
+                                  f"break): copy or export the scan again ({problem.removeprefix('damaged: ')})")
+        return InputError(path, problem)
     try:
-        loaded = trimesh.load(path, process=False, maintain_order=True)
+        with warnings.catch_warnings():
+            # numpy and trimesh warn ("All-NaN slice", overflow...) on damaged files; the checks below
+            # turn what matters into an InputError, so the warnings themselves never reach the user.
+            warnings.simplefilter("ignore")
+            loaded = trimesh.load(path, process=False, maintain_order=True)
+            if isinstance(loaded, trimesh.Scene):
+                meshes = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)] if loaded.geometry else []
+                if len(meshes) > 1:
+                    meshes = [trimesh.util.concatenate(meshes)]
+                loaded = meshes[0] if meshes else None
     except Exception as exc:  # trimesh raises many types on malformed files
-        raise InputError(path, f"cannot be read as a mesh ({type(exc).__name__}: {exc})") from exc
-    if isinstance(loaded, trimesh.Scene):
-        meshes = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)] if loaded.geometry else []
-        if not meshes:
-            raise InputError(path, "holds no triangle geometry")
-        mesh = meshes[0] if len(meshes) == 1 else trimesh.util.concatenate(meshes)
-    elif isinstance(loaded, trimesh.Trimesh):
-        mesh = loaded
-    else:
-        raise InputError(path, "holds no triangle geometry (a point cloud is not a scan)")
+        raise damaged(f"cannot be read as a mesh, the file is damaged or not a {path.suffix[1:].upper()} "
+                      f"({type(exc).__name__}: {str(exc)[:200]})") from exc
+    if loaded is None:
+        raise damaged("holds no triangle geometry")
+    if not isinstance(loaded, trimesh.Trimesh):
+        raise damaged("holds no triangle geometry (a point cloud is not a scan)")
+    mesh = loaded
 
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     faces = np.asarray(mesh.faces, dtype=np.int64)
-    if len(vertices) < 3 or len(faces) == 0:
-        raise InputError(path, "holds no triangle geometry")
+    if vertices.ndim != 2 or vertices.shape[1:] != (3,) or len(vertices) < 3 or faces.ndim != 2 or len(faces) == 0:
+        raise damaged("holds no triangle geometry")
+    if faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= len(vertices):
+        raise damaged(f"damaged: has faces referring to vertices that do not exist (it has {len(vertices)} "
+                      "vertices)")
+    if obj_text is not None:
+        n_records = obj_text.count("\nf ") + obj_text.startswith("f ")
+        if len(faces) < n_records:  # trimesh skipped faces it could not read
+            raise damaged(f"damaged: only {len(faces)} of the {n_records} faces it lists could be read")
     if not np.isfinite(vertices).all():
         bad = int((~np.isfinite(vertices).all(axis=1)).sum())
         raise InputError(path, f"{bad} vertices have NaN or infinite coordinates")
@@ -129,22 +166,80 @@ def load_scan(path: str | Path, *, name: str | None = None) -> Scan:
     # trimesh invents a 2x2 placeholder image for an OBJ without map_Kd: not a texture.
     if isinstance(visual, trimesh.visual.texture.TextureVisuals) and obj_has_texture:
         image = getattr(visual.material, "baseColorTexture", None) or getattr(visual.material, "image", None)
-        if visual.uv is not None and len(visual.uv) == len(vertices) and image is not None:
-            uv = np.asarray(visual.uv, dtype=np.float32)
-            texture = np.asarray(image.convert("RGB"), dtype=np.float32) / 255.0
-            if not np.isfinite(uv).all():
+        if image is not None:
+            uv_raw = None if visual.uv is None else np.asarray(visual.uv, dtype=np.float32)
+            if uv_raw is None or uv_raw.shape != (len(vertices), 2):
+                got = "none" if uv_raw is None else f"{len(uv_raw)}"
+                raise damaged(f"damaged: it has a texture but its texture coordinates do not match its "
+                              f"vertices ({got} UVs for {len(vertices)} vertices)")
+            if not np.isfinite(uv_raw).all():
                 raise InputError(path, "texture coordinates contain NaN or infinite values")
+            try:
+                texture = np.asarray(image.convert("RGB"), dtype=np.float32) / 255.0
+            except Exception as exc:  # PIL decodes embedded images lazily: a damaged one fails here
+                raise InputError(path, f"its texture image cannot be decoded ({type(exc).__name__}: {exc})") \
+                    from None
+            uv = uv_raw
     elif isinstance(visual, trimesh.visual.color.ColorVisuals) and visual.kind == "vertex":
-        colors = np.asarray(visual.vertex_colors[:, :3], dtype=np.float32) / 255.0
+        colors = np.asarray(visual.vertex_colors, dtype=np.float32)
+        if colors.shape[:1] != (len(vertices),) or colors.ndim != 2 or colors.shape[1] < 3:
+            raise damaged(f"damaged: its vertex colours do not match its vertices ({len(colors)} colours "
+                          f"for {len(vertices)} vertices)")
+        colors = colors[:, :3] / 255.0
     if texture is None and colors is None:
-        raise InputError(path, "has no texture and no vertex colours: scanrig needs the scan's colour "
-                         "(an OBJ with an MTL naming a texture image, a PLY with vertex colours, "
-                         "or a textured glTF)")
+        raise damaged("has no texture and no vertex colours: scanrig needs the scan's colour "
+                      "(an OBJ with an MTL naming a texture image, a PLY with vertex colours, "
+                      "or a textured glTF)")
     return Scan(name=name or path.stem, path=path, vertices=vertices, faces=faces,
                 uv=uv, texture=texture, vertex_colors=colors)
 
 
-def _check_obj_textures(path: Path) -> bool:
+# One OBJ record each: v x y z [w | r g b], vt u [v [w]], f with 3+ corners v, v/vt, v//vn or v/vt/vn.
+_NUM = r"[-+]?(?:\d+\.?\d*(?:[eE][-+]?\d+)?|\.\d+(?:[eE][-+]?\d+)?|(?i:nan|inf(?:inity)?))"
+_CORNER = r"-?\d+(?:/-?\d+(?:/-?\d+)?|//-?\d+)?"
+_BAD_OBJ_RECORD = re.compile(
+    rf"^(?:v(?![ \t]+{_NUM}(?:[ \t]+{_NUM}){{2,6}}[ \t\r]*(?:#.*)?$)"
+    rf"|vt(?![ \t]+{_NUM}(?:[ \t]+{_NUM}){{0,2}}[ \t\r]*(?:#.*)?$)"
+    rf"|f(?![ \t]+{_CORNER}(?:[ \t]+{_CORNER}){{2,}}[ \t]*(?:#.*)?$))[ \t].*$|^(?:v|vt|f)\r?$",
+    flags=re.M)
+_NEEDS = {"v": "a vertex needs 3 numbers", "vt": "a texture coordinate needs 1 to 3 numbers",
+          "f": "a face needs at least 3 vertex indices"}
+
+
+def _read_text(path: Path) -> str:
+    try:
+        return path.read_text(errors="replace")
+    except OSError as exc:
+        raise InputError(path, f"cannot be read ({exc.strerror or exc})") from None
+
+
+def _check_obj_records(path: Path, text: str, *, last_only: bool = False) -> None:
+    """Raise InputError if an OBJ's ``v``, ``vt`` or ``f`` record is malformed.
+
+    A record with too few or non-numeric fields is a damaged file; when it is
+    the last line and the file does not end with a newline, the file was cut
+    short (truncated).  The whole-file check is one regex search (about 1.5 s
+    for a 300k-vertex scan, so it runs only when something is already wrong);
+    ``last_only`` checks just the last line (a truncated copy), for free.
+    """
+    start = 0
+    if last_only:
+        body = text.rstrip()
+        start = body.rfind("\n") + 1
+    m = _BAD_OBJ_RECORD.search(text, start)
+    if m is None:
+        return
+    line = m.group(0)
+    lineno = text.count("\n", 0, m.start()) + 1
+    tag = line.split(None, 1)[0]
+    if m.end() >= len(text.rstrip("\r")) and not text.endswith("\n"):
+        raise InputError(path, f"truncated: the file ends in the middle of line {lineno} ({line.strip()[:60]!r}; "
+                         f"{_NEEDS[tag]}): copy or export the scan again")
+    raise InputError(path, f"damaged: line {lineno} ({line.strip()[:60]!r}) is not a valid {tag!r} record "
+                     f"({_NEEDS[tag]})")
+
+
+def _check_obj_textures(path: Path, text: str) -> bool:
     """Fail clearly when an OBJ's MTL or texture image is missing or unreadable.
 
     trimesh silently drops a texture it cannot find, which would surface much
@@ -152,7 +247,6 @@ def _check_obj_textures(path: Path) -> bool:
     any texture image at all.
     """
     found = False
-    text = path.read_text(errors="replace")
     for mtl_name in re.findall(r"^\s*mtllib\s+(.+?)\s*$", text, flags=re.M):
         mtl = path.parent / mtl_name
         if not mtl.is_file():

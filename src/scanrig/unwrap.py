@@ -562,7 +562,7 @@ def write_maps(path: str | Path, maps: FaceMaps) -> None:
     0/1) is half float.  ZIP compression (lossless, read by every OpenEXR
     reader, unlike the newer ZSTD), and the data window cropped to the
     pixels that hold anything (the display window is the full map): a
-    1024x1024 face map takes 12.5 MB instead of 37 MB uncompressed in
+    1024x1024 face map takes 12.5-14 MB instead of 37 MB uncompressed in
     32 bits, written in about 0.3 s.  A header attribute
     ``scanrigMaps = "facemaps/1"`` tags the file.  Round trips through
     :func:`read_maps` are bit-exact for position and validity, and exact to
@@ -593,14 +593,27 @@ def write_maps(path: str | Path, maps: FaceMaps) -> None:
         OpenEXR.File(header, channels).write(str(tmp))
 
 
+_EXR_MAGIC = b"\x76\x2f\x31\x01"
+#: Larger maps than this (pixels a side) are a damaged header, not a face (read_maps).
+_MAX_MAP_SIZE = 16384
+
+
 def read_maps(path: str | Path) -> FaceMaps:
     """Read a map file written by :func:`write_maps`.
 
     Raises
     ------
     InputError
-        Naming ``path`` when it is missing, not an OpenEXR file, or not a
-        scanrig map (missing channels, wrong tag).
+        Naming ``path`` when it is missing, not an OpenEXR file, damaged or
+        truncated (OpenEXR cannot read its pixels; valid pixels that are not
+        finite), or not a scanrig map (missing channels, wrong tag, an
+        implausible size).
+
+    Notes
+    -----
+    On a damaged file the OpenEXR library itself prints its diagnosis to
+    stderr before the InputError is raised; that cannot be switched off from
+    Python.
     """
     import OpenEXR  # heavy: OpenEXR, only for EXR files
 
@@ -608,13 +621,21 @@ def read_maps(path: str | Path) -> FaceMaps:
     if not path.is_file():
         raise InputError(path, "map file not found")
     try:
+        with open(path, "rb") as fh:
+            magic = fh.read(4)
+    except OSError as exc:
+        raise InputError(path, f"cannot be read ({exc.strerror or exc})") from None
+    if magic != _EXR_MAGIC:
+        raise InputError(path, "not an OpenEXR file (it does not start with the OpenEXR signature)")
+    try:
         f = OpenEXR.File(str(path), separate_channels=True)
         header = f.header()
         chans = f.channels()
-    except Exception as exc:  # the binding raises plain RuntimeError/IOError
-        raise InputError(path, f"not a readable OpenEXR file ({exc})") from None
+    except Exception as exc:  # the binding raises plain RuntimeError/IOError, UnicodeDecodeError...
+        raise InputError(path, f"damaged or truncated OpenEXR file, OpenEXR cannot read it "
+                         f"({type(exc).__name__}: {str(exc)[:200]}): write the maps again") from None
     tag = header.get(MAP_TAG_KEY)
-    if tag is not None and tag != MAP_TAG:
+    if tag is not None and (not isinstance(tag, str) or tag != MAP_TAG):
         raise InputError(path, f"scanrig map of an unsupported format {tag!r} (expected {MAP_TAG!r}): "
                          "rebuild the rig's maps")
     needed = POSITION_CHANNELS + COLOR_CHANNELS + NORMAL_CHANNELS + (VALID_CHANNEL,)
@@ -630,6 +651,9 @@ def read_maps(path: str | Path) -> FaceMaps:
     h, w = wy1 - wy0 + 1, wx1 - wx0 + 1
     if not (wx0 <= dx0 <= dx1 <= wx1 and wy0 <= dy0 <= dy1 <= wy1):
         raise InputError(path, "not a scanrig map: its data window lies outside the display window")
+    if not (2 <= h <= _MAX_MAP_SIZE and 2 <= w <= _MAX_MAP_SIZE):
+        raise InputError(path, f"not a scanrig map: it is {w}x{h} pixels (maps are 2 to "
+                         f"{_MAX_MAP_SIZE} pixels a side): the file is damaged")
     crop = (slice(dy0 - wy0, dy1 - wy0 + 1), slice(dx0 - wx0, dx1 - wx0 + 1))
 
     def stack(names):
@@ -645,4 +669,7 @@ def read_maps(path: str | Path) -> FaceMaps:
     color = stack(COLOR_CHANNELS)
     normal = stack(NORMAL_CHANNELS)
     valid = stack((VALID_CHANNEL,))[..., 0] > 0.5
+    bad = int((~np.isfinite(np.concatenate([position, color, normal], axis=-1)[valid])).any(axis=1).sum())
+    if bad:
+        raise InputError(path, f"damaged: {bad} valid pixels have NaN or infinite values")
     return FaceMaps(position=position, color=color, normal=normal, valid=valid)

@@ -1,5 +1,7 @@
 """Stage 1: loading and validating scans, and the textured-OBJ writer."""
 
+import warnings
+
 import numpy as np
 import pytest
 import trimesh
@@ -75,3 +77,40 @@ def test_find_scans_rejects_duplicate_names_and_empty_folders(tmp_path):
     (tmp_path / "smile.ply").write_bytes(b"ply\n")
     with pytest.raises(InputError, match="two scans are named 'smile'"):
         find_scans(tmp_path)
+
+
+@pytest.mark.parametrize("cut", ["vertex", "uv", "face"])
+def test_truncated_obj_is_reported_as_truncated(tmp_path, cut):
+    """Issue 13.5: an OBJ cut short mid-record said "has no texture and no vertex colours", with
+    numpy's "All-NaN slice" warning leaking out; it must say it is truncated, and where."""
+    path = _quad(tmp_path)
+    text = path.read_text()
+    tag = {"vertex": "v 1.000000 1.000000", "uv": "vt 1.0000000", "face": "f 1/1 3/"}[cut]
+    path.write_text(text[:text.index(tag) + len(tag)])  # as an interrupted copy leaves it: no final newline
+    lineno = text[:text.index(tag)].count("\n") + 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no third-party warning may reach the user
+        with pytest.raises(InputError, match=rf"truncated: the file ends in the middle of line {lineno} ") as info:
+            load_scan(path)
+    assert str(info.value).startswith(str(path)) and "no texture" not in str(info.value)
+
+
+def test_damaged_obj_record_names_the_line(tmp_path):
+    path = _quad(tmp_path)
+    lines = path.read_text().splitlines()
+    k = next(i for i, line in enumerate(lines) if line.startswith("v "))
+    lines[k] = "v 1.0 oops 0.0"
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputError, match=rf"damaged: line {k + 1} \('v 1.0 oops 0.0'\).*a vertex needs 3 numbers"):
+        load_scan(path)
+
+
+def test_faces_beyond_the_vertices_are_an_error(tmp_path):
+    """A PLY whose faces name vertices that do not exist (trimesh loads it as is)."""
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    mesh = trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]], process=False)
+    mesh.visual.vertex_colors = np.full((4, 4), 200, np.uint8)
+    mesh.faces = np.array([[0, 1, 2], [0, 2, 9]])
+    mesh.export(tmp_path / "smile.ply")
+    with pytest.raises(InputError, match=r"smile.ply: damaged: has faces referring to vertices that do not exist \(it has 4 vertices\)"):
+        load_scan(tmp_path / "smile.ply")

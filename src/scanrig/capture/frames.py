@@ -71,8 +71,8 @@ def read_intrinsics(path: str | Path) -> Intrinsics:
                          '{"width", "height", "fx", "fy", "cx", "cy", "depth_scale"} of the colour camera')
     try:
         doc = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(path, f"not valid JSON ({exc})") from exc
+    except (OSError, ValueError) as exc:  # ValueError: bad UTF-8, bad JSON, a number of 4300+ digits
+        raise InputError(path, f"not valid JSON ({str(exc)[:200]})") from None
     if not isinstance(doc, dict):
         raise InputError(path, "must hold a JSON object")
     keys = ("width", "height", "fx", "fy", "cx", "cy", "depth_scale")
@@ -81,7 +81,9 @@ def read_intrinsics(path: str | Path) -> Intrinsics:
         raise InputError(path, f"missing {', '.join(missing)} (needs {', '.join(keys)})")
     try:
         vals = {k: float(doc[k]) for k in keys}
-    except (TypeError, ValueError):
+        if any(isinstance(doc[k], bool) for k in keys):
+            raise TypeError("true/false is not a number")
+    except (TypeError, ValueError, OverflowError):
         raise InputError(path, "every value must be a number") from None
     bad = [k for k, v in vals.items() if not np.isfinite(v) or (v <= 0 and k not in ("cx", "cy"))]
     if bad:
@@ -202,7 +204,10 @@ def _read_tum_list(path: Path) -> list[tuple[float, str]]:
             continue
         parts = line.split()
         try:
-            out.append((float(parts[0]), parts[1]))
+            stamp = float(parts[0])
+            if not np.isfinite(stamp):
+                raise ValueError(f"time stamp {parts[0]!r} is not finite")
+            out.append((stamp, parts[1]))
         except (IndexError, ValueError):
             raise InputError(path, f"line {n} is not 'timestamp filename': {line[:60]!r}") from None
     if not out:

@@ -106,6 +106,8 @@ def load_edits(path: str | Path) -> Edits:
         raise InputError(path, f"not UTF-8 text ({exc})") from exc
     except json.JSONDecodeError as exc:
         raise InputError(path, f"invalid JSON at line {exc.lineno}, column {exc.colno}: {exc.msg}") from exc
+    except ValueError as exc:  # e.g. a number of more than 4300 digits
+        raise InputError(path, f"invalid JSON ({exc})") from None
 
     def fail(where: str, problem: str):
         raise InputError(path, f"{where}: {problem}")
@@ -122,7 +124,10 @@ def load_edits(path: str | Path) -> Edits:
               and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in obj))
         if not ok:
             fail(where, f"expected a point [u, v] of two numbers, got {json.dumps(obj)[:60]}")
-        u, v = float(obj[0]), float(obj[1])
+        try:
+            u, v = float(obj[0]), float(obj[1])
+        except OverflowError:  # an integer too large for a float
+            u = v = math.inf
         if not (math.isfinite(u) and math.isfinite(v) and 0.0 <= u <= 1.0 and 0.0 <= v <= 1.0):
             fail(where, f"point {json.dumps(obj)} is outside the map (normalised u, v must be in [0, 1])")
         return u, v

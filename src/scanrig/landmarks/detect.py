@@ -177,7 +177,10 @@ def load_manual_landmarks(path: Path, n_vertices_hint: int | None = None) -> Lan
             raise InputError(path, f"point {i} is {json.dumps(entry)}, not [x, y, z] or null{hint}")
         if len(entry) != 3 or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in entry):
             raise InputError(path, f"point {i} is {json.dumps(entry)}: it must be three numbers [x, y, z] or null")
-        xyz = np.array(entry, dtype=np.float64)
+        try:
+            xyz = np.array([float(c) for c in entry], dtype=np.float64)
+        except OverflowError:  # an integer too large for a float
+            raise InputError(path, f"point {i} has a non-finite coordinate") from None
         if not np.isfinite(xyz).all():
             raise InputError(path, f"point {i} has a non-finite coordinate")
         points[i] = xyz
