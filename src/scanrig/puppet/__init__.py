@@ -9,13 +9,23 @@
 * :mod:`.dense`: :class:`DenseRefiner`, the optical-flow refinement of each frame;
 * :mod:`.calibration`: the rig's landmark model as the detector sees it;
 * :mod:`.render`: rendering the rig (calibration, benchmarks);
-* :mod:`.weight_files`, :mod:`.livelink`, :mod:`.weights`: weights from files and live
-  streams, name mapping, recording.
+* :mod:`.weight_files`, :mod:`.livelink`, :mod:`.weights`: weights from files (read
+  strictly) and live streams (Live Link Face packets checked against their layout), name
+  mapping (ARKit / Live Link names onto scan-named rigs), recording (written as it comes).
 """
 
 from .calibration import LandmarkCalibration, calibrate_landmarks, calibration_weights
 from .dense import DenseRefiner
-from .livelink import LIVE_LINK_NAMES, LiveFrame, LiveListener, live_link_packet, parse_json_message, parse_live_link
+from .livelink import (
+    LIVE_LINK_NAMES,
+    LIVE_LINK_VERSION,
+    LiveFrame,
+    LiveListener,
+    check_live_link,
+    live_link_packet,
+    parse_json_message,
+    parse_live_link,
+)
 from .pose import Pose, box_qp, pose_jacobian
 from .render import face_axes, head_rotation, render_rig
 from .run import PuppetResult, puppet, recording_glb, run_puppet, sys_stdin_interactive
@@ -23,14 +33,14 @@ from .solver import LANDMARK_WEIGHTS, FrameResult, PoseExpressionSolver, VideoPu
 from .sources import FrameSource, LiveSource, SourceFrame, VideoSource, WeightFileSource
 from .tracking import LandmarkTracker, OneEuroFilter
 from .weight_files import WeightTrack, read_weights
-from .weights import NameMap, Recorder, add_weights_animation, load_mapping, map_dict
+from .weights import NameMap, Recorder, add_weights_animation, arkit_matrix, load_mapping, map_dict
 
 __all__ = [
-    "DenseRefiner", "FrameResult", "FrameSource", "LANDMARK_WEIGHTS", "LIVE_LINK_NAMES", "LandmarkCalibration",
-    "LandmarkTracker", "LiveFrame", "LiveListener", "LiveSource", "NameMap", "OneEuroFilter", "Pose",
-    "PoseExpressionSolver", "PuppetResult", "Recorder", "SourceFrame", "VideoPuppeteer", "VideoSource",
-    "WeightFileSource", "WeightTrack", "add_weights_animation", "box_qp", "calibrate_landmarks",
-    "calibration_weights", "face_axes", "head_rotation", "live_link_packet", "load_mapping", "map_dict",
-    "parse_json_message", "parse_live_link", "pose_jacobian", "puppet", "read_weights", "recording_glb",
-    "render_rig", "run_puppet", "sys_stdin_interactive",
+    "DenseRefiner", "FrameResult", "FrameSource", "LANDMARK_WEIGHTS", "LIVE_LINK_NAMES", "LIVE_LINK_VERSION",
+    "LandmarkCalibration", "LandmarkTracker", "LiveFrame", "LiveListener", "LiveSource", "NameMap",
+    "OneEuroFilter", "Pose", "PoseExpressionSolver", "PuppetResult", "Recorder", "SourceFrame", "VideoPuppeteer",
+    "VideoSource", "WeightFileSource", "WeightTrack", "add_weights_animation", "arkit_matrix", "box_qp",
+    "calibrate_landmarks", "calibration_weights", "check_live_link", "face_axes", "head_rotation",
+    "live_link_packet", "load_mapping", "map_dict", "parse_json_message", "parse_live_link", "pose_jacobian",
+    "puppet", "read_weights", "recording_glb", "render_rig", "run_puppet", "sys_stdin_interactive",
 ]

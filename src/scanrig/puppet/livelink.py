@@ -4,18 +4,20 @@
 on the same port number, and queues one :class:`LiveFrame` per message: Live
 Link Face packets (binary, :func:`parse_live_link`; :func:`live_link_packet`
 encodes one) or JSON messages (:func:`parse_json_message`).  The ``--listen``
-source of ``scanrig puppet``; :mod:`scanrig.weights_io` has the overview and
-re-exports these names.
+source of ``scanrig puppet``; :mod:`scanrig.puppet.weights` maps the names to a rig.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import queue
+import re
 import socket
 import struct
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
@@ -25,7 +27,9 @@ from .weight_files import _META_COLUMNS
 __all__ = [
     "LIVE_LINK_NAMES",
     "LiveFrame",
+    "LIVE_LINK_VERSION",
     "LiveListener",
+    "check_live_link",
     "live_link_packet",
     "parse_json_message",
     "parse_live_link",
@@ -47,41 +51,86 @@ LIVE_LINK_NAMES = (
 )
 
 
-def parse_live_link(packet: bytes) -> tuple[str, float | None, dict[str, float]] | None:
-    """Decode a Live Link Face UDP packet.
+#: The packet version Live Link Face sends (``BLEND_SHAPE_PACKET_VER``).
+LIVE_LINK_VERSION = 6
+#: Longest device id / subject name a packet may carry (bytes; the receiver's 256-character bound).
+_MAX_NAME = 256
 
-    Layout (big-endian): version (u8), device id (i32 length + UTF-8), subject
-    name (i32 length + UTF-8), frame time (i32 frame, f32 sub-frame, i32 rate
-    numerator, i32 denominator), value count (u8), then that many f32 (the
-    :data:`LIVE_LINK_NAMES`).
+
+def check_live_link(packet: bytes) -> tuple[str, float, dict[str, float]] | str:
+    """Decode a Live Link Face UDP packet, or say why it is not one.
+
+    The layout, as Unreal Engine's Apple ARKit face support writes and reads it
+    (``Engine/Plugins/Runtime/AR/AppleAR/AppleARKitFaceSupport/Source/AppleARKitFaceSupport/
+    Private/AppleARKitLiveLinkSource.cpp``: the remote publisher serialises with
+    ``FNboSerializeToBuffer``, i.e. network byte order; the receiver checks the version and
+    the size bounds ``MIN/MAX_BLEND_SHAPE_PACKET_SIZE``; the value order is
+    ``EARFaceBlendShape``, Apple's ``ARFaceAnchor.BlendShapeLocation`` order followed by the
+    head and eye angles), all big-endian:
+
+    ===========  ===================================================================
+    u8           packet version, :data:`LIVE_LINK_VERSION` (6)
+    i32 + bytes  device id (length, then UTF-8), at most 256 bytes
+    i32 + bytes  subject name (length, then UTF-8), at most 256 bytes
+    i32          frame number (>= 0)
+    f32          sub-frame, in [0, 1)
+    i32, i32     frame rate numerator and denominator (> 0)
+    u8           value count: 61 (``EARFaceBlendShape::MAX``)
+    61 x f32     the :data:`LIVE_LINK_NAMES` values: 52 shapes in [0, 1], then head yaw,
+                 pitch, roll and each eye's yaw, pitch, roll (radians)
+    ===========  ===================================================================
+
+    and nothing after the values.  The same layout is documented from captured packets by
+    think-biq/LLV (``readme.md``, "Frame layout").
 
     Returns
     -------
-    (subject, seconds or None, {name: value}) or None
-        None if ``packet`` is not such a packet (or carries no face).
+    (subject, seconds, {name: value}) or str
+        ``seconds`` is ``(frame + sub-frame) * denominator / numerator``; a str says why
+        ``packet`` is not a valid packet (wrong version, bad length, non-finite value...).
     """
-    try:
-        off = 1
+    if len(packet) < 1 + 4 + 4 + 16 + 1:
+        return f"too short ({len(packet)} bytes) for a Live Link Face packet"
+    if packet[0] != LIVE_LINK_VERSION:
+        return f"packet version {packet[0]}, not {LIVE_LINK_VERSION}"
+    off = 1
+    strings = []
+    for what in ("device id", "subject name"):
+        if off + 4 > len(packet):
+            return f"cut off in the {what}"
         (n,) = struct.unpack_from(">i", packet, off)
-        if not 0 <= n <= 256:
-            return None
+        if not 0 <= n <= _MAX_NAME or off + 4 + n > len(packet):
+            return f"{what} length {n} out of range"
+        strings.append(packet[off + 4:off + 4 + n].decode("utf-8", "replace"))
         off += 4 + n
-        (n,) = struct.unpack_from(">i", packet, off)
-        if not 0 <= n <= 256:
-            return None
-        subject = packet[off + 4: off + 4 + n].decode("utf-8", "replace")
-        off += 4 + n
-        frame, sub, num, den = struct.unpack_from(">ifii", packet, off)
-        off += 16
-        count = packet[off]
-        off += 1
-        if count == 0 or len(packet) != off + 4 * count or count > len(LIVE_LINK_NAMES):
-            return None
-        vals = struct.unpack_from(f">{count}f", packet, off)
-    except (struct.error, IndexError):
-        return None
-    seconds = (frame + sub) * den / num if num > 0 and den > 0 else None
-    return subject, seconds, dict(zip(LIVE_LINK_NAMES[:count], vals))
+    if off + 17 > len(packet):
+        return "cut off in the frame time"
+    frame, sub, num, den = struct.unpack_from(">ifii", packet, off)
+    off += 16
+    if frame < 0 or not 0.0 <= sub < 1.0 or num <= 0 or den <= 0:
+        return f"bad frame time (frame {frame}, sub-frame {sub}, rate {num}/{den})"
+    count = packet[off]
+    off += 1
+    if count != len(LIVE_LINK_NAMES):
+        return f"{count} values, not {len(LIVE_LINK_NAMES)}"
+    if len(packet) != off + 4 * count:
+        return f"{len(packet)} bytes, not the {off + 4 * count} of its header"
+    vals = struct.unpack_from(f">{count}f", packet, off)
+    if not all(math.isfinite(v) for v in vals):
+        return "a value is not a finite number"
+    return strings[1], (frame + sub) * den / num, dict(zip(LIVE_LINK_NAMES, vals))
+
+
+def parse_live_link(packet: bytes) -> tuple[str, float, dict[str, float]] | None:
+    """Decode a Live Link Face UDP packet (layout: :func:`check_live_link`).
+
+    Returns
+    -------
+    (subject, seconds, {name: value}) or None
+        None if ``packet`` is not a valid packet.
+    """
+    got = check_live_link(packet)
+    return None if isinstance(got, str) else got
 
 
 def live_link_packet(values: dict[str, float], *, subject: str = "scanrig", device: str = "scanrig-test",
@@ -89,7 +138,7 @@ def live_link_packet(values: dict[str, float], *, subject: str = "scanrig", devi
     """Encode a Live Link Face packet (for tests and for forwarding)."""
     vals = [float(values.get(n, 0.0)) for n in LIVE_LINK_NAMES]
     d, s = device.encode(), subject.encode()
-    return (bytes([6]) + struct.pack(">i", len(d)) + d + struct.pack(">i", len(s)) + s
+    return (bytes([LIVE_LINK_VERSION]) + struct.pack(">i", len(d)) + d + struct.pack(">i", len(s)) + s
             + struct.pack(">ifii", frame, 0.0, fps, 1) + bytes([len(vals)]) + struct.pack(f">{len(vals)}f", *vals))
 
 
@@ -102,19 +151,34 @@ def parse_json_message(data: bytes | str) -> dict | None:
     """
     try:
         msg = json.loads(data)
-    except (ValueError, UnicodeDecodeError):
+    except (ValueError, UnicodeDecodeError, RecursionError):
         return None
     if not isinstance(msg, dict):
         return None
+    try:
+        return _json_weights(msg)
+    except (TypeError, ValueError, OverflowError):
+        return None
+
+
+def _finite(v) -> float:
+    """A JSON number as a finite float; ValueError for anything else (bools, strings, NaN)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+        raise ValueError(f"{v!r} is not a finite number")
+    return float(v)
+
+
+def _json_weights(msg: dict) -> dict | None:
+    """The weights of a decoded JSON message (see :func:`parse_json_message`)."""
     out: dict = {}
     if isinstance(msg.get("weights"), dict):
-        out["weights"] = {str(k): float(v) for k, v in msg["weights"].items() if isinstance(v, (int, float))}
+        out["weights"] = {str(k): _finite(v) for k, v in msg["weights"].items() if isinstance(v, (int, float))}
     elif isinstance(msg.get("values"), list):
-        out["values"] = [float(v) for v in msg["values"]]
+        out["values"] = [_finite(v) for v in msg["values"]]
         if isinstance(msg.get("names"), list):
             out["weights"] = dict(zip(map(str, msg["names"]), out.pop("values")))
     elif msg and all(isinstance(v, (int, float)) for v in msg.values()):
-        out["weights"] = {str(k): float(v) for k, v in msg.items() if str(k).lower() not in _META_COLUMNS}
+        out["weights"] = {str(k): _finite(v) for k, v in msg.items() if str(k).lower() not in _META_COLUMNS}
     else:
         return None
     if isinstance(msg.get("time"), (int, float)):
@@ -152,7 +216,14 @@ class LiveListener:
         self.host = host
         self.frames: queue.Queue[LiveFrame] = queue.Queue(maxsize=10000)
         self.dropped = 0
+        #: Messages not understood, by reason (bad Live Link packets, JSON that is not weights;
+        #: numbers in a reason are ``N``, so garbage cannot grow it without bound).
+        self.rejected: Counter[str] = Counter()
         self.udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:  # room for a few seconds of 1,000 packets/s while the process is busy (capped by the kernel)
+            self.udp.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+        except OSError:
+            pass
         self.udp.bind((host, port))
         self.udp.settimeout(0.2)
         self.udp_port = self.udp.getsockname()[1]
@@ -188,13 +259,15 @@ class LiveListener:
         """Queue one message (UDP payload or WebSocket message); False if it was not understood."""
         now = time.perf_counter()
         if isinstance(data, bytes) and data[:1] not in (b"{", b"[", b" ", b"\n"):
-            ll = parse_live_link(data)
-            if ll is None:
+            ll = check_live_link(data)
+            if isinstance(ll, str):
+                self.rejected["Live Link packet: " + re.sub(r"-?\d+(?:\.\d*)?(?:e-?\d+)?", "N", ll)] += 1
                 return False
             self._put(LiveFrame(arrival=now, weights=ll[2], source=source or "live-link"))
             return True
         msg = parse_json_message(data)
         if msg is None:
+            self.rejected["not a weights JSON message"] += 1
             return False
         self._put(LiveFrame(arrival=now, weights=msg.get("weights"), values=msg.get("values"), source=source))
         return True

@@ -46,7 +46,9 @@ every source alike (:func:`run_puppet`, :func:`puppet`).
 from __future__ import annotations
 
 import json
+import signal
 import sys
+import threading
 import time
 import webbrowser
 from collections.abc import Callable
@@ -118,7 +120,8 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
                duration: float | None = None, fps: float | None = None, calibrate: bool = True,
                dense: bool = True, calibration_progress: Callable[[int, int], None] | None = None,
                on_frame: Callable[[int, float, np.ndarray], None] | None = None,
-               stop: Callable[[], bool] | None = None) -> PuppetResult:
+               stop: Callable[[], bool] | None = None, record_names: str = "scan",
+               log: Callable[[str], None] | None = None) -> PuppetResult:
     """Drive a rig from one source and stream/record the weights.
 
     Opens the source (:mod:`scanrig.puppet.sources`), then one loop for every
@@ -137,7 +140,10 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
     mapping : path-like, optional
         Name mapping file for weights sources.
     record : path-like, optional
-        ``OUT``: write ``OUT.csv`` and ``OUT.glb``.
+        ``OUT``: write ``OUT.csv`` as the frames come (flushed at least every second,
+        :class:`Recorder`) and ``OUT.glb`` at the end, however the run ends: its
+        limits, the end of the input, ``stop``, or a KeyboardInterrupt (re-raised after
+        the recording is written).  An exception keeps ``OUT.csv`` (no ``OUT.glb``).
     masks : bool
         Solve with (and bake into the recording) the masked expressions.
     viewer : ViewerServer, optional
@@ -145,8 +151,8 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
     realtime : bool, optional
         Pace file sources at their own frame rate (default: when a viewer is given).
     max_frames, duration :
-        Stop after this many frames / seconds (live sources: required to end
-        without Ctrl-C unless ``stop`` says so).
+        Stop after this many frames / seconds of the source's time (a live stream:
+        from its first message, or from the start of listening while none has come).
     fps : float, optional
         Frame rate of weights files without times.
     calibrate : bool
@@ -161,7 +167,14 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
     on_frame : callable, optional
         Called as ``on_frame(index, time, weights)`` per output frame.
     stop : callable, optional
-        Polled before each frame; return True to end the run.
+        Polled before each frame (a live source: also every 0.1 s while waiting);
+        return True to end the run.  The frames a live source has already received
+        (:meth:`FrameSource.pending`) are still processed and recorded.
+    record_names : {"scan", "arkit"}
+        Columns of ``OUT.csv``: the rig's expressions, or Apple's 52 ARKit shapes
+        (:func:`scanrig.puppet.arkit_matrix`).
+    log : callable, optional
+        Gets the run's messages (the name mapping, rejected messages), one str each.
 
     Raises
     ------
@@ -172,45 +185,83 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
 
     if sum(s is not None for s in (video, camera, weights, listen)) != 1:
         raise InputError(None, "give exactly one of --video, --camera, --weights, --listen")
+    if record_names not in ("scan", "arkit"):
+        raise InputError(None, f"record names {record_names!r}: give 'scan' or 'arkit'")
     rig_dir = Path(rig_dir)
+    say = log or (lambda text: None)
     from_video = video is not None or camera is not None
     rig = Rig.load(rig_dir, textures=record is not None or (from_video and (calibrate or dense)))
     names = list(rig.names)
-    recorder = Recorder(names) if record is not None else None
     map_table = load_mapping(mapping) if mapping is not None else None
     realtime = (viewer is not None) if realtime is None else realtime
+    wall_start = time.perf_counter()
+    started = False  # a frame came in (before: a live source's duration is the time listening)
 
-    def finished(frame: SourceFrame) -> bool:
-        return ((max_frames is not None and frame.index >= max_frames)
-                or (duration is not None and frame.time >= duration) or (stop is not None and stop()))
+    def finished(frame: SourceFrame) -> str | None:
+        elapsed = frame.time if started or not frame.idle else time.perf_counter() - wall_start
+        if (max_frames is not None and frame.index >= max_frames) or (duration is not None and elapsed >= duration):
+            return "limit"
+        return "stop" if stop is not None and stop() else None
 
     times, rows = [], []
     weights_seconds = 0.0
     start = time.perf_counter()
+    recorder = None
+    interrupted = False
     with _open_source(rig, video=video, camera=camera, weights=weights, listen=listen, listen_host=listen_host,
                       mapping=map_table, fps=fps, masks=masks, calibrate=calibrate, dense=dense,
-                      calibration_progress=calibration_progress) as source:
-        wall_start = time.perf_counter()
-        for frame in source:
-            if finished(frame):
-                break
-            if frame.idle:
-                continue
-            weights_start = time.perf_counter()
-            rig_weights = source.weights(frame)
-            weights_seconds += time.perf_counter() - weights_start
-            times.append(frame.time)
-            rows.append(rig_weights)
+                      calibration_progress=calibration_progress, say=say) as source:
+        if record is not None:
+            recorder = Recorder(names, record, arkit=record_names == "arkit")
+            if recorder.not_recorded:
+                say(f"recording in ARKit names: no ARKit shape for {', '.join(recorder.not_recorded)} "
+                    "(in OUT.glb only)")
+        try:
+            wall_start = time.perf_counter()
+            drain = None  # after a stop request: frames already received, still to record
+            for frame in source:
+                if drain is None:
+                    why = finished(frame)
+                    if why == "limit":
+                        break
+                    if why == "stop":
+                        drain = source.pending(frame)
+                if drain is not None:
+                    if frame.idle or drain == 0 or (max_frames is not None and frame.index >= max_frames):
+                        break
+                    drain -= 1
+                if frame.idle:
+                    if recorder is not None:
+                        recorder.tick()
+                    continue
+                started = True
+                weights_start = time.perf_counter()
+                rig_weights = source.weights(frame)
+                weights_seconds += time.perf_counter() - weights_start
+                times.append(frame.time)
+                rows.append(rig_weights)
+                if recorder is not None:
+                    recorder.add(frame.time, rig_weights)
+                if viewer is not None:
+                    viewer.publish_weights(rig_weights, time=frame.time, frame=frame.index)
+                if on_frame is not None:
+                    on_frame(frame.index, frame.time, rig_weights)
+                if realtime and source.recorded:
+                    ahead = wall_start + frame.time - time.perf_counter()
+                    if ahead > 0:
+                        time.sleep(ahead)
+        except KeyboardInterrupt:
+            interrupted = True  # finish the recording below, then re-raise
+        except BaseException:
             if recorder is not None:
-                recorder.add(frame.time, rig_weights)
-            if viewer is not None:
-                viewer.publish_weights(rig_weights, time=frame.time, frame=frame.index)
-            if on_frame is not None:
-                on_frame(frame.index, frame.time, rig_weights)
-            if realtime and source.recorded:
-                ahead = wall_start + frame.time - time.perf_counter()
-                if ahead > 0:
-                    time.sleep(ahead)
+                recorder.close()  # OUT.csv keeps every frame received
+            raise
+        listener = getattr(source, "listener", None)
+        if listener is not None:
+            for reason, count in sorted(listener.rejected.items()):
+                say(f"ignored {count} message(s): {reason}")
+            if listener.dropped:
+                say(f"dropped {listener.dropped} message(s): they came faster than they were processed")
     result = PuppetResult(
         names=names, times=np.asarray(times, np.float64),
         weights=np.stack(rows) if rows else np.zeros((0, len(names)), np.float32),
@@ -219,24 +270,38 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
         detections=source.detections, frames_without_face=source.frames_without_face,
         observable=source.observable)
     if recorder is not None:
-        if not recorder.rows:
-            raise InputError(None, "nothing to record: no frames came in")
-        glb = recording_glb(rig_dir, rig, masks=masks)
-        result.outputs = list(recorder.write(record, glb))
+        try:
+            glb = recording_glb(rig_dir, rig, masks=masks) if recorder.rows else b""
+            result.outputs = list(recorder.finish(glb))
+        finally:
+            recorder.close()
+    if interrupted:
+        raise KeyboardInterrupt
     return result
 
 
 def _open_source(rig: Rig, *, video, camera, weights, listen, listen_host: str, mapping: dict | None,
                  fps: float | None, masks: bool, calibrate: bool, dense: bool,
-                 calibration_progress: Callable[[int, int], None] | None) -> FrameSource:
-    """The one source of :func:`run_puppet`'s arguments, opened (a live source says where it listens)."""
+                 calibration_progress: Callable[[int, int], None] | None,
+                 say: Callable[[str], None]) -> FrameSource:
+    """The one source of :func:`run_puppet`'s arguments, opened (a live source says where it
+    listens; weights sources tell ``say`` their name mapping)."""
 
     if video is not None or camera is not None:
         return VideoSource(rig, video=video, camera=camera, masks=masks, calibrate=calibrate, dense=dense,
                            progress=calibration_progress)
     if weights is not None:
-        return WeightFileSource(weights, list(rig.names), mapping=mapping, fps=fps)
-    source = LiveSource(listen, list(rig.names), host=listen_host, mapping=mapping)
+        source = WeightFileSource(weights, list(rig.names), mapping=mapping, fps=fps)
+        say(source.name_map.summary())
+        return source
+    shown = []
+
+    def announce(name_map) -> None:  # the first few name sets of a stream (more: a sender's garbage)
+        shown.append(1)
+        if len(shown) <= 4:
+            say(name_map.summary() if len(shown) < 4 else "mapping: further name sets are not shown")
+
+    source = LiveSource(listen, list(rig.names), host=listen_host, mapping=mapping, on_mapping=announce)
     print(f"scanrig puppet: listening on {listen_host} UDP {source.listener.udp_port}, "
           f"WebSocket ws://{listen_host}:{source.listener.ws_port}/", flush=True)
     return source
@@ -259,9 +324,17 @@ def puppet(rig_dir: Path, *, video: Path | None = None, camera: int | None = Non
            listen: int | None = None, listen_host: str = "127.0.0.1", mapping: Path | None = None,
            record: Path | None = None, no_masks: bool = False, view: bool = True, open_browser: bool = True,
            port: int = 0, viewer_url: str | None = None, fps: float | None = None,
-           dense: bool = True) -> PuppetResult:
+           dense: bool = True, duration: float | None = None, frames: int | None = None,
+           record_names: str = "scan") -> PuppetResult | None:
     """What ``scanrig puppet`` runs (see :func:`register`): a viewer (own, or ``viewer_url``), then
-    :func:`run_puppet`, then a one-line summary."""
+    :func:`run_puppet`, then a one-line summary.
+
+    Ctrl-C (SIGINT) and SIGTERM (a service stop) end the run like ``duration`` and ``frames``
+    do: the loop stops at the next frame (a live source: within 0.1 s), the recording of
+    everything received is written (``OUT.csv``, ``OUT.glb``) and the command exits 0.  A
+    second signal while that is being written aborts it (``OUT.csv`` keeps the frames on disk).
+    Returns None when aborted so.
+    """
 
     server = None
     remote = None
@@ -280,23 +353,27 @@ def puppet(rig_dir: Path, *, video: Path | None = None, camera: int | None = Non
         elif done == total:
             print(f"puppet: calibrated in {time.perf_counter() - started:.1f} s", flush=True)
 
-    try:
-        res = run_puppet(rig_dir, video=video, camera=camera, weights=weights, listen=listen,
-                         listen_host=listen_host, mapping=mapping, record=record, masks=not no_masks,
-                         viewer=server or remote, fps=fps, dense=dense, calibration_progress=calibrating)
-    except KeyboardInterrupt:
-        res = None
-    finally:
-        if remote is not None:
-            remote.close()
+    res = None
+    with _StopOnSignals() as stop:
+        try:
+            res = run_puppet(rig_dir, video=video, camera=camera, weights=weights, listen=listen,
+                             listen_host=listen_host, mapping=mapping, record=record, masks=not no_masks,
+                             viewer=server or remote, fps=fps, dense=dense, calibration_progress=calibrating,
+                             duration=duration, max_frames=frames, record_names=record_names, stop=stop,
+                             log=lambda text: print(text, flush=True))
+        except KeyboardInterrupt:
+            res = None
+        finally:
+            if remote is not None:
+                remote.close()
     if res is not None:
         print(f"puppet: {res.frames} frames, {res.fps:.1f} frames/s processing"
-              + (f", face detection on {res.detections} frames" if video is not None or camera is not None else ""),
-              flush=True)
+              + (f", face detection on {res.detections} frames" if video is not None or camera is not None else "")
+              + (f"; stopped by {stop.signal_name}" if stop.signal_name else ""), flush=True)
         for p in res.outputs:
             print(f"recorded: {p}", flush=True)
     if server is not None:
-        if res is not None and sys_stdin_interactive():
+        if res is not None and not stop.signal_name and sys_stdin_interactive():
             print("viewer still open; Ctrl-C to quit", flush=True)
             try:
                 while True:
@@ -305,6 +382,37 @@ def puppet(rig_dir: Path, *, video: Path | None = None, camera: int | None = Non
                 pass
         server.stop()
     return res
+
+
+class _StopOnSignals:
+    """SIGINT and SIGTERM, while inside: the first asks the run to stop (calling the object
+    says whether one came), the second raises KeyboardInterrupt.  The previous handlers are
+    restored on leaving.  Outside the main thread (where Python cannot take signals) it only
+    answers False."""
+
+    def __init__(self):
+        self.signal_name: str | None = None
+        self._previous: dict = {}
+
+    def __call__(self) -> bool:
+        return self.signal_name is not None
+
+    def _handle(self, signum, _frame) -> None:
+        if self.signal_name is not None:
+            raise KeyboardInterrupt
+        self.signal_name = signal.Signals(signum).name
+        print(f"puppet: {self.signal_name}: stopping and writing what was received "
+              f"(again to abort)", file=sys.stderr, flush=True)
+
+    def __enter__(self) -> _StopOnSignals:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
 
 
 def sys_stdin_interactive() -> bool:

@@ -107,6 +107,12 @@ class FrameSource:
         """Frames on which no face was found and the previous weights were repeated (video sources)."""
         return 0
 
+    def pending(self, frame: SourceFrame) -> int:
+        """How many frames, from ``frame`` (just yielded) on, have already been received: what a
+        stop request still records.  0 for media read on demand (a file, a camera: ``frame`` is
+        not recorded); a live stream: ``frame`` unless idle, and the messages queued behind it."""
+        return 0
+
     def close(self) -> None:
         """Release the device, file or socket the source holds."""
 
@@ -218,7 +224,8 @@ class WeightFileSource(FrameSource):
 
     Notes
     -----
-    The whole track is mapped once, up front: :attr:`rig_weights` (N, K).
+    The whole track is mapped once, up front: :attr:`rig_weights` (N, K), by
+    :attr:`name_map` (its :meth:`NameMap.summary` says which column drives what).
     """
 
     recorded = True
@@ -227,7 +234,7 @@ class WeightFileSource(FrameSource):
                  fps: float | None = None):
 
         self.track = read_weights(path, fps=fps)
-        name_map = NameMap(self.track.names, rig_names, mapping)
+        self.name_map = name_map = NameMap(self.track.names, rig_names, mapping)
         if not (name_map.matrix != 0).any():
             raise InputError(path, f"none of its columns ({', '.join(self.track.names[:8])}...) names an "
                              f"expression of the rig ({', '.join(rig_names)}); give a --mapping file")
@@ -259,6 +266,9 @@ class LiveSource(FrameSource):
         A name mapping as :func:`load_mapping` reads it, for messages with names.
     poll_seconds : float
         Longest wait for a message before an idle frame.
+    on_mapping : callable, optional
+        Called with each new :class:`NameMap`, when messages with a new set of names
+        first arrive (a Live Link Face stream: once, on its first packet).
 
     Notes
     -----
@@ -269,12 +279,14 @@ class LiveSource(FrameSource):
     """
 
     def __init__(self, port: int, rig_names: list[str], *, host: str = "127.0.0.1",
-                 mapping: dict | None = None, poll_seconds: float = 0.1):
+                 mapping: dict | None = None, poll_seconds: float = 0.1,
+                 on_mapping: Callable[[NameMap], None] | None = None):
 
         self.listener = LiveListener(int(port), host=host)
         self.rig_names = list(rig_names)
         self.mapping = mapping
         self.poll_seconds = poll_seconds
+        self.on_mapping = on_mapping
         self._name_maps: dict = {}
 
     def __iter__(self) -> Iterator[SourceFrame]:
@@ -296,11 +308,20 @@ class LiveSource(FrameSource):
 
         message: LiveFrame = frame.data
         if message.weights is not None:
-            return map_dict(message.weights, self.rig_names, self.mapping, self._name_maps)
+            if len(self._name_maps) >= 256:  # messages with ever new names: keep memory flat
+                self._name_maps.clear()
+            known = len(self._name_maps)
+            out = map_dict(message.weights, self.rig_names, self.mapping, self._name_maps)
+            if len(self._name_maps) > known and self.on_mapping is not None:
+                self.on_mapping(self._name_maps[tuple(message.weights)])
+            return out
         padded = np.zeros(len(self.rig_names), np.float32)
         given = np.asarray(message.values[:len(self.rig_names)], np.float32)
         padded[:len(given)] = given
         return np.clip(padded, 0, 1)
+
+    def pending(self, frame: SourceFrame) -> int:
+        return self.listener.frames.qsize() + (0 if frame.idle else 1)
 
     def close(self) -> None:
         self.listener.close()

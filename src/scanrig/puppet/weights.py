@@ -1,51 +1,54 @@
-"""Expression weights in and out: files, live streams, name mapping, recordings.
+"""Expression weights: name mapping and recordings.
 
 Sources
 -------
-* :func:`read_weights`: a CSV or JSON of per-frame weights (an export of a phone
-  face-tracking app such as Live Link Face's CSV, or scanrig's own recording).
-* :class:`LiveListener`: a live stream on a local port, UDP and WebSocket on the
-  same port number: Live Link Face packets (binary, see
-  :func:`parse_live_link`) or JSON messages (:func:`parse_json_message`).
-
-Both have their own modules, :mod:`scanrig.weight_files` and
-:mod:`scanrig.livelink`; their public names are re-exported here.  This module
-maps names and records.
+* :func:`read_weights` (:mod:`scanrig.puppet.weight_files`): a CSV or JSON of
+  per-frame weights (an export of a phone face-tracking app such as Live Link
+  Face's CSV, or scanrig's own recording), read strictly: a bad row is an error
+  naming the file and the line.
+* :class:`LiveListener` (:mod:`scanrig.puppet.livelink`): a live stream on a
+  local port, UDP and WebSocket on the same port number: Live Link Face packets
+  (binary, checked against the layout in :func:`check_live_link`) or JSON
+  messages (:func:`parse_json_message`).
 
 Mapping
 -------
 :class:`NameMap` maps source names to the rig's expressions: by name, with
 ARKit's spellings unified (:func:`scanrig.core.canonical_name`), an unsplit
 source name driving both halves of a split rig expression (``mouthSmile`` ->
-``mouthSmile_L`` and ``mouthSmile_R``) and the two sides of a source driving an
-unsplit rig expression (their mean).  A mapping file overrides that (JSON
-``{"source": "target"}``, ``{"source": ["t1", "t2"]}``,
+``mouthSmile_L`` and ``mouthSmile_R``), the two sides of a source driving an
+unsplit rig expression, and the built-in ARKit table for rig expressions named
+after their scans (``blink`` <- ``EyeBlinkLeft`` and ``EyeBlinkRight``, ``puff``
+<- ``CheekPuff``...; :data:`scanrig.core.COMMON_EXPRESSIONS`).  A mapping file
+overrides that (JSON ``{"source": "target"}``, ``{"source": ["t1", "t2"]}``,
 ``{"source": {"target": scale}}`` or ``{"source": null}`` to ignore it; or a CSV
 ``source,target[,scale]``).  A rig expression fed by several sources gets the
 mean of ``scale * value``; results are clamped to [0, 1].
+:meth:`NameMap.summary` says which column drives what.
 
 Recordings
 ----------
 :class:`Recorder` collects (time, weights) per input frame and writes
-``OUT.csv`` (``frame,time,<one column per rig expression>``) and ``OUT.glb``
-(the rig with a ``weights`` animation, see :func:`add_weights_animation`).
-"""
+``OUT.csv`` (``frame,time,<one column per rig expression, or per ARKit shape>``)
+as the frames come, then ``OUT.glb`` (the rig with a ``weights`` animation, see
+:func:`add_weights_animation`)."""
 
 from __future__ import annotations
 
 import csv
 import io
 import json
+import os
 import re
-from dataclasses import dataclass, field
+import time
 from pathlib import Path
 
 import numpy as np
 
 from ..core import InputError, write_bytes, write_text
-from ..core import canonical_name
+from ..core import ARKIT_NAMES, arkit_sources, canonical_name
 
-__all__ = ["NameMap", "Recorder", "add_weights_animation", "load_mapping", "map_dict"]
+__all__ = ["NameMap", "Recorder", "add_weights_animation", "arkit_matrix", "load_mapping", "map_dict"]
 
 
 # --------------------------------------------------------------------------------------
@@ -97,6 +100,40 @@ def load_mapping(path: str | Path) -> dict[str, dict[str, float] | None]:
 class NameMap:
     """Maps source weight names onto a rig's expressions (see the module docstring).
 
+    Each source column is matched, first rule that applies:
+
+    1. the ``mapping`` file's entry for it (its spelling or any ARKit spelling of it):
+       exactly its targets, or nothing for ``null``;
+    2. a rig expression of the same name, any ARKit spelling (``EyeBlinkLeft`` = ``eyeBlink_L``);
+    3. an unsplit source name driving both halves of a split rig expression
+       (``mouthSmile`` -> ``mouthSmile_L`` and ``mouthSmile_R``);
+    4. a sided source driving an unsplit rig expression (``MouthSmileLeft`` -> ``mouthSmile``);
+
+    then every rig expression that no rule above feeds takes the ARKit shapes it stands for
+    (:func:`scanrig.core.arkit_sources`): ``blink`` <- ``EyeBlinkLeft``, ``EyeBlinkRight``;
+    ``smile`` <- ``MouthSmileLeft``, ``MouthSmileRight``; ``browsUp`` <- ``BrowInnerUp``,
+    ``BrowOuterUpLeft``, ``BrowOuterUpRight``; ``puff`` <- ``CheekPuff``; ``sneer`` <-
+    ``NoseSneerLeft``, ``NoseSneerRight``; and for a split rig each half its own side
+    (``blink_L`` <- ``EyeBlinkLeft``).  Left is the subject's left in both ARKit and
+    scanrig's split (:mod:`scanrig.masks`: ``_L`` is the half on the subject's left), so
+    the sides are never swapped.  A rig expression the mapping file names as a target is
+    fed by the mapping file only.
+
+    A rig expression fed by several sources gets the **mean** of ``scale * value``: an
+    unsplit ``blink`` is ``(EyeBlinkLeft + EyeBlinkRight) / 2``, so closing one eye half
+    closes both (a split rig, ``blink_L``/``blink_R``, follows each eye).  The mean keeps
+    a symmetric expression exact (both sides at 0.8 give 0.8) and, unlike the max, does not
+    let one noisy side drive the whole face.  Results are clamped to [0, 1].
+
+    Parameters
+    ----------
+    source_names : list of str
+        The source's columns (a file's header, a message's names).
+    rig_names : list of str
+        The rig's expressions, in rig order.
+    mapping : dict, optional
+        ``{source: {target: scale} | None}`` as :func:`load_mapping` reads it.
+
     Attributes
     ----------
     matrix : (K, S) float32
@@ -105,6 +142,11 @@ class NameMap:
         Source names that drive nothing.
     unfed : list of str
         Rig expressions no source drives.
+
+    Raises
+    ------
+    InputError
+        The mapping names a rig expression the rig does not have.
     """
 
     def __init__(self, source_names: list[str], rig_names: list[str], mapping: dict | None = None):
@@ -121,37 +163,88 @@ class NameMap:
 
         m = np.zeros((len(rig_names), len(source_names)), np.float64)
         mapping = mapping or {}
+        mapping_canon = {canonical_name(k): v for k, v in mapping.items()}
         bad = []
+        targeted: set[int] = set()
+        in_mapping: list[dict | None | bool] = []
+        for src in source_names:
+            entry = mapping[src] if src in mapping else mapping_canon.get(canonical_name(src), False)
+            in_mapping.append(entry)
+            for tgt in (entry or {}) if entry is not False else {}:
+                k = find(tgt)
+                if k is None:
+                    bad.append(tgt)
+                else:
+                    targeted.add(k)
+        if bad:
+            raise InputError(None, f"mapping names rig expressions that do not exist: {', '.join(sorted(set(bad)))} "
+                             f"(the rig has: {', '.join(rig_names)})")
         for j, src in enumerate(source_names):
-            if src in mapping:
-                targets = mapping[src] or {}
-                for tgt, scale in targets.items():
-                    k = find(tgt)
-                    if k is None:
-                        bad.append(tgt)
-                    else:
-                        m[k, j] += scale
+            entry = in_mapping[j]
+            if entry is not False:
+                for tgt, scale in (entry or {}).items():
+                    m[find(tgt), j] += scale
                 continue
             k = find(src)
             if k is not None:
-                m[k, j] += 1.0
+                if k not in targeted:
+                    m[k, j] += 1.0
                 continue
             c = canonical_name(src)
             halves = [canon.get(c + "left"), canon.get(c + "right")]
             if all(h is not None for h in halves):  # unsplit source, split rig
                 for h in halves:
-                    m[h, j] += 1.0
+                    if h not in targeted:
+                        m[h, j] += 1.0
                 continue
             base = re.sub(r"(left|right)$", "", c)
             if base != c and canon.get(base) is not None:  # sided source, unsplit rig: mean of the sides
-                m[canon[base], j] += 1.0
-        if bad:
-            raise InputError(None, f"mapping names rig expressions that do not exist: {', '.join(sorted(set(bad)))} "
-                             f"(the rig has: {', '.join(rig_names)})")
+                if canon[base] not in targeted:
+                    m[canon[base], j] += 1.0
+        free = {canonical_name(s): j for j, s in enumerate(source_names) if in_mapping[j] is False}
+        for k, name in enumerate(rig_names):
+            if k in targeted or (m[k] != 0).any():
+                continue
+            for shape in arkit_sources(name):  # rig expression standing for ARKit shapes
+                j = free.get(canonical_name(shape))
+                if j is not None:
+                    m[k, j] += 1.0
         counts = (m != 0).sum(axis=1, keepdims=True)
         self.matrix = (m / np.maximum(counts, 1)).astype(np.float32)
         self.unused = [s for j, s in enumerate(source_names) if not (m[:, j] != 0).any()]
         self.unfed = [n for k, n in enumerate(rig_names) if counts[k, 0] == 0]
+        self.mapping_unmatched = sorted(set(mapping) - set(source_names)
+                                        - {k for k in mapping if canonical_name(k) in
+                                           {canonical_name(s) for s in source_names}})
+
+    def sources_of(self, expression: str) -> list[tuple[str, float]]:
+        """The source columns that drive rig expression ``expression``, with their scale
+        (before the mean over them)."""
+        k = self.rig_names.index(expression)
+        n = max(int((self.matrix[k] != 0).sum()), 1)
+        return [(s, float(self.matrix[k, j]) * n) for j, s in enumerate(self.source_names) if self.matrix[k, j] != 0]
+
+    def summary(self) -> str:
+        """Which columns drive which expressions, which columns are unused and which expressions
+        are unfed: the lines ``scanrig puppet`` prints at the start of every run."""
+        fed = len(self.rig_names) - len(self.unfed)
+        lines = [f"mapping: {len(self.source_names) - len(self.unused)} of {len(self.source_names)} source "
+                 f"columns drive {fed} of {len(self.rig_names)} rig expressions"]
+        width = max((len(n) for n in self.rig_names), default=0)
+        for name in self.rig_names:
+            src = self.sources_of(name)
+            if not src:
+                continue
+            terms = [s if abs(sc - 1) < 1e-6 else f"{sc:g} * {s}" for s, sc in src]
+            lines.append(f"  {name:<{width}} <- " + (terms[0] if len(terms) == 1 else f"mean({', '.join(terms)})"))
+        if self.unfed:
+            lines.append(f"  unfed expressions ({len(self.unfed)}, held at 0): {', '.join(self.unfed)}")
+        if self.unused:
+            lines.append(f"  unused columns ({len(self.unused)}): {', '.join(self.unused)}")
+        if self.mapping_unmatched:
+            lines.append(f"  mapping entries for columns this source does not have: "
+                         f"{', '.join(self.mapping_unmatched)}")
+        return "\n".join(lines)
 
     def apply(self, values: np.ndarray) -> np.ndarray:
         """(S,) or (N, S) source values to (K,) or (N, K) rig weights in [0, 1]."""
@@ -166,6 +259,24 @@ class NameMap:
             if n in index:
                 v[index[n]] = float(x)
         return self.apply(v)
+
+
+def arkit_matrix(rig_names: list[str]) -> np.ndarray:
+    """(52, K) bool: which rig expressions stand for each ARKit shape (rows in :data:`ARKIT_NAMES`
+    order), the reverse of :class:`NameMap`'s ARKit rule, for recordings in ARKit names.
+
+    An ARKit shape's weight is the **max** of the rig expressions standing for it (an unsplit
+    ``blink`` gives both ``eyeBlinkLeft`` and ``eyeBlinkRight`` its weight; ``browsUp`` and a
+    ``browInnerUp`` of the same rig both drive ``browInnerUp``), so reading such a recording
+    back into the same rig (the mean of equal sides) gives back its weights; 0 for a shape no
+    expression stands for.
+    """
+    index = {canonical_name(a): i for i, a in enumerate(ARKIT_NAMES)}
+    out = np.zeros((len(ARKIT_NAMES), len(rig_names)), bool)
+    for k, name in enumerate(rig_names):
+        for shape in arkit_sources(name):
+            out[index[canonical_name(shape)], k] = True
+    return out
 
 
 def map_dict(weights: dict[str, float], rig_names: list[str], mapping: dict | None = None,
@@ -184,39 +295,144 @@ def map_dict(weights: dict[str, float], rig_names: list[str], mapping: dict | No
 # Recording
 # --------------------------------------------------------------------------------------
 
-@dataclass
 class Recorder:
-    """Collects one (time, weights) row per input frame."""
+    """Collects one (time, weights) row per frame; with ``out``, writes ``OUT.csv`` as they come.
 
-    names: list[str]
-    times: list[float] = field(default_factory=list)
-    rows: list[np.ndarray] = field(default_factory=list)
+    ``OUT.csv`` (``frame,time,<one column per name>``) is the recording's log: opened at the
+    start, it gets the frames as whole lines, written and flushed to disk (``fsync``) at
+    least every ``flush_seconds`` (:meth:`add`, and :meth:`tick` while no frame comes), so a
+    crash or a kill loses at most that much.  It is written in place, not atomically, on
+    purpose: what is on disk is always a readable weights file of the frames so far (a
+    crashed session can be replayed with ``scanrig puppet RIG --weights OUT.csv --record
+    OUT2``).  :meth:`finish` writes the rest and ``OUT.glb`` (atomically).
+
+    Parameters
+    ----------
+    names : list of str
+        The rig's expressions, the order of the weights given to :meth:`add`.
+    out : path-like, optional
+        ``OUT`` (with or without ``.csv``/``.glb``); None: keep the frames in memory only
+        (:meth:`write` writes them).
+    arkit : bool
+        Write the CSV's columns as Apple's 52 ARKit shapes (:func:`arkit_matrix`, Swift
+        spelling, Apple's order) instead of the rig's expressions; ``OUT.glb`` keeps the
+        rig's morph targets either way.
+    flush_seconds : float
+        Longest time a frame waits in memory before it is on disk.
+
+    Raises
+    ------
+    InputError
+        ``OUT.csv`` cannot be created (no such folder, no permission).
+    """
+
+    def __init__(self, names: list[str], out: str | Path | None = None, *, arkit: bool = False,
+                 flush_seconds: float = 1.0):
+        self.names = list(names)
+        self.times: list[float] = []
+        self.rows: list[np.ndarray] = []
+        self.arkit = arkit
+        self._to_arkit = arkit_matrix(self.names) if arkit else None
+        self.columns = list(ARKIT_NAMES) if arkit else self.names
+        #: Rig expressions an ARKit recording cannot hold (no ARKit shape stands for them).
+        self.not_recorded = ([n for k, n in enumerate(self.names) if not self._to_arkit[:, k].any()]
+                             if arkit else [])
+        self.flush_seconds = float(flush_seconds)
+        self.csv_path = self.glb_path = None
+        self._file = None
+        self._pending: list[str] = []
+        self._last_flush = time.monotonic()
+        if out is not None:
+            self.csv_path, self.glb_path = _recording_paths(out)
+            try:
+                self._file = open(self.csv_path, "wb", buffering=0)  # noqa: SIM115 - closed by finish()/close()
+                self._write_lines([self._header()])
+            except OSError as exc:
+                raise InputError(self.csv_path, f"cannot be written ({exc.strerror or exc})") from None
+
+    def _header(self) -> str:
+        return ",".join(["frame", "time", *self.columns])
+
+    def _line(self, i: int, t: float, row: np.ndarray) -> str:
+        if self._to_arkit is not None:
+            row = (self._to_arkit * row[None, :]).max(axis=1)
+        return ",".join([str(i), f"{t:.6f}", *(f"{v:.5f}" for v in row)])
+
+    def _write_lines(self, lines: list[str]) -> None:
+        # one write of whole lines, then to disk: the file never ends in half a frame
+        self._file.write(("\n".join(lines) + "\n").encode("utf-8"))
+        os.fsync(self._file.fileno())
+        self._last_flush = time.monotonic()
 
     def add(self, t: float, weights: np.ndarray) -> None:
+        """Record one frame: ``t`` seconds, (K,) weights in rig order (clamped to [0, 1])."""
+        row = np.clip(np.asarray(weights, np.float32).reshape(len(self.names)), 0.0, 1.0)
         self.times.append(float(t))
-        self.rows.append(np.clip(np.asarray(weights, np.float32).reshape(len(self.names)), 0.0, 1.0))
+        self.rows.append(row)
+        if self._file is not None:
+            self._pending.append(self._line(len(self.rows) - 1, float(t), row))
+            self.tick()
+
+    def tick(self) -> None:
+        """Write the frames waiting in memory if the oldest has waited ``flush_seconds``."""
+        if self._pending and time.monotonic() - self._last_flush >= self.flush_seconds:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write every frame received so far to ``OUT.csv`` (and to disk)."""
+        if self._file is not None and self._pending:
+            self._write_lines(self._pending)
+            self._pending = []
+
+    def close(self) -> None:
+        """Flush and close ``OUT.csv`` without writing ``OUT.glb`` (an aborted run keeps its frames)."""
+        if self._file is not None:
+            try:
+                self.flush()
+            finally:
+                self._file.close()
+                self._file = None
+
+    def finish(self, rig_glb: bytes) -> tuple[Path, Path]:
+        """Flush and close ``OUT.csv``, write ``OUT.glb`` (atomically); returns (glb, csv) paths.
+
+        Raises
+        ------
+        InputError
+            No frame was recorded (``OUT.csv`` is removed: it would hold a header only).
+        """
+        self.close()
+        if not self.rows:
+            if self.csv_path is not None:
+                self.csv_path.unlink(missing_ok=True)
+            raise InputError(None, "nothing to record: no frames came in")
+        write_bytes(self.glb_path, add_weights_animation(rig_glb, self.times, self.values, names=self.names))
+        return self.glb_path, self.csv_path
 
     @property
     def values(self) -> np.ndarray:
+        """(N, K) float32: the recorded weights, in rig order."""
         return np.stack(self.rows) if self.rows else np.zeros((0, len(self.names)), np.float32)
 
     def write_csv(self, path: str | Path) -> None:
-
-        lines = [",".join(["frame", "time", *self.names])]
-        for i, (t, row) in enumerate(zip(self.times, self.rows)):
-            lines.append(",".join([str(i), f"{t:.6f}", *(f"{v:.5f}" for v in row)]))
+        """Write all frames as one CSV (atomically), in the recorder's column names."""
+        lines = [self._header()] + [self._line(i, t, row) for i, (t, row) in enumerate(zip(self.times, self.rows))]
         write_text(path, "\n".join(lines) + "\n")
 
     def write(self, out: str | Path, rig_glb: bytes) -> tuple[Path, Path]:
-        """Write ``OUT.csv`` and ``OUT.glb`` (``out`` with or without a suffix)."""
-
-        out = Path(out)
-        if out.suffix.lower() in (".glb", ".csv"):
-            out = out.with_suffix("")
-        csv_path, glb_path = Path(f"{out}.csv"), Path(f"{out}.glb")
+        """Write ``OUT.csv`` and ``OUT.glb`` at once from memory (``out`` with or without a suffix)."""
+        csv_path, glb_path = _recording_paths(out)
         self.write_csv(csv_path)
         write_bytes(glb_path, add_weights_animation(rig_glb, self.times, self.values, names=self.names))
         return glb_path, csv_path
+
+
+def _recording_paths(out: str | Path) -> tuple[Path, Path]:
+    """``(OUT.csv, OUT.glb)`` for ``OUT``, ``OUT.csv`` or ``OUT.glb``."""
+    out = Path(out)
+    if out.suffix.lower() in (".glb", ".csv"):
+        out = out.with_suffix("")
+    return Path(f"{out}.csv"), Path(f"{out}.glb")
 
 
 def add_weights_animation(glb: bytes, times, weights, *, names: list[str] | None = None,
