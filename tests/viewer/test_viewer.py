@@ -16,19 +16,11 @@ import numpy as np
 import pytest
 
 from _browser import canvas_pixels, launch, open_viewer, sync_playwright
-from _synthrig import make_grid_rig
 from scanrig.rig import Rig
 from scanrig.viewer import ViewerServer
 from scanrig.viewer import websocket as ws
 
 THRESH = 12  # grey-level change that counts as "changed" (SwiftShader renders are deterministic)
-
-
-@pytest.fixture(scope="module")
-def grid_rig_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("gridrig")
-    make_grid_rig(out)
-    return out
 
 
 @pytest.fixture(scope="module")

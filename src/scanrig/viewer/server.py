@@ -1,6 +1,7 @@
 """The viewer's local web server: the page, three.js, the rig's files, and a weights WebSocket.
 
-``ViewerServer(source).start()`` serves, on ``127.0.0.1`` by default:
+``ViewerServer(source).start()`` serves, on ``127.0.0.1`` by default (over HTTPS with
+``https=True``):
 
 =================================  =====================================================
 ``/`` (``/index.html``)            the viewer page (``static/index.html``)
@@ -20,9 +21,17 @@
 
 Nothing else is reachable: paths are matched against these patterns, never
 joined onto folders, so ``..`` or encoded variants cannot escape.  Requests
-whose ``Host`` header is not this server's loopback address are refused (no
-DNS-rebinding access from web pages), and so are WebSocket upgrades from
-another origin.
+whose ``Host`` header does not name this server are refused (no DNS-rebinding
+access from web pages), and so are WebSocket upgrades from another origin.
+Bound to loopback that means ``localhost`` / ``127.0.0.1`` / ``[::1]`` only;
+bound to a LAN address or to every interface (``0.0.0.0``, e.g. for a VR
+headset), the names of this machine's interfaces (:mod:`.network`).
+
+WebXR needs a secure context, which off ``localhost`` means HTTPS: with
+``https=True`` the listening socket speaks TLS with the per-user self-signed
+certificate of :mod:`.tls` (made on first use), the page uses ``wss://`` for
+the weights, and every TLS handshake runs in the connection's own thread with
+:data:`HANDSHAKE_TIMEOUT` (a silent client never blocks the others).
 
 Weights messages (both directions) are JSON::
 
@@ -38,7 +47,10 @@ from __future__ import annotations
 import json
 import os
 import re
+import socket
+import ssl
 import struct
+import sys
 import threading
 from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -50,11 +62,14 @@ import numpy as np
 from ..core import InputError, png_bytes
 from ..rig import Rig, face_view
 from ..scans import find_scans, load_scan
-from . import websocket
+from . import network, websocket
+from .tls import Certificate, viewer_certificate
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 _THREE_FILES = re.compile(r"build/three\.(module|core)(\.min)?\.js|examples/jsm/(?:[A-Za-z0-9_\-]+/)*[A-Za-z0-9_\-.]+\.js")
 _SCAN_PATH = re.compile(r"/api/scan/([A-Za-z0-9_][A-Za-z0-9_.\-]*)\.(bin|png)")
+#: Seconds a client has to complete its TLS handshake.
+HANDSHAKE_TIMEOUT = 15.0
 _SETUP_HINT = "run `make setup` (it runs `npm ci` in the scanrig checkout) or set SCANRIG_NODE_MODULES"
 
 
@@ -199,38 +214,84 @@ class ViewerServer:
     source : path-like or RigSource
         A RIG_DIR or a ``.glb``.
     host : str
-        Address to bind (default loopback only).
+        Address to bind: loopback only by default; a LAN address, or ``0.0.0.0``
+        (``::`` for IPv6 too) for every interface, makes the rig visible on the network.
     port : int
         Port (0 = any free port).
     scans_dir : path-like, optional
         The scans folder, for the side-by-side with the input scans.
     on_message : callable, optional
         Called with every JSON message a client sends (a dict).
+    https : bool
+        Serve HTTPS (and ``wss://``) with the self-signed certificate of
+        :func:`scanrig.viewer.tls.viewer_certificate`, valid for every name in
+        :attr:`allowed_hosts` (what a headset needs for WebXR over the LAN).
+    cert_dir : path-like, optional
+        Where that certificate is kept (default: the per-user config folder).
+
+    Attributes
+    ----------
+    certificate : Certificate or None
+        The certificate served (with its fingerprint), when ``https``.
     """
 
     def __init__(self, source, *, host: str = "127.0.0.1", port: int = 0, scans_dir=None,
-                 on_message: Callable[[dict], None] | None = None):
+                 on_message: Callable[[dict], None] | None = None, https: bool = False, cert_dir=None):
         self.source = source if isinstance(source, RigSource) else RigSource(source, scans_dir=scans_dir)
         self.three = find_three()
         self.static = {p.name: p for p in STATIC_DIR.iterdir() if p.is_file()}
         self.host = host
+        self.https = https
         self.on_message = on_message
         self._clients: set[websocket.WebSocket] = set()
         self._clients_lock = threading.Lock()
         self._last_weights: str | None = None
-        self._httpd = _Server((host, port), _Handler)
+        server_class = _Server6 if ":" in host else _Server
+        self._httpd = server_class((host.strip("[]"), port), _Handler)
         self._httpd.viewer = self
         self.port = self._httpd.server_address[1]
+        self._allowed = network.allowed_hosts(host, self.port, default_port=443 if https else 80)
+        self.certificate: Certificate | None = None
+        if https:
+            try:
+                self.certificate = viewer_certificate(network.server_names(host), directory=cert_dir)
+                ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+                ctx.minimum_version = ssl.TLSVersion.TLSv1_2
+                ctx.load_cert_chain(self.certificate.cert_path, self.certificate.key_path)
+            except BaseException:
+                self._httpd.server_close()
+                raise
+            self._httpd.socket = ctx.wrap_socket(self._httpd.socket, server_side=True,
+                                                 do_handshake_on_connect=False)
         self._thread: threading.Thread | None = None
 
     @property
+    def scheme(self) -> str:
+        return "https" if self.https else "http"
+
+    @property
     def url(self) -> str:
-        host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"http://{host}:{self.port}/"
+        """The URL to open on this machine (loopback when every interface is bound)."""
+        host = self.host
+        if network.is_wildcard(host):
+            host = "::1" if ":" in host else "127.0.0.1"
+        return f"{self.scheme}://{network.url_host(host)}:{self.port}/"
+
+    @property
+    def lan_urls(self) -> list[str]:
+        """URLs another device on the network can open: one per address of this machine the
+        server listens on (none when bound to loopback)."""
+        if network.is_loopback(self.host):
+            return []
+        if network.is_wildcard(self.host):
+            addrs = [a for a in network.interface_addresses() if ":" in self.host or ":" not in a]
+        else:
+            addrs = [self.host.strip("[]")]
+        return [f"{self.scheme}://{network.url_host(a)}:{self.port}/" for a in addrs]
 
     @property
     def ws_url(self) -> str:
-        return self.url.replace("http://", "ws://") + "ws"
+        return self.url.replace("http", "ws", 1) + "ws"
 
     def start(self) -> ViewerServer:
         self._thread = threading.Thread(target=self._httpd.serve_forever, name="scanrig-viewer", daemon=True)
@@ -316,20 +377,36 @@ class ViewerServer:
         if self.on_message is not None:
             self.on_message(msg)
 
-    def allowed_hosts(self) -> set[str]:
-        names = {self.host, "localhost", "127.0.0.1", "[::1]"} if self.host in ("127.0.0.1", "localhost", "::1") \
-            else {self.host}
-        out = set()
-        for n in names:
-            n = f"[{n}]" if ":" in n and not n.startswith("[") else n
-            out |= {f"{n}:{self.port}", n} if self.port == 80 else {f"{n}:{self.port}"}
-        return out
+    def allowed_hosts(self) -> frozenset[str]:
+        """The ``Host`` header values answered (lower case, with the port): the names of the
+        bound address (see :func:`scanrig.viewer.network.allowed_hosts`), found at start-up."""
+        return self._allowed
 
 
 class _Server(ThreadingHTTPServer):
     daemon_threads = True
     allow_reuse_address = True
     viewer: ViewerServer
+
+    def finish_request(self, request, client_address) -> None:
+        # In the connection's own thread: the TLS handshake (the listening socket defers it).
+        if isinstance(request, ssl.SSLSocket):
+            request.settimeout(HANDSHAKE_TIMEOUT)
+            request.do_handshake()
+            request.settimeout(None)
+        super().finish_request(request, client_address)
+
+    def handle_error(self, request, client_address) -> None:
+        # Browsers drop connections on an unknown certificate, a plain-HTTP request hits the
+        # HTTPS port...: nothing a user must see unless they asked for the log.
+        exc = sys.exc_info()[1]
+        if isinstance(exc, (ssl.SSLError, ConnectionError, TimeoutError)) and not os.environ.get("SCANRIG_VIEWER_LOG"):
+            return
+        super().handle_error(request, client_address)
+
+
+class _Server6(_Server):
+    address_family = socket.AF_INET6
 
 
 class _Handler(BaseHTTPRequestHandler):

@@ -5,6 +5,12 @@ server, its pages and the puppeteer) without a web framework: the opening
 handshake, text/binary messages (fragmented or not), ping/pong and close.
 Messages larger than :data:`MAX_MESSAGE` are refused (the connection closes
 with status 1009).
+
+Over TLS (``wss://``, the viewer's ``--https``) one connection is read by one
+thread while others send on it, which OpenSSL does not allow on one ``SSL``
+object at the same time: there the socket is non-blocking, every OpenSSL call
+holds the connection's I/O lock, and a reader waits for data (``select``)
+without holding it.
 """
 
 from __future__ import annotations
@@ -12,15 +18,22 @@ from __future__ import annotations
 import base64
 import hashlib
 import os
+import select
 import socket
+import ssl
 import struct
 import threading
+import time
 from urllib.parse import urlsplit
+
+from .tls import CERT_NAME, config_dir
 
 GUID = "258EAFA5-E914-47DA-95CA-C5AB0DC85B11"
 MAX_MESSAGE = 1 << 20
 
 OP_CONT, OP_TEXT, OP_BINARY, OP_CLOSE, OP_PING, OP_PONG = 0x0, 0x1, 0x2, 0x8, 0x9, 0xA
+#: Seconds a TLS send may wait for a peer that reads nothing before the connection counts as broken.
+SEND_TIMEOUT = 30.0
 
 
 class ConnectionClosed(Exception):
@@ -46,6 +59,14 @@ def accept_upgrade(handler, key: str) -> "WebSocket":
     handler.wfile.flush()
     handler.close_connection = True
     return WebSocket(handler.connection, client=False, reader=handler.rfile)
+
+
+def _buffered(reader) -> bytes:
+    """The bytes a buffered reader on a (now non-blocking) socket already holds, without waiting."""
+    try:
+        return reader.read1(1 << 16) or b""
+    except (ssl.SSLWantReadError, BlockingIOError):
+        return b""
 
 
 def _mask(data: bytes, key: bytes) -> bytes:
@@ -74,16 +95,74 @@ class WebSocket:
     def __init__(self, sock: socket.socket, *, client: bool, reader=None):
         self.sock = sock
         self.client = client
-        self._reader = reader if reader is not None else sock.makefile("rb")
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # one frame at a time
+        self._io_lock = threading.Lock()  # TLS: one OpenSSL call at a time (see the module docstring)
+        self._tls = isinstance(sock, ssl.SSLSocket)
         self.closed = False
+        if self._tls:
+            sock.setblocking(False)
+            self._buffer = bytearray(_buffered(reader) if reader is not None else b"")
+            self._reader = None
+        else:
+            self._reader = reader if reader is not None else sock.makefile("rb")
 
     def _read(self, n: int) -> bytes:
+        if self._tls:
+            return self._tls_read(n)
         data = self._reader.read(n) if n else b""
         if data is None or len(data) < n:
             self.closed = True
             raise ConnectionClosed("connection closed by the peer")
         return data
+
+    # -- TLS: non-blocking OpenSSL calls under the I/O lock ------------------------------------
+    def _tls_call(self, op, *, deadline: float | None):
+        """Run ``op`` (one OpenSSL call on the non-blocking socket) under the I/O lock and return
+        its result, waiting outside the lock while OpenSSL wants the socket readable or writable;
+        past ``deadline`` (``time.monotonic()``) without success the connection counts as broken."""
+        while True:
+            with self._io_lock:
+                if self.closed:
+                    raise ConnectionClosed("connection is closed")
+                try:
+                    return op()
+                except ssl.SSLWantReadError:
+                    wait = ([self.sock], [])
+                except ssl.SSLWantWriteError:
+                    wait = ([], [self.sock])
+                except OSError as exc:
+                    self.closed = True
+                    raise ConnectionClosed(str(exc) or "connection broken") from None
+            if deadline is not None and time.monotonic() > deadline:
+                self.closed = True
+                raise ConnectionClosed("the peer reads nothing")
+            try:
+                select.select(*wait, [], 1.0)  # wake up now and then to notice close()
+            except (OSError, ValueError):  # closed by another thread meanwhile
+                self.closed = True
+                raise ConnectionClosed("connection is closed") from None
+
+    def _tls_read(self, n: int) -> bytes:
+        while len(self._buffer) < n:
+            chunk = self._tls_call(lambda: self.sock.recv(1 << 16), deadline=None)
+            if not chunk:
+                self.closed = True
+                raise ConnectionClosed("connection closed by the peer")
+            self._buffer += chunk
+        data = bytes(self._buffer[:n])
+        del self._buffer[:n]
+        return data
+
+    def _sendall(self, data: bytes) -> None:
+        """Send every byte (the caller holds ``self._lock``, so frames never interleave)."""
+        if not self._tls:
+            self.sock.sendall(data)
+            return
+        view = memoryview(data)
+        deadline = time.monotonic() + SEND_TIMEOUT
+        while view:
+            sent = self._tls_call(lambda: self.sock.send(view[: 1 << 16]), deadline=deadline)
+            view = view[sent:]
 
     def _send_frame(self, opcode: int, payload: bytes) -> None:
         head = bytes([0x80 | opcode])
@@ -103,7 +182,7 @@ class WebSocket:
             if self.closed:
                 raise ConnectionClosed("connection is closed")
             try:
-                self.sock.sendall(head + payload)
+                self._sendall(head + payload)
             except OSError as exc:
                 self.closed = True
                 raise ConnectionClosed(str(exc)) from None
@@ -121,14 +200,15 @@ class WebSocket:
             except ConnectionClosed:
                 pass
         self.closed = True
-        try:
-            self.sock.shutdown(socket.SHUT_RDWR)
-        except OSError:
-            pass
-        try:
-            self.sock.close()
-        except OSError:
-            pass
+        with self._io_lock:  # no OpenSSL call may be running on the socket being closed
+            try:
+                self.sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            try:
+                self.sock.close()
+            except OSError:
+                pass
 
     def receive(self) -> str | bytes:
         """The next text (str) or binary (bytes) message; answers pings on the way.
@@ -179,19 +259,43 @@ class WebSocket:
                 return data.decode("utf-8") if kind == OP_TEXT else data
 
 
-def connect(url: str, *, timeout: float = 10.0, origin: str | None = None) -> WebSocket:
-    """Open a client WebSocket to ``ws://host:port/path``.
+def connect(url: str, *, timeout: float = 10.0, origin: str | None = None,
+            ssl_context: ssl.SSLContext | None = None) -> WebSocket:
+    """Open a client WebSocket to ``ws://host:port/path`` or ``wss://host:port/path``.
+
+    Parameters
+    ----------
+    url : str
+        The endpoint (``http://`` and ``https://`` are taken as ``ws://`` and ``wss://``).
+    timeout : float
+        Seconds for connecting and the opening handshake.
+    origin : str, optional
+        ``Origin`` header to send.
+    ssl_context : ssl.SSLContext, optional
+        For ``wss://``: how to verify the server.  By default the system's
+        certificate authorities, plus this user's own ``scanrig view --https``
+        certificate (:func:`scanrig.viewer.tls.config_dir`), so a viewer on
+        this machine is trusted without turning verification off.
 
     Raises
     ------
     ConnectionError
         If the server refuses the upgrade.
+    ssl.SSLCertVerificationError
+        If the ``wss://`` server's certificate does not verify.
     """
     parts = urlsplit(url)
-    if parts.scheme != "ws":
-        raise ValueError(f"{url}: only ws:// URLs are supported")
-    host, port = parts.hostname or "127.0.0.1", parts.port or 80
+    scheme = {"http": "ws", "https": "wss"}.get(parts.scheme, parts.scheme)
+    if scheme not in ("ws", "wss"):
+        raise ValueError(f"{url}: only ws:// and wss:// URLs are supported")
+    host, port = parts.hostname or "127.0.0.1", parts.port or (443 if scheme == "wss" else 80)
     sock = socket.create_connection((host, port), timeout=timeout)
+    if scheme == "wss":
+        try:
+            sock = (ssl_context or _default_client_context()).wrap_socket(sock, server_hostname=host)
+        except BaseException:
+            sock.close()
+            raise
     key = base64.b64encode(os.urandom(16)).decode("ascii")
     path = parts.path or "/"
     if parts.query:
@@ -216,3 +320,12 @@ def connect(url: str, *, timeout: float = 10.0, origin: str | None = None) -> We
         raise ConnectionError(f"{url}: WebSocket upgrade refused ({status or 'no answer'})")
     sock.settimeout(None)
     return WebSocket(sock, client=True, reader=reader)
+
+
+def _default_client_context() -> ssl.SSLContext:
+    """The system's trust store plus this user's viewer certificate, when there is one."""
+    ctx = ssl.create_default_context()
+    own = config_dir() / CERT_NAME
+    if own.is_file():
+        ctx.load_verify_locations(cafile=str(own))
+    return ctx
