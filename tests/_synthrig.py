@@ -23,6 +23,7 @@ import numpy as np
 
 from scanrig import export, masks
 from scanrig.rig import Rig
+from scanrig.scans import write_textured_obj
 
 
 def _grid(n: int, lo: float, hi: float):
@@ -278,3 +279,14 @@ def make_photo_rig(out: str | Path, *, n: int = 110, size: int = 512, mask_size:
     lm_uv = np.stack([(lm_tex[:, 0] + 0.5) / size, 1 - (lm_tex[:, 1] + 0.5) / size], 1)
     region = masks.make_region_masks(lm_uv, size=mask_size)
     return _write_rig(out, rig, region)
+
+
+def write_faceless_scan(path: str | Path) -> None:
+    """A textured OBJ with no face in it (a checkered 90 mm sphere): its landmark stage must fail."""
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=90.0)
+    v = np.asarray(sphere.vertices)
+    checker = np.indices((64, 64)).sum(axis=0) % 2
+    write_textured_obj(path, v, np.asarray(sphere.faces), 0.5 + 0.5 * v[:, :2] / 90.0,
+                       np.repeat(checker[..., None], 3, axis=2).astype(np.float32))

@@ -11,17 +11,15 @@ from __future__ import annotations
 import json
 import shutil
 
-import numpy as np
 import pytest
-import trimesh
 from typer.testing import CliRunner
 
+from _synthrig import write_faceless_scan
 from scanrig.bench.score import score_rig_object
 from scanrig.cli import app
 from scanrig.cli.main import PARTIAL_RIG_EXIT
 from scanrig.core import InputError, StageError
 from scanrig.pipeline import build
-from scanrig.scans import write_textured_obj
 from scanrig.synth import synthesize
 
 pytestmark = pytest.mark.slow
@@ -30,19 +28,11 @@ GOOD = ("jawOpen", "blink")
 BROKEN = {"smile": "landmarks", "puff": "inputs"}
 
 
-def _sphere(path):
-    sphere = trimesh.creation.icosphere(subdivisions=4, radius=90.0)
-    v = np.asarray(sphere.vertices)
-    checker = np.indices((64, 64)).sum(axis=0) % 2
-    write_textured_obj(path, v, np.asarray(sphere.faces), 0.5 + 0.5 * v[:, :2] / 90.0,
-                       np.repeat(checker[..., None], 3, axis=2).astype(np.float32))
-
-
 @pytest.fixture(scope="module")
 def scans(tmp_path_factory):
     root = tmp_path_factory.mktemp("partial")
     synthesize(root / "scans", subject="builtin", expressions=["neutral", *GOOD, *BROKEN], seed=0)
-    _sphere(root / "scans" / "smile.obj")
+    write_faceless_scan(root / "scans" / "smile.obj")
     (root / "scans" / "puff.png").write_bytes(b"\x89PNG\r\n\x1a\n not a png")
     return root / "scans"
 
@@ -113,7 +103,7 @@ def test_no_good_expression_is_an_error_that_names_every_failure(scans, tmp_path
 def test_a_bad_neutral_still_stops_the_build(scans, tmp_path):
     bad = tmp_path / "scans"
     shutil.copytree(scans, bad)
-    _sphere(bad / "neutral.obj")
+    write_faceless_scan(bad / "neutral.obj")
     with pytest.raises(StageError, match=r"neutral\.obj: .*no face found"):
         build(bad, tmp_path / "rig", resolution=512)
     assert not (tmp_path / "rig").exists()

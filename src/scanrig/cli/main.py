@@ -17,15 +17,20 @@ from rich.markup import escape
 from .._version import __version__
 from ..bench import run_bench, run_population_bench
 from ..core import ScanrigError
+from ..pipeline import BuildInterrupted
 from ..pipeline import build as run_build
 from ..puppet import puppet
 from ..synth import synthesize, write_session
 from ..viewer import view
+from .batch import batch_command
 from .capture import capture_command
+from .export import export_command
 from .console import console, fail, progress_bar
 
 #: Exit status of ``scanrig build`` when some expressions failed and the rig holds the others.
 PARTIAL_RIG_EXIT = 3
+#: Exit status of ``scanrig build`` stopped by Ctrl-C (128 + SIGINT, as shells report it).
+INTERRUPTED_EXIT = 130
 
 # Plain help (not rich's panels): flags then read "--no-cache  Recompute ..." without a "<bool>" metavar.
 app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,
@@ -62,9 +67,12 @@ def build(
 ) -> None:
     """Build a rig: scans folder in, RIG_DIR with rig.glb, shapes/, textures/, maps/, rig.json, report.html out.
 
+    Options and scan names are checked before any scan is loaded.  Each expression is kept in
+    RIG_DIR/.cache as soon as it is built: after Ctrl-C (or a crash) the same command resumes.
+
     Exit status: 0 every expression built; 2 nothing written (bad input, or --strict and an
     expression failed); 3 a partial rig: the expressions that failed are named, left out of the
-    rig and listed under "failed" in rig.json and in report.html.
+    rig and listed under "failed" in rig.json and in report.html; 130 interrupted (Ctrl-C).
     """
     if artist_mesh is not None and vertices is not None:
         fail(ScanrigError("--artist-mesh and --vertices exclude each other"))
@@ -75,6 +83,11 @@ def build(
                             split_symmetric=split_symmetric, progress=progress, strict=strict)
     except ScanrigError as exc:
         fail(exc)
+    except BuildInterrupted as stop:  # running expressions finished and were kept; the rest cancelled
+        console.print(f"[bold yellow]interrupted:[/] {stop.kept} of {stop.total} expressions kept in "
+                      f"{escape(str(stop.cache_dir))}; run the same command again to resume", highlight=False,
+                      soft_wrap=True)
+        raise typer.Exit(INTERRUPTED_EXIT) from None
     t = rig.metadata["timings"]
     cached = sum(q.get("cached", False) for q in rig.metadata["quality"].values())
     console.print(f"rig: {len(rig.names)} expressions, {len(rig.neutral)} vertices, unit {rig.unit}; "
@@ -148,19 +161,22 @@ def bench(
 
 
 app.command("capture")(capture_command)
+app.command("batch")(batch_command)
+app.command("export")(export_command)
 
 
 @app.command("view")
 def view_command(
     rig_dir: Annotated[Path, typer.Argument(help="Rig folder (or a .glb, e.g. a puppet --record output).")],
     port: Annotated[int, typer.Option(help="Port (0: any free port).")] = 0,
-    host: Annotated[str, typer.Option(help="Address to bind; keep the default to stay local.")] = "127.0.0.1",
+    host: Annotated[str, typer.Option(help="Address to bind; keep the default to stay local, 0.0.0.0 for a headset on the LAN (prints a warning and the URLs).")] = "127.0.0.1",
     scans: Annotated[Path | None, typer.Option(help="Scans folder, for the side-by-side with the input scans.")] = None,
     no_browser: Annotated[bool, typer.Option("--no-browser", help="Do not open a web browser.")] = False,
+    https: Annotated[bool, typer.Option("--https", help="Serve HTTPS (WebXR needs it off localhost) with a self-signed certificate made on first use; prints its fingerprint.")] = False,
 ) -> None:
     """Show a rig in the web browser: sliders, masks, live weights, side by side, Enter VR."""
     try:
-        view(rig_dir, host=host, port=port, scans=scans, open_browser=not no_browser)
+        view(rig_dir, host=host, port=port, scans=scans, open_browser=not no_browser, https=https)
     except (ScanrigError, RuntimeError) as exc:  # RuntimeError: three.js not installed
         fail(exc)
 
@@ -182,12 +198,22 @@ def puppet_command(
     port: Annotated[int, typer.Option(help="Port of the viewer started here (0: any free port).")] = 0,
     fps: Annotated[float | None, typer.Option(help="Frame rate of a weights file without times.")] = None,
     landmarks_only: Annotated[bool, typer.Option("--landmarks-only", help="Video/webcam: solve from the 68 landmarks only, without the optical-flow refinement (faster on a slow machine, follows blinks and puckers less).")] = False,
+    duration: Annotated[float | None, typer.Option(min=0.0, help="End the session after S seconds (a live stream: from its first message, or of listening while none came).")] = None,
+    frames: Annotated[int | None, typer.Option(min=1, help="End the session after N frames.")] = None,
+    record_names: Annotated[str, typer.Option(help="Columns of OUT.csv, scan or arkit: the rig's expressions (scan) or Apple's 52 ARKit shapes (arkit).")] = "scan",
 ) -> None:
-    """Drive a rig live from video, a webcam or streamed weights; optionally record it."""
+    """Drive a rig live from video, a webcam or streamed weights; optionally record it.
+
+    Weights are mapped to the rig by name, ARKit / Live Link Face names included (blink <- mean of
+    EyeBlinkLeft and EyeBlinkRight...); every run prints which columns drive which expressions.
+    A recording ends with --duration, --frames, the end of the input, Ctrl-C or SIGTERM, and is
+    written in every case (OUT.csv as frames arrive, flushed every second; OUT.glb at the end).
+    """
     try:
         puppet(rig_dir, video=video, camera=camera, weights=weights, listen=listen, listen_host=listen_host,
                mapping=mapping, record=record, no_masks=no_masks, view=not no_view,
-               open_browser=not no_browser, port=port, viewer_url=viewer, fps=fps, dense=not landmarks_only)
+               open_browser=not no_browser, port=port, viewer_url=viewer, fps=fps, dense=not landmarks_only,
+               duration=duration, frames=frames, record_names=record_names)
     except (ScanrigError, RuntimeError, ConnectionError) as exc:  # no camera, viewer unreachable
         fail(exc)
 

@@ -1,16 +1,23 @@
 """The build: stages 2-8 composed, cached and written as one consistent rig folder.
 
-* :mod:`.build`: :func:`build` (orchestration, threads, progress);
+* :mod:`.build`: the stage functions :func:`plan_build` → :class:`BuildPlan`, :func:`run_neutral`
+  → :class:`NeutralStage`, :func:`run_expression` → :class:`ExpressionResult` or
+  :class:`ExpressionFailure`, :func:`write_rig` → ``Rig``; and :func:`build`, which composes them
+  in one process (threads, progress, Ctrl-C);
 * :mod:`.results`: what the stages give for the neutral and each expression, and their cache records;
 * :mod:`.cache`: the content-addressed cache;
 * :mod:`.outputs`: the staging folder, then renames (never a half-written rig);
 * :mod:`.report`: the HTML quality report.
 """
 
-from .build import build, expression_scale
+from .build import (OPTION_RANGES, BuildInterrupted, BuildOptions, BuildPlan, ProgressCallback, build,
+                    cached_expression, expression_scale, plan_build, run_expression, run_neutral,
+                    suggest_name, write_rig)
 from .report import status
-from .results import ExpressionFailure
+from .results import ExpressionFailure, ExpressionResult, NeutralStage
 
 __all__ = [
-    "ExpressionFailure", "build", "expression_scale", "status",
+    "OPTION_RANGES", "BuildInterrupted", "BuildOptions", "BuildPlan", "ExpressionFailure", "ExpressionResult",
+    "NeutralStage", "ProgressCallback", "build", "cached_expression", "expression_scale", "plan_build",
+    "run_expression", "run_neutral", "status", "suggest_name", "write_rig",
 ]

@@ -1,17 +1,25 @@
 """The build: expression scans to a rig, composing stages 1-8.
 
-``build(scans_dir, out_dir)`` runs, in order:
+The build is four plain stage functions with small dataclasses between them,
+so that :func:`build` (threads in one process), ``scanrig batch`` (Dask tasks)
+and other callers compose the same steps:
 
-1. load and validate every scan, landmark and edits file (errors before any
-   output is written);
-2. neutral: landmarks, unit, cylinder, unwrap, artist mesh, neutral texture;
-3. each expression, in parallel (``jobs`` threads; the heavy kernels release
-   the GIL): landmarks, rigid alignment, unwrap, correspondence, extraction;
-4. outputs into a staging folder inside ``out_dir``, then renamed into place.
+1. :func:`plan_build` -> :class:`BuildPlan`: options and scan names checked,
+   scans found, edits and mask overrides read, inputs hashed into cache keys.
+   Fails fast, before any scan is loaded or anything is written.
+2. :func:`run_neutral` -> :class:`NeutralStage`: landmarks, unit, cylinder,
+   unwrap, artist mesh and neutral texture (cached).
+3. :func:`run_expression` -> :class:`ExpressionResult` or :class:`ExpressionFailure`,
+   once per expression (``jobs`` threads in :func:`build`; the heavy kernels
+   release the GIL): landmarks, rigid alignment, unwrap, correspondence,
+   extraction.  Each finished expression is stored in ``RIG_DIR/.cache`` at
+   once, maps included, so an interrupted or killed build resumes from it.
+4. :func:`write_rig` -> :class:`~scanrig.rig.Rig`: the rig assembled and its
+   files written into a staging folder inside ``RIG_DIR``, then renamed into place.
 
-Results of steps 2 and 3 are cached by content (:mod:`scanrig.cache`), so a
-re-run after adding or editing one scan recomputes only that scan (all of them
-when the neutral or a parameter changes).
+Results of steps 2 and 3 are cached by content (:mod:`.cache`), so a re-run
+after adding or editing one scan recomputes only that scan (all of them when
+the neutral or a parameter changes).
 """
 
 from __future__ import annotations
@@ -20,9 +28,10 @@ import dataclasses
 import shutil
 import threading
 import time
+import unicodedata
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -31,15 +40,24 @@ from scipy.spatial import cKDTree
 from .. import align, correspond, extract, landmarks, masks, mesh, unwrap
 from .._version import __version__
 from ..core import InputError, ScanrigError, StageError, transform_points
-from ..rig import Rig
+from ..rig import SAFE_NAME_PATTERN, Rig
 from ..scans import Scan, find_scans, load_scan
 from . import results
 from .cache import Cache, digest_files, make_key, scan_inputs
 from .outputs import write_outputs
 from .results import ExpressionFailure, ExpressionResult, NeutralStage
 
-#: Called as ``progress(description, done, total)`` while the build runs.
+#: Called as ``progress(description, done, total)`` while the build runs: ``done`` counts the
+#: steps finished (scan loads, the neutral, each expression computed, the writing), moving by
+#: one from 0 to ``total``; ``description`` names the step that runs next or has just finished.
 ProgressCallback = Callable[[str, int, int], None]
+
+#: Accepted ranges of the numeric options, inclusive.  Maps under 128 px cannot resolve a face's
+#: landmarks; a mesh under 100 vertices or a texture under 64 px is no usable rig; the upper bounds
+#: keep one map or texture within a few GB of memory.
+OPTION_RANGES = {"resolution": (128, 8192), "vertices": (100, 1_000_000), "texture_size": (64, 8192),
+                 "jobs": (1, 256)}
+CORRESPONDENCE_METHODS = ("both", "landmarks", "flow")
 
 _DETECT_LOCK = threading.Lock()
 
@@ -62,6 +80,84 @@ class BuildOptions:
         return {"resolution": self.resolution, "vertices": self.vertices, "artist": artist_digest,
                 "texture_size": self.texture_size or self.resolution, "correspondence": self.correspondence}
 
+    def check(self) -> None:
+        """Refuse out-of-range options (see :data:`OPTION_RANGES`) with the CLI flag's name.
+
+        Raises
+        ------
+        InputError
+            Naming the option (as its ``--flag``), the value and the accepted range.
+        """
+        values = {"resolution": self.resolution, "texture_size": self.texture_size, "jobs": self.jobs,
+                  "vertices": None if self.artist_mesh is not None else self.vertices}
+        for name, value in values.items():
+            lo, hi = OPTION_RANGES[name]
+            if value is not None and not lo <= value <= hi:
+                raise InputError(None, f"--{name.replace('_', '-')} {value} is out of range ({lo}..{hi})")
+        if self.correspondence not in CORRESPONDENCE_METHODS:
+            raise InputError(None, f"correspondence {self.correspondence!r} is not one of "
+                             f"{', '.join(CORRESPONDENCE_METHODS)}")
+
+
+@dataclass
+class BuildPlan:
+    """Everything a build knows before it loads a scan: :func:`plan_build`'s result.
+
+    Read-only for the stages after it (and small: paths, digests and the edits), so it can be
+    sent to other processes.
+    """
+
+    scans_dir: Path
+    out_dir: Path
+    options: BuildOptions
+    paths: dict[str, Path]  # every scan by name, the neutral included, in the folder's (sorted) order
+    names: list[str]  # the expressions to build, in folder order (those whose inputs could be read)
+    edits: dict[str, correspond.Edits | None]  # per expression: its edits file, or None
+    overrides: dict | None  # masks.json
+    digests: dict[str, str]  # per scan: SHA-256 of its input files
+    keys: dict[str, str]  # per expression: its cache key
+    neutral_key: str
+    failed: dict[str, ExpressionFailure] = field(default_factory=dict)  # inputs that could not be read
+    strict: bool = False
+    detector: landmarks.LandmarkDetector | None = None
+
+    @property
+    def neutral(self) -> str:
+        return self.options.neutral
+
+    @property
+    def cache(self) -> Cache:
+        return Cache(self.out_dir / ".cache", enabled=self.options.use_cache)
+
+    def maps_path(self, name: str) -> Path:
+        """Where expression ``name``'s warped maps are written as soon as computed: beside its cache
+        entry (so a rerun finds them), or, without the cache, in a folder removed after the build."""
+        if self.options.use_cache:
+            return self.cache.path("expression", name, self.keys[name], suffix=".exr")
+        return _spill_dir(self.out_dir) / f"{name}.exr"
+
+    def is_cached(self, name: str) -> bool:
+        """Whether expression ``name`` has a complete cache entry (its record and its maps)."""
+        return (self.options.use_cache and self.cache.path("expression", name, self.keys[name]).is_file()
+                and self.maps_path(name).is_file())
+
+
+class BuildInterrupted(KeyboardInterrupt):
+    """Ctrl-C (SIGINT) stopped a build; the expressions finished so far are kept in the cache.
+
+    Attributes
+    ----------
+    kept, total : int
+        Expressions with a complete cache entry, and expressions planned.
+    cache_dir : Path
+        ``RIG_DIR/.cache``; running the same build again resumes from it.
+    """
+
+    def __init__(self, kept: int, total: int, cache_dir: Path):
+        self.kept, self.total, self.cache_dir = kept, total, cache_dir
+        super().__init__(f"interrupted: {kept} of {total} expressions kept in {cache_dir}; "
+                         "run the same command again to resume")
+
 
 def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral", resolution: int = 1024,
           artist_mesh: str | Path | None = None, vertices: int = 12000, texture_size: int | None = None,
@@ -70,24 +166,28 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
           strict: bool = False) -> Rig:
     """Build a blendshape rig from a folder of expression scans.
 
+    :func:`plan_build`, :func:`run_neutral`, :func:`run_expression` for each expression
+    (``jobs`` at once) and :func:`write_rig`, in one process.
+
     Parameters
     ----------
     scans_dir : path-like
         One scan per expression, named after it (``neutral.obj``, ``jawOpen.ply``...),
         optionally with ``<name>.landmarks.json`` and ``<name>.edits.json`` beside.
+        Names may use ASCII letters, digits, ``_``, ``.`` and ``-`` (see :data:`scanrig.rig.SAFE_NAME_PATTERN`).
     out_dir : path-like
         The rig folder (created; must not be the scans folder).
     neutral : str
         Name of the neutral scan, the rig's rest shape and UV space.
     resolution : int
-        Side of the cylindrical maps in pixels.
+        Side of the cylindrical maps in pixels (128..8192).
     artist_mesh : path-like, optional
         OBJ in the neutral scan's frame and unit to use as the rig topology;
-        by default the neutral face region is decimated to ``vertices``.
+        by default the neutral face region is decimated to ``vertices`` (100..1,000,000).
     texture_size : int, optional
-        Side of the output textures (default ``resolution``).
+        Side of the output textures in pixels (64..8192; default ``resolution``).
     jobs : int
-        Expressions processed at once.
+        Expressions processed at once (1..256).
     use_cache : bool
         Reuse results of unchanged scans from ``out_dir/.cache``.
     split_symmetric : bool
@@ -98,6 +198,8 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
         only, optical flow only) used by the benchmark.
     detector : LandmarkDetector, optional
         Landmark detector (default dlib's 68-point predictor).
+    progress : callable, optional
+        See :data:`ProgressCallback`.
     strict : bool
         Stop at the first expression that fails, writing nothing.  By default
         an expression that fails any stage is left out and reported
@@ -114,21 +216,31 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
     Raises
     ------
     InputError
-        Bad options, a bad neutral scan, a bad ``masks.json``; with ``strict``,
+        Bad options or scan names, a bad neutral scan, a bad ``masks.json``; with ``strict``,
         any expression's bad input.
     StageError
         The neutral cannot be processed, or no expression could be built (every
         failure is named); with ``strict``, the first expression that fails.
+    BuildInterrupted
+        On Ctrl-C: the running expressions finish and, like every one finished before, stay in
+        ``out_dir/.cache``; the pending ones are cancelled and nothing else is written.
     """
 
     opts = BuildOptions(neutral=neutral, resolution=int(resolution),
                         artist_mesh=Path(artist_mesh) if artist_mesh else None, vertices=int(vertices),
-                        texture_size=texture_size, jobs=max(1, int(jobs)), use_cache=use_cache,
-                        split_symmetric=split_symmetric, correspondence=correspondence)
-    scans_dir, out_dir = Path(scans_dir), Path(out_dir)
+                        texture_size=None if texture_size is None else int(texture_size), jobs=int(jobs),
+                        use_cache=use_cache, split_symmetric=split_symmetric, correspondence=correspondence)
+    out_dir = Path(out_dir)
     created = not out_dir.exists()
+    plan = plan_build(scans_dir, out_dir, opts, detector=detector, strict=strict)
     try:
-        return _build(scans_dir, out_dir, opts, detector=detector, progress=progress, strict=strict)
+        return _run(plan, progress or (lambda *_: None))
+    except KeyboardInterrupt:
+        shutil.rmtree(_spill_dir(out_dir), ignore_errors=True)
+        kept = sum(plan.is_cached(n) for n in plan.names)
+        if created and not any(out_dir.glob(".cache/*.npz")):
+            shutil.rmtree(out_dir, ignore_errors=True)
+        raise BuildInterrupted(kept, len(plan.names), out_dir / ".cache") from None
     except BaseException:
         if created:  # a failed build leaves nothing behind (not even the cache it started)
             shutil.rmtree(out_dir, ignore_errors=True)
@@ -138,50 +250,68 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
 
 
 def _spill_dir(out_dir: Path) -> Path:
-    """Where expressions' warped maps wait, written as soon as computed, for the outputs."""
+    """Where expressions' warped maps wait for the outputs when the cache is off."""
     return out_dir / ".cache" / "maps-in-progress"
 
 
-def _build(scans_dir: Path, out_dir: Path, opts: BuildOptions, *, detector, progress: ProgressCallback | None,
-           strict: bool) -> Rig:
-    """:func:`build` once its options are checked; see there."""
-    report = progress or (lambda *_: None)
-    t_start = time.perf_counter()
+def plan_build(scans_dir: str | Path, out_dir: str | Path, options: BuildOptions, *,
+               detector: landmarks.LandmarkDetector | None = None, strict: bool = False) -> BuildPlan:
+    """Check a build's options and inputs and work out what it will compute; loads no scan.
 
-    # -- 1. validate every input before anything is computed or written ------
-    paths = find_scans(scans_dir)
-    _check_out_dir(out_dir, scans_dir)
-    if opts.neutral not in paths:
-        raise InputError(scans_dir, f"no neutral scan named {opts.neutral!r} (found: {', '.join(paths)}); "
-                         "name it neutral.obj or pass --neutral NAME")
-    if len(paths) < 2:
-        raise InputError(scans_dir, "only the neutral scan is there: a rig needs at least one expression")
-    if opts.resolution < 128 or opts.resolution > 8192:
-        raise InputError(None, f"--resolution {opts.resolution} is out of range (128..8192)")
+    Parameters
+    ----------
+    scans_dir, out_dir : path-like
+        As for :func:`build`.
+    options : BuildOptions
+    detector : LandmarkDetector, optional
+        Kept in the plan for the stages (default dlib's).
+    strict : bool
+        An expression whose edits file or scan cannot be read raises here instead of being
+        recorded in :attr:`BuildPlan.failed`.
+
+    Returns
+    -------
+    BuildPlan
+
+    Raises
+    ------
+    InputError
+        An option out of range, a missing artist mesh, no scans folder, a scan whose name is not
+        a plain file name (:data:`scanrig.rig.SAFE_NAME_PATTERN`: the rig could not be loaded),
+        no neutral scan of that name (the names found are listed), no expression, a rig folder
+        that is (or contains) the scans folder, a bad ``masks.json``.
+    """
+    scans_dir, out_dir = Path(scans_dir), Path(out_dir)
+    opts = options
+    opts.check()
     artist_digest = None
     if opts.artist_mesh is not None:
         if not opts.artist_mesh.is_file():
             raise InputError(opts.artist_mesh, "artist mesh not found")
         artist_digest = digest_files([opts.artist_mesh])
+    paths = find_scans(scans_dir)
+    _check_out_dir(out_dir, scans_dir)
+    _check_names(paths)
+    if opts.neutral not in paths:
+        raise InputError(scans_dir, f"no neutral scan named {opts.neutral!r} (found: {', '.join(paths)}); "
+                         "name it neutral.obj or pass --neutral with one of the names found")
+    if len(paths) < 2:
+        raise InputError(scans_dir, "only the neutral scan is there: a rig needs at least one expression")
+
     failed: dict[str, ExpressionFailure] = {}
 
-    def fail(name: str, stage: str, exc: Exception) -> None:
-        """Leave one expression out (or, with ``strict``, stop the build)."""
+    def fail(name: str, exc: ScanrigError) -> None:
         if strict:
             raise exc
-        internal = not isinstance(exc, ScanrigError)
-        failed[name] = ExpressionFailure(name, stage, f"{type(exc).__name__}: {exc}" if internal else str(exc),
-                                         internal=internal)
-        report(f"expression {name} failed ({stage})", done, total)
+        failed[name] = ExpressionFailure(name, "inputs", str(exc), exception=exc)
 
-    done, total = 0, len(paths) + 2
     edits = {}
     for name, path in paths.items():
         if name != opts.neutral:
             try:
                 edits[name] = _load_edits(path)
             except ScanrigError as exc:
-                fail(name, "inputs", exc)
+                fail(name, exc)
     overrides_path = scans_dir / "masks.json"
     overrides = masks.load_overrides(overrides_path) if overrides_path.is_file() else None
     if overrides:
@@ -192,106 +322,230 @@ def _build(scans_dir: Path, out_dir: Path, opts: BuildOptions, *, detector, prog
             try:
                 digests[name] = digest_files(scan_inputs(path))
             except OSError as exc:  # unreadable: the expression's input is bad, not the build
-                fail(name, "inputs", InputError(path, f"cannot be read ({exc.strerror or exc})"))
+                fail(name, InputError(path, f"cannot be read ({exc.strerror or exc})"))
     params = opts.key_params(artist_digest)
-    cache = Cache(out_dir / ".cache", enabled=opts.use_cache)
     names = [n for n in paths if n != opts.neutral and n not in failed]
-    keys = {n: make_key("expression", digests[n], digests[opts.neutral], params) for n in names}
-    neutral_key = make_key("neutral", digests[opts.neutral], params)
+    return BuildPlan(scans_dir=scans_dir, out_dir=out_dir, options=opts, paths=paths, names=names,
+                     edits=edits, overrides=overrides or None, digests=digests,
+                     keys={n: make_key("expression", digests[n], digests[opts.neutral], params) for n in names},
+                     neutral_key=make_key("neutral", digests[opts.neutral], params), failed=failed,
+                     strict=strict, detector=detector)
 
-    cached_expr = {n: cache.load("expression", n, keys[n]) for n in names}
-    cached_expr = {n: c for n, c in cached_expr.items()
-                   if c is not None and (out_dir / "maps" / f"{n}.exr").is_file()}
-    cached_neutral = cache.load("neutral", opts.neutral, neutral_key)
-    to_load = [n for n in [opts.neutral, *names] if n not in cached_expr and not (n == opts.neutral and cached_neutral)]
+
+def _check_names(paths: dict[str, Path]) -> None:
+    """Refuse scans whose names a rig cannot hold (``Rig.load`` would refuse the rig)."""
+    bad = [n for n in paths if not SAFE_NAME_PATTERN.fullmatch(n)]
+    if not bad:
+        return
+    path = paths[bad[0]]
+    others = f" ({len(bad) - 1} other scan(s) too: {', '.join(map(repr, bad[1:]))})" if len(bad) > 1 else ""
+    raise InputError(path, f"{bad[0]!r} cannot be an expression name: names may use only ASCII letters, "
+                     "digits and '_', then also '.' and '-'; rename the scan (and its .landmarks.json / "
+                     f".edits.json beside it), e.g. to {suggest_name(bad[0]) + path.suffix!r}{others}")
+
+
+def suggest_name(name: str) -> str:
+    """A plain-file-name spelling of ``name`` (accents dropped, other characters as ``_``).
+
+    >>> suggest_name("big smile é")
+    'big_smile_e'
+    """
+    ascii_name = unicodedata.normalize("NFKD", name).encode("ascii", "ignore").decode()
+    out = "".join(c if c.isalnum() or c in "_.-" else "_" for c in ascii_name).lstrip(".-")
+    return out or "expression"
+
+
+def run_neutral(plan: BuildPlan, *, scan: Scan | None = None) -> NeutralStage:
+    """The neutral's stage, from the cache or computed (and then cached).
+
+    Parameters
+    ----------
+    plan : BuildPlan
+    scan : Scan, optional
+        The neutral scan if already loaded (else it is loaded when the cache misses).
+
+    Returns
+    -------
+    NeutralStage
+        With ``reference`` and ``regions`` prepared for the expressions' alignment.
+
+    Raises
+    ------
+    InputError, StageError
+        The neutral scan is bad or cannot be processed.
+    """
+    cache = plan.cache
+    cached = cache.load("neutral", plan.neutral, plan.neutral_key)
+    if cached is not None:
+        stage = results.neutral_from_cache(cached)
+    else:
+        if scan is None:
+            scan = load_scan(plan.paths[plan.neutral], name=plan.neutral)
+        stage = _process_neutral(scan, plan.options, plan.detector)
+        results.neutral_to_cache(cache, plan.neutral, plan.neutral_key, stage)
+    stage.reference = align.prepare_neutral(stage.maps.position[stage.maps.valid], None, stage.landmarks_mm,
+                                            stage.landmarks_valid, path=plan.paths[plan.neutral])
+    stage.regions = align.correspondence_regions(stage.maps, stage.landmarks_mm, stage.landmarks_valid)
+    return stage
+
+
+def cached_expression(plan: BuildPlan, name: str) -> ExpressionResult | None:
+    """Expression ``name``'s result from the cache (its maps at ``maps_file``), or None on a miss."""
+    if not plan.is_cached(name):
+        return None
+    entry = plan.cache.load("expression", name, plan.keys[name])
+    if entry is None:
+        return None
+    res = results.expression_from_cache(name, entry)
+    res.maps_file = plan.maps_path(name)
+    return res
+
+
+def run_expression(plan: BuildPlan, neutral: NeutralStage, name: str, *,
+                   scan: Scan | None = None) -> ExpressionResult | ExpressionFailure:
+    """One expression's stages 2-7, or its result from the cache; stored in the cache when done.
+
+    The warped maps are written beside the cache entry (``warped`` is None and ``maps_file`` names
+    them in the result) and the entry itself last, each atomically: an entry counts only once
+    both exist, so a build killed at any moment resumes from every expression finished before.
+
+    Parameters
+    ----------
+    plan : BuildPlan
+    neutral : NeutralStage
+        From :func:`run_neutral` (read only; shared by concurrent calls).
+    name : str
+        One of ``plan.names``.
+    scan : Scan, optional
+        The expression's scan if already loaded.
+
+    Returns
+    -------
+    ExpressionResult or ExpressionFailure
+        A failure, bug or bad input, is returned, not raised: one expression's failure must not
+        cost the rig (:func:`build` raises it with ``strict``; ``exception`` holds it).
+    """
+    hit = cached_expression(plan, name)
+    if hit is not None:
+        return hit
+    stage = ["inputs"]
+    try:
+        t = time.perf_counter()
+        if scan is None:
+            scan = load_scan(plan.paths[name], name=name)
+        load_s = time.perf_counter() - t
+        stage[0] = "landmarks"
+        res = _process_expression(scan, neutral, neutral.reference, plan.edits.get(name), plan.options,
+                                  plan.detector, regions=neutral.regions, stage=stage)
+        res.timings["load_s"] = load_s
+        # the warped maps (40 MB at 1024x1024) wait on disk, not in memory, for the outputs
+        stage[0] = "outputs"
+        res.maps_file = plan.maps_path(name)
+        unwrap.write_maps(res.maps_file, res.warped)
+        res.warped = None
+        results.expression_to_cache(plan.cache, name, plan.keys[name], res)
+        return res
+    except Exception as exc:  # noqa: BLE001 - one expression's failure, bug or not, must not cost the rig
+        internal = not isinstance(exc, ScanrigError)
+        return ExpressionFailure(name, stage[0], f"{type(exc).__name__}: {exc}" if internal else str(exc),
+                                 internal=internal, exception=exc)
+
+
+def write_rig(plan: BuildPlan, neutral: NeutralStage, built: list[ExpressionResult],
+              failures: list[ExpressionFailure], *, load_s: float = 0.0) -> Rig:
+    """Assemble the rig from the built expressions and write it into ``plan.out_dir``.
+
+    Parameters
+    ----------
+    plan : BuildPlan
+    neutral : NeutralStage
+    built : list of ExpressionResult
+        In any order (the rig follows ``plan.names``); their maps at ``maps_file``.
+    failures : list of ExpressionFailure
+        The expressions left out (named in ``rig.json`` and ``report.html``); those of
+        ``plan.failed`` are added when missing.
+    load_s : float
+        Seconds spent loading scans before the stages, for the manifest.
+
+    Returns
+    -------
+    Rig
+        As written (:mod:`.outputs`); ``metadata`` is ``rig.json``.
+
+    Raises
+    ------
+    StageError
+        No expression was built (every failure is named).
+    """
+    failed = {**plan.failed, **{f.name: f for f in failures}}
+    by_name = {r.name: r for r in built}
+    if not by_name:
+        raise StageError(plan.scans_dir, "no expression could be built: " + "; ".join(
+            f"{f.name} ({f.stage}): {f.error}" for n in plan.paths if (f := failed.get(n)) is not None))
+    ordered = [by_name[n] for n in plan.names if n in by_name]
+    overrides = plan.overrides
+    if overrides:  # the overrides of left-out expressions have nothing to apply to
+        names = {r.name for r in ordered}
+        overrides = {k: v for k, v in overrides.items() if k in names or k[:-2] in names}
+    rig = _assemble(neutral, ordered, plan.options, overrides)
+    rig.metadata = _manifest(rig, neutral, ordered, load_s, plan.options)
+    rig.metadata["failed"] = {n: failed[n].to_dict() for n in plan.paths if n in failed}
+    write_outputs(plan.out_dir, rig, neutral, ordered, failed=[failed[n] for n in plan.paths if n in failed])
+    shutil.rmtree(_spill_dir(plan.out_dir), ignore_errors=True)
+    return rig
+
+
+def _run(plan: BuildPlan, report: ProgressCallback) -> Rig:
+    """:func:`build` once planned: the stages in this process, expressions on ``jobs`` threads."""
+    t_start = time.perf_counter()
+    failed: dict[str, ExpressionFailure] = {}
+    built = {n: r for n in plan.names if (r := cached_expression(plan, n)) is not None}
+    todo = [n for n in plan.names if n not in built]
+    neutral_cached = plan.options.use_cache and plan.cache.path("neutral", plan.neutral, plan.neutral_key).is_file()
     # --strict reads every scan before computing anything; otherwise each expression's scan is read by
     # its worker, so at most `jobs` of them are in memory at once
-    preload = to_load if strict else [n for n in to_load if n == opts.neutral]
-    total = len(preload) + len(names) - len(cached_expr) + 2
+    preload = ([] if neutral_cached else [plan.neutral]) + (todo if plan.strict else [])
+    done, total = 0, len(preload) + len(todo) + 2  # loads, the neutral, the expressions, the writing
+
     scans: dict[str, Scan] = {}
     t0 = time.perf_counter()
     for n in preload:
-        report(f"loading {paths[n].name}", done, total)
-        try:
-            scans[n] = load_scan(paths[n], name=n)
-        except ScanrigError as exc:
-            if n == opts.neutral:
-                raise
-            fail(n, "inputs", exc)
+        report(f"loading {plan.paths[n].name}", done, total)
+        scans[n] = load_scan(plan.paths[n], name=n)  # a bad neutral, or any bad scan with --strict, stops here
         done += 1
     load_time = time.perf_counter() - t0
 
-    # -- 2. neutral ----------------------------------------------------------
-    report("neutral: landmarks, unwrap, artist mesh", done, total)
-    if cached_neutral is not None:
-        neutral_stage = results.neutral_from_cache(cached_neutral)
-    else:
-        neutral_stage = _process_neutral(scans[opts.neutral], opts, detector)
-        results.neutral_to_cache(cache, opts.neutral, neutral_key, neutral_stage)
+    report("neutral (from the cache)" if neutral_cached else "neutral: landmarks, unwrap, artist mesh", done, total)
+    neutral = run_neutral(plan, scan=scans.pop(plan.neutral, None))
     done += 1
 
-    # -- 3. expressions, in parallel ----------------------------------------
-    reference = align.prepare_neutral(neutral_stage.maps.position[neutral_stage.maps.valid], None,
-                                      neutral_stage.landmarks_mm, neutral_stage.landmarks_valid,
-                                      path=paths[opts.neutral])
-    regions = align.correspondence_regions(neutral_stage.maps, neutral_stage.landmarks_mm,
-                                           neutral_stage.landmarks_valid)
-    by_name: dict[str, ExpressionResult] = {}
-    for n, entry in cached_expr.items():
-        by_name[n] = results.expression_from_cache(n, entry)
-    todo = [n for n in names if n not in by_name and n not in failed]
-
-    spill = _spill_dir(out_dir)
-
-    def work(name: str) -> tuple[str, ExpressionResult | None, str, Exception | None]:
-        stage = ["inputs"]
+    last = ""  # the last expression's report is merged with the writing's (one step, one count)
+    if todo:
+        report(f"expressions: {len(todo)} to build, {plan.options.jobs} at a time", done, total)
+    with ThreadPoolExecutor(max_workers=plan.options.jobs) as pool:
+        futures = {pool.submit(run_expression, plan, neutral, n, scan=scans.pop(n, None)): n for n in todo}
         try:
-            t = time.perf_counter()
-            scan = scans.pop(name, None)
-            if scan is None:
-                scan = load_scan(paths[name], name=name)
-            load_s = time.perf_counter() - t
-            stage[0] = "landmarks"
-            res = _process_expression(scan, neutral_stage, reference, edits[name], opts, detector,
-                                      regions=regions, stage=stage)
-            res.timings["load_s"] = load_s
-            # the warped maps (40 MB at 1024x1024) wait on disk, not in memory, for the outputs
-            stage[0] = "outputs"
-            res.maps_file = spill / f"{name}.exr"
-            unwrap.write_maps(res.maps_file, res.warped)
-            res.warped = None
-            return name, res, stage[0], None
-        except Exception as exc:  # noqa: BLE001 - one expression's failure, bug or not, must not cost the rig
-            return name, None, stage[0], exc
-
-    with ThreadPoolExecutor(max_workers=opts.jobs) as pool:
-        try:
-            for name, res, stage, exc in pool.map(work, todo):
+            for future in as_completed(futures):
+                out = future.result()
                 done += 1
-                if exc is not None:
-                    fail(name, stage, exc)
-                    continue
-                by_name[name] = res
-                results.expression_to_cache(cache, name, keys[name], res)
-                report(f"expression {name}", done, total)
+                if isinstance(out, ExpressionFailure):
+                    if plan.strict:
+                        raise out.exception
+                    failed[out.name] = out
+                    line = f"expression {out.name} failed ({out.stage})"
+                else:
+                    built[out.name] = out
+                    line = f"expression {out.name}"
+                if done < total - 1:
+                    report(line, done, total)
+                else:
+                    last = line + "; "
         except BaseException:  # strict mode's first failure, or Ctrl-C: do not compute the rest
             pool.shutdown(wait=True, cancel_futures=True)
             raise
-    if not by_name:
-        raise StageError(scans_dir, "no expression could be built: " + "; ".join(
-            f"{f.name} ({f.stage}): {f.error}" for f in failed.values()))
 
-    # -- 4. outputs ----------------------------------------------------------
-    report("writing the rig", done, total)
-    ordered = [by_name[n] for n in names if n in by_name]
-    if overrides:  # the overrides of left-out expressions have nothing to apply to
-        built = {r.name for r in ordered}
-        overrides = {k: v for k, v in overrides.items() if k in built or k[:-2] in built}
-    rig = _assemble(neutral_stage, ordered, opts, overrides)
-    rig.metadata = _manifest(rig, neutral_stage, ordered, load_time, opts)
-    rig.metadata["failed"] = {n: failed[n].to_dict() for n in paths if n in failed}
-    write_outputs(out_dir, rig, neutral_stage, ordered, failed=[failed[n] for n in paths if n in failed])
-    shutil.rmtree(spill, ignore_errors=True)
+    report(f"{last}writing the rig", done, total)
+    rig = write_rig(plan, neutral, list(built.values()), list(failed.values()), load_s=load_time)
     rig.metadata["timings"]["total_s"] = round(time.perf_counter() - t_start, 3)
     report("done", total, total)
     return rig

@@ -77,14 +77,16 @@ class Cache:
         self.folder = Path(folder)
         self.enabled = enabled
 
-    def _path(self, stage: str, name: str, key: str) -> Path:
-        return self.folder / f"{stage}-{name}-{key}.npz"
+    def path(self, stage: str, name: str, key: str, *, suffix: str = ".npz") -> Path:
+        """The entry's file, or with another ``suffix`` a companion file of it (an expression's
+        ``.exr`` maps), removed with the entry when a newer key of that stage and name is stored."""
+        return self.folder / f"{stage}-{name}-{key}{suffix}"
 
     def load(self, stage: str, name: str, key: str) -> dict | None:
         """The stored arrays (and JSON metadata under ``"meta"``) or None."""
         if not self.enabled:
             return None
-        path = self._path(stage, name, key)
+        path = self.path(stage, name, key)
         if not path.is_file():
             return None
         try:
@@ -98,18 +100,19 @@ class Cache:
 
     def store(self, stage: str, name: str, key: str, arrays: dict, meta: dict | None = None) -> None:
         """Store ``arrays`` (name -> ndarray) and JSON-able ``meta``; drop older
-        entries of the same stage and name."""
+        entries of the same stage and name, and their companion files (see :meth:`path`)."""
         if not self.enabled:
             return
         self.folder.mkdir(parents=True, exist_ok=True)
         prefix = f"{stage}-{name}-"
-        for old in self.folder.glob(f"{prefix}*.npz"):
-            if re.fullmatch(r"[0-9a-f]{32}", old.name[len(prefix):-len(".npz")]):
+        for old in self.folder.glob(f"{prefix}*"):
+            m = re.fullmatch(r"([0-9a-f]{32})\.\w+", old.name[len(prefix):])
+            if m and m[1] != key and old.is_file():
                 old.unlink(missing_ok=True)
         payload = dict(arrays)
         if meta is not None:
             payload["meta"] = np.array(json.dumps(meta, default=_json_default))
-        with atomic_path(self._path(stage, name, key)) as tmp:
+        with atomic_path(self.path(stage, name, key)) as tmp:
             with open(tmp, "wb") as f:
                 np.savez(f, **payload)
 

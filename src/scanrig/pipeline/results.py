@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import mesh, unwrap
+from .. import align, mesh, unwrap
 from .cache import Cache
 
 
@@ -34,6 +34,9 @@ class NeutralStage:
     texture: np.ndarray  # (S, S, 3) float32 neutral texture in the artist layout
     texture_region: np.ndarray  # (S, S) bool face region in the texture layout
     timings: dict = field(default_factory=dict)
+    # prepared for the expressions by pipeline.run_neutral (not cached: derived in well under a second)
+    reference: align.NeutralReference | None = None  # the neutral's side of the rigid alignment
+    regions: tuple[np.ndarray, np.ndarray] | None = None  # align.correspondence_regions: refinement masks
 
 
 @dataclass
@@ -67,9 +70,14 @@ class ExpressionFailure:
     stage: str
     error: str
     internal: bool = False
+    exception: BaseException | None = field(default=None, repr=False, compare=False)  # what was raised (strict mode re-raises it)
 
     def to_dict(self) -> dict:
         return {"stage": self.stage, "error": self.error, "internal": self.internal}
+
+    def __getstate__(self) -> dict:
+        # sent between processes (scanrig batch) without ``exception``: scanrig's errors do not unpickle
+        return {**self.__dict__, "exception": None}
 
 
 def maps_arrays(prefix: str, maps: unwrap.FaceMaps) -> dict:
