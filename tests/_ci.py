@@ -17,3 +17,14 @@ def unavailable(message: str) -> NoReturn:
     if os.environ.get("CI", "").lower() == "true":
         pytest.fail(f"CI=true but {message}", pytrace=False)
     pytest.skip(message)
+
+
+def require_module(name: str):
+    """Import an optional test dependency; skip without it, but fail under CI=true."""
+    import importlib
+
+    try:
+        return importlib.import_module(name)
+    except ImportError:
+        message = f"{name} is not installed (pip install -e '.[test]')"
+        unavailable(message)

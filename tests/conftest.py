@@ -32,12 +32,12 @@ def ict_dir() -> Path:
     return _require(ICT_DIR / "ict_facekit.npz", "ICT-FaceKit data").parent
 
 
-def require_module(name: str):
-    """Import an optional test dependency; skip without it, but fail under CI=true."""
-    import importlib
+@pytest.fixture(scope="module")
+def browser():
+    """Headless Chromium (tests/_browser.py), one per test module."""
+    from _browser import launch, sync_playwright
 
-    try:
-        return importlib.import_module(name)
-    except ImportError:
-        message = f"{name} is not installed (pip install -e '.[test]')"
-        unavailable(message)
+    with sync_playwright() as p:
+        b = launch(p)
+        yield b
+        b.close()

@@ -170,9 +170,15 @@ def extract_shape(artist: ArtistMesh, warped) -> tuple[np.ndarray, np.ndarray]:
 # ---------------------------------------------------------------------------
 
 #: A vertex's displacement below ``NOISE_LOW`` times its noise level is noise (the delta is zeroed)...
-NOISE_LOW = 2.0
+NOISE_LOW = 1.0
 #: ...and above ``NOISE_HIGH`` times it, motion (the delta is kept exactly); a smoothstep in between.
-NOISE_HIGH = 3.5
+#: Chosen on the tuning subjects (benchmarks/bench_deltas.py: built-in seed 0, population seeds
+#: 100, 101, 103): 1/2 gave the lowest mean vertex error of 0/0 (fold repair only), 1/2, 1.5/2.5
+#: and 2/3.5 on each of the four; 2/3.5 zeroed true motion of the ICT subjects' lower face.
+NOISE_HIGH = 2.0
+#: Displacements over this many times a vertex's noise level are motion the fold repair keeps
+#: (:func:`repair_folds` ``keep``): a closing lid stays closed, the still skin it covers follows it.
+KEEP_NOISE = 4.0
 #: The smallest noise level any vertex gets (mm): even an exact scan is rounded to a map pixel.
 MIN_NOISE_MM = 0.05
 #: The weight is smoothed over this many times the smoothing radius, then cut to exact 0 and 1 at these values.
@@ -320,8 +326,9 @@ def noise_weights(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
 
 
 def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *,
-                 source_index: np.ndarray | None = None, rings: int = 1, steps: int = 4,
-                 smooth_rounds: int = 30, max_rounds: int = 60) -> tuple[np.ndarray, np.ndarray]:
+                 source_index: np.ndarray | None = None, keep: np.ndarray | None = None, keep_rounds: int = 30,
+                 rings: int = 1, steps: int = 4, smooth_rounds: int = 30,
+                 max_rounds: int = 60) -> tuple[np.ndarray, np.ndarray]:
     """``vertices`` with its folded triangles (:func:`flipped_faces`) unfolded.
 
     Folds come from noise in the delta (``vertices - neutral``) at the scale
@@ -340,7 +347,12 @@ def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *
        its corners: a triangle whose corners share one delta is the neutral's
        triangle moved, never folded.
 
-    Vertices away from the folds keep their delta exactly.  Measured on the
+    Vertices away from the folds keep their delta exactly.  Vertices in ``keep``
+    (the large motions: a closing lid) are not relaxed in the first
+    ``keep_rounds`` rounds unless every corner of a folded triangle is one: a
+    lid that comes down over still skin folds the triangles between them, and
+    the fold is healed by the still side following the lid, not by the lid
+    opening again.  A fold that survives those rounds is relaxed as any other.  Measured on the
     demo rig and two population subjects (3-9 expressions, 12k vertices): 12-315
     folds per target before, none left after at most 60 rounds, about 0.1 s
     per target.
@@ -353,6 +365,8 @@ def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *
         The shape, same frame and unit as ``neutral``.
     source_index : (V,) int, optional
         Copies of one vertex (UV seams) share a source index and move together.
+    keep : (V,) bool, optional
+        Vertices the first ``keep_rounds`` smoothing rounds leave alone where they can (see above).
 
     Returns
     -------
@@ -369,6 +383,9 @@ def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *
     first = np.zeros(m, np.int64)
     first[node[::-1]] = np.arange(len(node))[::-1]  # one vertex per node
     delta = np.asarray(vertices, dtype=np.float64)[first] - neutral[first]  # (n, 3) per node
+    kept = np.zeros(m, bool)
+    if keep is not None:
+        np.logical_or.at(kept, node, np.asarray(keep, dtype=bool))
     region = np.zeros(m, bool)  # nodes changed so far
     for rnd in range(max_rounds):
         bad = flipped_faces(neutral, faces, neutral + delta[node])
@@ -380,6 +397,10 @@ def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *
             near[tri.ravel()] = True
             for _ in range(rings + rnd // 5):  # a fold that survives five rounds gets a wider ring
                 near |= (adj @ near.astype(np.float64)) > 0
+            if rnd < keep_rounds:
+                movable = ~kept
+                movable[tri[kept[tri].all(axis=1)].ravel()] = True  # a fold among kept vertices only
+                near &= movable
             for _ in range(steps):
                 delta[near] = 0.5 * (delta[near] + (walk @ delta)[near])
             region |= near
@@ -440,8 +461,12 @@ def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
         before[i] = int(flipped_faces(neutral, faces, shapes[i]).sum())
         w = weight[i][:, None]
         cleaned = np.where(w == 1.0, shapes[i], neutral + w * (shapes[i] - neutral))  # motion kept exactly
-        out[i], repaired[i] = repair_folds(neutral, faces, cleaned, source_index=source_index,
+        large = np.linalg.norm(cleaned - neutral, axis=1) > KEEP_NOISE * noise  # kept by the fold repair
+        out[i], repaired[i] = repair_folds(neutral, faces, cleaned, source_index=source_index, keep=large,
                                            max_rounds=max_rounds)
+        if flipped_faces(neutral, faces, out[i]).any():  # folds the kept motion pins: relax them as any other
+            out[i], again = repair_folds(neutral, faces, out[i], source_index=source_index, max_rounds=max_rounds)
+            repaired[i] |= again
         after[i] = int(flipped_faces(neutral, faces, out[i]).sum())
     return CleanShapes(out, weight, noise, before, after, repaired)
 

@@ -427,7 +427,7 @@ def _write_realsense_recording(frames: Path, out: Path, n: int) -> None:
 def test_realsense_recording(recordings, detector, tmp_path):
     """A RealSense recording written by pyrealsense2 itself (skipped where pyrealsense2 is not installed,
     a failure under CI)."""
-    from conftest import require_module
+    from _ci import require_module
 
     require_module("pyrealsense2")
     frames, truth = recordings["structure"]

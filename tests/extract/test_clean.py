@@ -51,17 +51,24 @@ def noisy_set():
     return v, f, true, shapes
 
 
-def test_noise_floor_zero_where_still_exact_where_moving(noisy_set):
+@pytest.mark.parametrize("floor", ["default", "strict"])
+def test_noise_floor_zero_where_still_exact_where_moving(noisy_set, floor):
+    """The default floor (1 to 2 noise levels, tuned on the benchmark's accuracy) removes most
+    of the still skin's noise; a stricter one (2 to 3.5) all of it.  Both keep the motion exactly."""
     v, f, true, shapes = noisy_set
-    res = clean_shapes(v, f, shapes)
+    res = clean_shapes(v, f, shapes) if floor == "default" else clean_shapes(v, f, shapes, low=2.0, high=3.5)
     motion = np.linalg.norm(true, axis=2)
     delta = res.vertices - v[None]
     still = motion < 1e-3  # the skin does not move: farther than ~30 mm from the bump centre
     moving = motion > 2.0
     assert still.sum() > 0.5 * still.size and moving.sum() > 200
-    # exactly zero where the skin is still (before: every vertex moves by the noise)
+    # zero where the skin is still (before: most vertices move by more than 0.1 mm of noise)
     assert np.mean(np.linalg.norm(shapes - v[None], axis=2)[still] > 0.1) > 0.5
-    assert np.all(delta[still] == 0.0)
+    if floor == "strict":
+        assert np.all(delta[still] == 0.0)
+    else:
+        assert np.mean(np.linalg.norm(delta[still], axis=1) > 0.1) < 0.15
+        assert np.mean(np.linalg.norm(delta[still], axis=1) > 0.3) < 0.01
     # exactly the input where it moves, so within the noise of the truth
     np.testing.assert_array_equal(res.vertices[moving], shapes[moving])
     assert np.abs(delta[moving] - true[moving]).max() < 0.15 + 5 * SIGMA

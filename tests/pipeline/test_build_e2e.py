@@ -60,6 +60,36 @@ def test_rig_glb_passes_the_khronos_validator(built):
     assert report["issues"]["numErrors"] == 0, report["issues"]["messages"][:5]
 
 
+def test_targets_are_clean_and_rig_glb_plays_what_the_viewer_plays(built):
+    """Every target: no folded triangle, still outside its region; rig.glb's morph targets are
+    ``Rig.evaluate({name: 1})`` (the masks applied), as the viewer and recordings play them."""
+    import pygltflib
+
+    from scanrig.extract import flipped_faces
+
+    root, rig, _ = built
+    masked = {n: rig.evaluate({n: 1.0}) for n in rig.names}
+    for k, name in enumerate(rig.names):
+        assert not flipped_faces(rig.neutral, rig.faces, rig.shapes[k]).any(), name
+        assert not flipped_faces(rig.neutral, rig.faces, masked[name]).any(), name
+        outside = rig.masks.vertex[k] == 0.0
+        moved = np.linalg.norm(masked[name] - rig.neutral, axis=1) > 0.1
+        assert not moved[outside].any(), name
+        assert rig.metadata["quality"][name]["folds"] == 0
+    gltf = pygltflib.GLTF2().load(str(root / "rig" / "rig.glb"))
+    assert gltf.asset.extras["deltas"] == "masked"
+    blob = gltf.binary_blob()
+    prim = gltf.meshes[0].primitives[0]
+    scale = rig.mm_per_unit / 1000.0
+    for k, name in enumerate(rig.names):
+        acc = gltf.accessors[prim.targets[k]["POSITION"]]
+        view = gltf.bufferViews[acc.bufferView]
+        start = view.byteOffset + (acc.byteOffset or 0)
+        delta = np.frombuffer(blob[start:start + acc.count * 12], "<f4").reshape(-1, 3)
+        expected = (masked[name].astype(np.float64) - rig.neutral) * scale
+        np.testing.assert_allclose(delta, expected, atol=1e-7, err_msg=name)
+
+
 def test_expression_vertices_land_on_the_true_skin_points(built):
     _, _, score = built
     per = score["expressions"]

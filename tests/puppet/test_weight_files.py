@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import require_module
+from _ci import require_module
 from scanrig.core import InputError, ScanrigError
 from scanrig.puppet import read_weights
 

@@ -131,7 +131,7 @@ def test_announce_warns_and_lists_the_lan_urls(wildcard_server, grid_rig_dir, la
 # -- the certificate ----------------------------------------------------------------------------
 
 def test_certificate_is_made_once_private_and_reused_while_it_fits(tmp_path):
-    from conftest import require_module
+    from _ci import require_module
 
     require_module("cryptography")
     from cryptography import x509
@@ -172,7 +172,7 @@ def test_certificate_is_made_once_private_and_reused_while_it_fits(tmp_path):
 
 @pytest.fixture(scope="module")
 def https_server(grid_rig_dir, lan_address, cert_dir):
-    from conftest import require_module
+    from _ci import require_module
 
     require_module("cryptography")
     srv = ViewerServer(grid_rig_dir, host=lan_address, https=True, cert_dir=cert_dir).start()
@@ -299,7 +299,7 @@ def test_page_over_plain_http_on_a_lan_address_is_not_secure(pinned_browser, gri
 def test_scanrig_view_https_on_every_interface(grid_rig_dir, lan_address, tmp_path):
     """``scanrig view --host 0.0.0.0 --https``: serves the LAN over HTTPS, prints the warning, the
     headset URLs and the fingerprint of the certificate it made in $XDG_CONFIG_HOME/scanrig."""
-    from conftest import require_module
+    from _ci import require_module
 
     require_module("cryptography")
     with socket.socket() as s:

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import pytest
 
-from _browser import canvas_pixels, launch, open_viewer, sync_playwright
+from _browser import canvas_pixels, open_viewer
 from scanrig.rig import Rig
 from scanrig.viewer import ViewerServer
 from scanrig.viewer import websocket as ws
@@ -33,14 +33,6 @@ def server(grid_rig_dir):
     srv = ViewerServer(grid_rig_dir).start()
     yield srv
     srv.stop()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with sync_playwright() as p:
-        b = launch(p)
-        yield b
-        b.close()
 
 
 @pytest.fixture(scope="module")
@@ -229,6 +221,25 @@ def test_server_serves_its_files(server, grid_rig_dir):
     assert status == 200 and body == (grid_rig_dir / "rig.glb").read_bytes()
     status, body = _get(server, "/api/manifest.json")
     assert status == 200 and json.loads(body)["names"][0] == "eyeBlink_L"
+
+
+def test_a_masked_rig_glb_is_served_raw_for_the_page_to_mask(grid_rig_dir, tmp_path):
+    """``scanrig build`` writes rig.glb with the masks applied; the page masks the deltas itself
+    (and turns the masks off), so the server gives it the raw deltas, made from shapes/."""
+    import shutil
+
+    from scanrig import export
+    from scanrig.viewer.server import _glb_deltas
+
+    rig_dir = tmp_path / "rig"
+    shutil.copytree(grid_rig_dir, rig_dir)
+    rig = Rig.load(rig_dir)
+    export.write_glb(rig_dir / "rig.glb", rig, masked=True)
+    assert _glb_deltas(rig_dir / "rig.glb") == "masked"
+    with ViewerServer(rig_dir) as srv:
+        status, body = _get(srv, "/rig/rig.glb")
+    assert status == 200 and body == export.glb_bytes(rig, masked=False)
+    assert body != (rig_dir / "rig.glb").read_bytes()
 
 
 @pytest.mark.parametrize("path", [

@@ -75,6 +75,7 @@ class BuildOptions:
     use_cache: bool = True
     split_symmetric: bool = False
     correspondence: str = "both"  # "landmarks" or "flow": the benchmark's ablations
+    clean_deltas: bool = True  # extract.clean_shapes: noise floor and fold repair (False: the benchmark's "before")
 
     def key_params(self, artist_digest: str | None) -> dict:
         return {"resolution": self.resolution, "vertices": self.vertices, "artist": artist_digest,
@@ -163,7 +164,7 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
           artist_mesh: str | Path | None = None, vertices: int = 12000, texture_size: int | None = None,
           jobs: int = 1, use_cache: bool = True, split_symmetric: bool = False, correspondence: str = "both",
           detector: landmarks.LandmarkDetector | None = None, progress: ProgressCallback | None = None,
-          strict: bool = False) -> Rig:
+          strict: bool = False, clean_deltas: bool = True) -> Rig:
     """Build a blendshape rig from a folder of expression scans.
 
     :func:`plan_build`, :func:`run_neutral`, :func:`run_expression` for each expression
@@ -200,6 +201,10 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
         Landmark detector (default dlib's 68-point predictor).
     progress : callable, optional
         See :data:`ProgressCallback`.
+    clean_deltas : bool
+        Clean the deltas (:func:`scanrig.extract.clean_shapes`): exactly zero where the
+        skin does not move, no folded triangles.  False keeps them as extracted (the
+        benchmark's "before").
     strict : bool
         Stop at the first expression that fails, writing nothing.  By default
         an expression that fails any stage is left out and reported
@@ -229,7 +234,8 @@ def build(scans_dir: str | Path, out_dir: str | Path, *, neutral: str = "neutral
     opts = BuildOptions(neutral=neutral, resolution=int(resolution),
                         artist_mesh=Path(artist_mesh) if artist_mesh else None, vertices=int(vertices),
                         texture_size=None if texture_size is None else int(texture_size), jobs=int(jobs),
-                        use_cache=use_cache, split_symmetric=split_symmetric, correspondence=correspondence)
+                        use_cache=use_cache, split_symmetric=split_symmetric, correspondence=correspondence,
+                        clean_deltas=clean_deltas)
     out_dir = Path(out_dir)
     created = not out_dir.exists()
     plan = plan_build(scans_dir, out_dir, opts, detector=detector, strict=strict)
@@ -435,8 +441,9 @@ def run_expression(plan: BuildPlan, neutral: NeutralStage, name: str, *,
             scan = load_scan(plan.paths[name], name=name)
         load_s = time.perf_counter() - t
         stage[0] = "landmarks"
-        res = _process_expression(scan, neutral, neutral.reference, plan.edits.get(name), plan.options,
-                                  plan.detector, regions=neutral.regions, stage=stage)
+        prepared = prepare_expression(scan, neutral, detector=plan.detector, stage=stage)
+        res = solve_expression(prepared, neutral, edits=plan.edits.get(name), options=plan.options, stage=stage)
+        res.correspondence = None  # not kept: the flow fields weigh tens of MB per expression
         res.timings["load_s"] = load_s
         # the warped maps (40 MB at 1024x1024) wait on disk, not in memory, for the outputs
         stage[0] = "outputs"
@@ -487,8 +494,10 @@ def write_rig(plan: BuildPlan, neutral: NeutralStage, built: list[ExpressionResu
     if overrides:  # the overrides of left-out expressions have nothing to apply to
         names = {r.name for r in ordered}
         overrides = {k: v for k, v in overrides.items() if k in names or k[:-2] in names}
-    rig = _assemble(neutral, ordered, plan.options, overrides)
+    rig, cleaning = _assemble(neutral, ordered, plan.options, overrides)
     rig.metadata = _manifest(rig, neutral, ordered, load_s, plan.options)
+    for name, entry in cleaning.items():
+        rig.metadata["quality"][name].update(entry)
     rig.metadata["failed"] = {n: failed[n].to_dict() for n in plan.paths if n in failed}
     write_outputs(plan.out_dir, rig, neutral, ordered, failed=[failed[n] for n in plan.paths if n in failed])
     shutil.rmtree(_spill_dir(plan.out_dir), ignore_errors=True)
@@ -568,14 +577,32 @@ def _check_overrides(path: Path, overrides: dict, names: list[str]) -> None:
 
 
 def _assemble(neutral: NeutralStage, results: list[ExpressionResult], opts: BuildOptions,
-              overrides: dict | None) -> Rig:
+              overrides: dict | None) -> tuple[Rig, dict]:
     """The rig in the neutral scan's frame and unit, with its region masks and
-    landmark vertices (and symmetric expressions split when asked)."""
+    landmark vertices (and symmetric expressions split when asked), and per
+    expression what the delta cleaning did (for ``rig.json`` ``quality``).
+
+    The deltas are cleaned (:func:`scanrig.extract.clean_shapes`: zero below the
+    noise floor, folds repaired) on all expressions at once, before the split and
+    the mask assignment, so both see motion, not noise.
+    """
     s = neutral.mm_per_unit
     art = neutral.artist
     rig_neutral = (art.vertices / s).astype(np.float32)
     names = [r.name for r in results]
-    shapes = np.stack([r.vertices_mm / s for r in results]).astype(np.float32)
+    shapes_mm = np.stack([r.vertices_mm for r in results]).astype(np.float64)
+    cleaning = {}
+    if opts.clean_deltas:
+        clean = extract.clean_shapes(art.vertices, art.faces, shapes_mm, source_index=art.source_index)
+        shapes_mm = clean.vertices
+        for k, name in enumerate(names):
+            cleaning[name] = {"folds_before_cleaning": int(clean.flips_before[k]),
+                              "folds": int(clean.flips_after[k]),
+                              "still_share": round(float(np.mean(clean.weight[k] == 0.0)), 4)}
+    disp = np.linalg.norm(shapes_mm - art.vertices[None], axis=2)
+    for k, name in enumerate(names):  # on the rig's mesh as written (not the maps)
+        cleaning.setdefault(name, {})["max_displacement_mm"] = float(disp[k].max()) if disp.size else 0.0
+    shapes = (shapes_mm / s).astype(np.float32)
     textures = np.stack([r.texture for r in results])
     lm_vertices = _landmark_vertices(art.map_xy, neutral.landmarks_xy, neutral.landmarks_valid)
     known = lm_vertices >= 0
@@ -591,7 +618,8 @@ def _assemble(neutral: NeutralStage, results: list[ExpressionResult], opts: Buil
     maskset = masks.assign_masks(rig_neutral, shapes, art.uv, regions, names=names, overrides=overrides)
     return Rig(names=names, neutral=rig_neutral, shapes=shapes, faces=art.faces.astype(np.int32),
                uv=art.uv.astype(np.float32), neutral_texture=neutral.texture, textures=textures,
-               unit=landmarks.unit_name(s), mm_per_unit=float(s), masks=maskset, landmark_vertices=lm_vertices)
+               unit=landmarks.unit_name(s), mm_per_unit=float(s), masks=maskset,
+               landmark_vertices=lm_vertices), cleaning
 
 
 def _landmark_vertices(map_xy: np.ndarray, landmarks_xy: np.ndarray, valid: np.ndarray,
@@ -668,15 +696,49 @@ def _process_neutral(scan: Scan, opts: BuildOptions, detector) -> NeutralStage:
                         texture_region=texture_region, timings=timings)
 
 
-def _process_expression(scan: Scan, neutral: NeutralStage, reference: align.NeutralReference, edits,
-                        opts: BuildOptions, detector,
-                        regions: tuple[np.ndarray, np.ndarray] | None = None,
-                        stage: list[str] | None = None) -> ExpressionResult:
-    """Stages 2-7 for one expression; ``stage[0]`` names the stage running (for failure reports)."""
+@dataclass
+class PreparedExpression:
+    """One expression after stages 2-4 (landmarks, rigid alignment, unwrap): what its edits file
+    cannot change.  :func:`prepare_expression`'s result, :func:`solve_expression`'s input (the
+    correspondence editor prepares once and solves after every edit)."""
+
+    scan: Scan
+    landmarks: landmarks.Landmarks  # as detected (or read from its landmarks file), scan frame and unit
+    mm_per_unit: float  # the scan's unit, in mm (estimated, or taken as the neutral's)
+    alignment: align.Alignment  # scan (mm) -> head frame, before the refinement by the correspondence
+    maps: unwrap.FaceMaps  # the expression unwrapped into the neutral's cylinder (its own UV), head frame, mm
+    landmarks_xy: np.ndarray  # (68, 2) map pixels of the aligned landmarks (meaningless where not usable)
+    usable: np.ndarray  # (68,) bool: found in both scans and not an alignment outlier (the pre-warp's)
+    timings: dict = field(default_factory=dict)
+
+
+def prepare_expression(scan: Scan, neutral: NeutralStage, *, detector: landmarks.LandmarkDetector | None = None,
+                       points: landmarks.Landmarks | None = None,
+                       stage: list[str] | None = None) -> PreparedExpression:
+    """Stages 2-4 of one expression: landmarks, unit, rigid alignment to the neutral, unwrap.
+
+    Parameters
+    ----------
+    scan : Scan
+    neutral : NeutralStage
+        From :func:`run_neutral` (``reference`` prepared).
+    detector : LandmarkDetector, optional
+        Default dlib's (or the scan's landmarks file).
+    points : Landmarks, optional
+        Use these landmarks (scan frame and unit) instead of detecting them.
+    stage : list of one str, optional
+        ``stage[0]`` is set to the stage running, for failure reports.
+
+    Raises
+    ------
+    InputError, StageError
+        Naming the scan: no face found, the scan cannot be aligned.
+    """
     stage = stage if stage is not None else [""]
     timings = {}
+    stage[0] = "landmarks"
     t = time.perf_counter()
-    lm = _detect(scan, detector)
+    lm = points if points is not None else _detect(scan, detector)
     s = expression_scale(landmarks.estimate_mm_per_unit(lm), neutral.mm_per_unit)
     timings["landmarks_s"] = time.perf_counter() - t
 
@@ -684,29 +746,45 @@ def _process_expression(scan: Scan, neutral: NeutralStage, reference: align.Neut
     t = time.perf_counter()
     vertices_mm = scan.vertices * s
     points_mm = lm.points * s
-    cyl = neutral.cylinder
     alignment = align.align_to_neutral(vertices_mm, scan.faces, points_mm, lm.valid, None, None, None, None,
-                                       path=scan.path, reference=reference)
+                                       path=scan.path, reference=neutral.reference)
     aligned = transform_points(alignment.matrix, vertices_mm)
     aligned_points = transform_points(alignment.matrix, np.where(lm.valid[:, None], points_mm, 0.0))
     timings["align_s"] = time.perf_counter() - t
 
     stage[0] = "unwrap"
     t = time.perf_counter()
-    maps = unwrap.unwrap(scan, aligned, cyl)
-    lm_xy, _ = cyl.to_map(aligned_points)
+    maps = unwrap.unwrap(scan, aligned, neutral.cylinder)
+    lm_xy, _ = neutral.cylinder.to_map(aligned_points)
     timings["unwrap_s"] = time.perf_counter() - t
+    usable = lm.valid & neutral.landmarks_valid & ~alignment.landmark_outliers  # never pre-warp on an outlier
+    return PreparedExpression(scan=scan, landmarks=lm, mm_per_unit=float(s), alignment=alignment, maps=maps,
+                              landmarks_xy=lm_xy, usable=usable, timings=timings)
 
+
+def solve_expression(prepared: PreparedExpression, neutral: NeutralStage, *, edits: correspond.Edits | None = None,
+                     options: BuildOptions | None = None, stage: list[str] | None = None) -> ExpressionResult:
+    """Stages 5-7 of one prepared expression: correspondence (with its ``edits``), the rigid
+    refinement from it, extraction of the shape and texture, and the quality figures.
+
+    ``ExpressionResult.correspondence`` holds the :class:`scanrig.correspond.Correspondence`
+    (flow, confidence) for callers that show it; it is not cached.
+    """
+    opts = options or BuildOptions()
+    stage = stage if stage is not None else [""]
+    timings = dict(prepared.timings)
+    maps, lm, alignment, s = prepared.maps, prepared.landmarks, prepared.alignment, prepared.mm_per_unit
+    cyl = neutral.cylinder
     stage[0] = "correspond"
     t = time.perf_counter()
-    both = lm.valid & neutral.landmarks_valid & ~alignment.landmark_outliers  # never pre-warp on an outlier
-    corr = correspond.correspond(maps, neutral.maps, lm_xy, neutral.landmarks_xy, both, edits=edits,
-                                 method=opts.correspondence)
+    corr = correspond.correspond(maps, neutral.maps, prepared.landmarks_xy, neutral.landmarks_xy, prepared.usable,
+                                 edits=edits, method=opts.correspondence)
     timings["correspond_s"] = time.perf_counter() - t
 
     # rigid refinement from the texture correspondence (ICP on the forehead is blind to yaw, roll, slide)
     stage[0] = "refine"
     t = time.perf_counter()
+    regions = neutral.regions
     if regions is None:
         regions = align.correspondence_regions(neutral.maps, neutral.landmarks_mm, neutral.landmarks_valid)
     delta, refine = align.refine_with_correspondence(neutral.maps, corr.warped, regions[0], depth_region=regions[1],
@@ -749,11 +827,12 @@ def _process_expression(scan: Scan, neutral: NeutralStage, reference: align.Neut
         "max_displacement_mm": float(np.nanmax(disp)) if np.isfinite(disp).any() else 0.0,
         "texture_psnr_db": psnr(texture, neutral.texture, neutral.texture_region),
     }
-    return ExpressionResult(name=scan.name, vertices_mm=shape_mm, filled=filled, texture=texture,
+    return ExpressionResult(name=prepared.scan.name, vertices_mm=shape_mm, filled=filled, texture=texture,
                             warped=corr.warped, frontal=_frontal_image(lm), displacement=disp,
                             quality=quality, timings={**timings, **{
                                 f"correspond_{k}_s": v / 1000.0
-                                for k, v in corr.stats.get("timings_ms", {}).items()}})
+                                for k, v in corr.stats.get("timings_ms", {}).items()}},
+                            correspondence=corr)
 
 
 def _complete_landmarks(image_points: np.ndarray, map_xy: np.ndarray, valid: np.ndarray) -> np.ndarray:

@@ -7,11 +7,11 @@ next build).  Outputs of expressions no longer in the rig are removed.
 
 Layout::
 
-    RIG_DIR/rig.glb              glTF 2.0, morph targets + per-expression textures
-    RIG_DIR/rig.usda             USD with UsdSkel blend shapes
+    RIG_DIR/rig.glb              glTF 2.0, morph targets (masks applied) + per-expression textures
+    RIG_DIR/rig.usda             USD with UsdSkel blend shapes (masks applied)
     RIG_DIR/rig.json             manifest: names, unit, scale, timings, quality, failed expressions
     RIG_DIR/report.html          visual quality report
-    RIG_DIR/shapes/<name>.obj    neutral and every expression (+ .mtl)
+    RIG_DIR/shapes/<name>.obj    neutral and every expression, unmasked (+ .mtl): what Rig.load reads
     RIG_DIR/textures/<name>.png  matching textures
     RIG_DIR/maps/<name>.exr      cylindrical maps in the neutral UV space
     RIG_DIR/masks/<region>.png   region masks in the texture layout (16-bit)
@@ -58,8 +58,9 @@ def write_outputs(out_dir: Path, rig: Rig, neutral, results, *, failed=()) -> No
             elif r.maps_file is not None:
                 _place(r.maps_file, staging / "maps" / f"{r.name}.exr")
         export.write_shapes(staging, rig)
-        export.write_glb(staging / "rig.glb", rig)
-        export.write_usd(staging / "rig.usda", rig)
+        # what clients load plays what the viewer and Rig.evaluate play: the masks applied
+        export.write_glb(staging / "rig.glb", rig, masked=True)
+        export.write_usd(staging / "rig.usda", rig, masked=True)
         if rig.masks is not None:
             rig.metadata["masks"] = masks.write_masks(staging, rig.names, rig.masks)
         write_text(staging / "rig.json", json.dumps(rig.metadata, indent=2))

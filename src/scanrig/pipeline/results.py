@@ -54,6 +54,7 @@ class ExpressionResult:
     timings: dict
     cached: bool = False
     maps_file: Path | None = None  # the warped maps' EXR, written as soon as computed (out of memory)
+    correspondence: object | None = field(default=None, repr=False)  # correspond.Correspondence, not cached
 
 
 @dataclass

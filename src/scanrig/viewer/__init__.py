@@ -10,14 +10,14 @@ on the GPU, sliders, live weights, WebXR).
 from __future__ import annotations
 
 import sys
-import time
 
-from .network import interface_addresses, is_loopback
-from .server import RigSource, ViewerServer, find_three
+from .network import allowed_hosts, interface_addresses, is_loopback, url_host
+from .server import LocalRequestHandler, RigSource, ViewerServer, find_three, serve_until_interrupted, three_file
 from .tls import Certificate, config_dir, viewer_certificate
 
-__all__ = ["Certificate", "RigSource", "ViewerServer", "announce", "config_dir", "find_three", "interface_addresses",
-           "is_loopback", "view", "viewer_certificate"]
+__all__ = ["Certificate", "LocalRequestHandler", "RigSource", "ViewerServer", "allowed_hosts", "announce", "config_dir",
+           "find_three", "interface_addresses", "is_loopback", "serve_until_interrupted", "three_file", "url_host",
+           "view", "viewer_certificate"]
 
 
 def announce(server: ViewerServer, *, out=None, err=None) -> None:
@@ -85,19 +85,13 @@ def view(rig_dir, *, host: str = "127.0.0.1", port: int = 0, scans=None, open_br
     ViewerServer
         The (stopped, when ``block``) server.
     """
-    import webbrowser
-
     server = ViewerServer(rig_dir, host=host, port=port, scans_dir=scans, https=https, cert_dir=cert_dir).start()
     announce(server)
-    if open_browser:
-        webbrowser.open(server.url)
     if not block:
+        if open_browser:
+            import webbrowser  # only when a page is opened
+
+            webbrowser.open(server.url)
         return server
-    try:
-        while True:
-            time.sleep(3600)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        server.stop()
+    serve_until_interrupted(server, url=server.url, open_browser=open_browser)
     return server

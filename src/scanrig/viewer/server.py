@@ -10,7 +10,9 @@
                                    ``build/three.module(.min).js``,
                                    ``build/three.core(.min).js`` and
                                    ``examples/jsm/**.js`` only
-``/rig/rig.glb``                   the rig (``RIG_DIR/rig.glb``, or the ``.glb`` given)
+``/rig/rig.glb``                   the rig with its raw (unmasked) deltas, which the page
+                                   masks itself: ``RIG_DIR/rig.glb`` when it holds raw deltas,
+                                   else made from the rig's shapes; or the ``.glb`` given
 ``/api/manifest.json``             names, unit, mask assignment, available scans
 ``/api/vertex_masks.bin``          per-vertex masks, (K, V) float32 little-endian
 ``/api/masks.bin``                 region masks as S x S RGBA8 (upper, eye_L, eye_R,
@@ -52,6 +54,7 @@ import ssl
 import struct
 import sys
 import threading
+import time
 from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -102,6 +105,16 @@ def find_three() -> Path:
     return found.resolve()
 
 
+def three_file(three_dir: Path, url_path: str) -> Path | None:
+    """The file of three.js that ``/vendor/three/<url_path>`` names, or None when it is not one
+    the pages use (``build/three.module|core(.min).js``, ``examples/jsm/**.js``) or not inside
+    ``three_dir`` (:func:`find_three`'s folder)."""
+    if not _THREE_FILES.fullmatch(url_path):
+        return None
+    p = (three_dir / url_path).resolve()
+    return p if p.is_file() and p.is_relative_to(three_dir) else None
+
+
 class RigSource:
     """What the server shows: a RIG_DIR, or a standalone ``.glb`` (e.g. a ``--record`` output)."""
 
@@ -110,14 +123,14 @@ class RigSource:
         self.path = path
         self.rig = None
         if path.is_dir():
-            self.glb = path / "rig.glb"
-            if not self.glb.is_file():
-                raise InputError(self.glb, "not found: the rig folder has no rig.glb (rebuild it with `scanrig build`)")
+            self.glb_path = path / "rig.glb"
+            if not self.glb_path.is_file():
+                raise InputError(self.glb_path, "not found: the rig folder has no rig.glb (rebuild it with `scanrig build`)")
 
             self.rig = Rig.load(path, textures=False)
             self.title = path.resolve().name
         elif path.is_file() and path.suffix.lower() == ".glb":
-            self.glb = path
+            self.glb_path = path
             self.title = path.name
         else:
             raise InputError(path, "not a rig folder nor a .glb file")
@@ -129,6 +142,7 @@ class RigSource:
         self._lock = threading.Lock()
         self._masks_bin: bytes | None = None
         self._vmask_bin: bytes | None = None
+        self._raw_glb: bytes | None = None
 
     # -- manifest and binary payloads --------------------------------------
     def manifest(self) -> dict:
@@ -146,6 +160,23 @@ class RigSource:
                 out["masks"] = {"regions": list(rig.masks.regions), "assignment": a.round(4).tolist(),
                                 "size": int(rig.masks.images.shape[-1])}
         return out
+
+    def glb(self) -> Path | bytes:
+        """The GLB the page loads: raw deltas (the page applies the masks, and can turn them off).
+
+        ``scanrig build`` writes ``rig.glb`` with the masks applied (``asset.extras.deltas ==
+        "masked"``), like every export; for such a rig the raw GLB is made once, in memory, from
+        the rig's unmasked ``shapes/`` and textures (about a second for a 12k-vertex rig).
+        A standalone ``.glb`` (a recording) is served as it is.
+        """
+        if self.rig is None or self.rig.masks is None or _glb_deltas(self.glb_path) != "masked":
+            return self.glb_path
+        with self._lock:
+            if self._raw_glb is None:
+                from ..export import glb_bytes  # heavy (pygltflib): only for a masked rig.glb
+
+                self._raw_glb = glb_bytes(Rig.load(self.path), masked=False)
+            return self._raw_glb
 
     def vertex_masks_bin(self) -> bytes | None:
         if self.rig is None or self.rig.masks is None:
@@ -409,17 +440,21 @@ class _Server6(_Server):
     address_family = socket.AF_INET6
 
 
-class _Handler(BaseHTTPRequestHandler):
+class LocalRequestHandler(BaseHTTPRequestHandler):
+    """The request handler base of scanrig's local pages (the viewer, the editor).
+
+    HTTP/1.1, quiet unless ``$SCANRIG_VIEWER_LOG`` is set, and every response sent with
+    ``Cache-Control: no-store`` and ``X-Content-Type-Options: nosniff``.
+    """
+
     protocol_version = "HTTP/1.1"
-    server: _Server
-    server_version = "scanrig-viewer"
 
     def log_message(self, format, *args):  # noqa: A002 - quiet by default
         if os.environ.get("SCANRIG_VIEWER_LOG"):
             super().log_message(format, *args)
 
-    # -- responses ----------------------------------------------------------
-    def _send(self, status: int, body: bytes, ctype: str, *, head_only: bool = False) -> None:
+    def send_body(self, status: int, body: bytes, ctype: str, *, head_only: bool = False) -> None:
+        """Send ``body`` (all of it, its length in the header) as ``ctype`` with ``status``."""
         self.send_response(status)
         self.send_header("Content-Type", ctype)
         self.send_header("Content-Length", str(len(body)))
@@ -428,6 +463,26 @@ class _Handler(BaseHTTPRequestHandler):
         self.end_headers()
         if not head_only:
             self.wfile.write(body)
+
+
+def serve_until_interrupted(server, *, url: str, open_browser: bool) -> None:
+    """Open the web browser on ``url`` (if asked) and return on Ctrl-C, the server stopped."""
+    import webbrowser  # only when a page is opened
+
+    if open_browser:
+        webbrowser.open(url)
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.stop()
+
+
+class _Handler(LocalRequestHandler):
+    server: _Server
+    server_version = "scanrig-viewer"
 
     def _send_file(self, path: Path, ctype: str, *, head_only: bool) -> None:
         size = path.stat().st_size
@@ -444,7 +499,7 @@ class _Handler(BaseHTTPRequestHandler):
                 self.wfile.write(chunk)
 
     def _not_found(self, head_only: bool = False) -> None:
-        self._send(404, b"not found\n", "text/plain; charset=utf-8", head_only=head_only)
+        self.send_body(404, b"not found\n", "text/plain; charset=utf-8", head_only=head_only)
 
     # -- routing --------------------------------------------------------------
     def do_HEAD(self):  # noqa: N802
@@ -454,7 +509,7 @@ class _Handler(BaseHTTPRequestHandler):
         self._route(head_only=False)
 
     def do_POST(self):  # noqa: N802
-        self._send(405, b"method not allowed\n", "text/plain; charset=utf-8")
+        self.send_body(405, b"method not allowed\n", "text/plain; charset=utf-8")
 
     do_PUT = do_DELETE = do_PATCH = do_POST  # noqa: N815
 
@@ -462,7 +517,7 @@ class _Handler(BaseHTTPRequestHandler):
         viewer = self.server.viewer
         host = (self.headers.get("Host") or "").strip().lower()
         if host not in viewer.allowed_hosts():
-            self._send(403, b"forbidden host\n", "text/plain; charset=utf-8", head_only=head_only)
+            self.send_body(403, b"forbidden host\n", "text/plain; charset=utf-8", head_only=head_only)
             return
         raw = urlsplit(self.path).path
         path = unquote(raw)
@@ -476,27 +531,31 @@ class _Handler(BaseHTTPRequestHandler):
             elif path.startswith("/static/") and path[len("/static/"):] in viewer.static:
                 p = viewer.static[path[len("/static/"):]]
                 self._send_file(p, _ctype(p), head_only=head_only)
-            elif path.startswith("/vendor/three/") and _THREE_FILES.fullmatch(path[len("/vendor/three/"):]):
-                p = (viewer.three / path[len("/vendor/three/"):]).resolve()
-                if p.is_file() and p.is_relative_to(viewer.three):
+            elif path.startswith("/vendor/three/"):
+                p = three_file(viewer.three, path[len("/vendor/three/"):])
+                if p is not None:
                     self._send_file(p, "text/javascript; charset=utf-8", head_only=head_only)
                 else:
                     self._not_found(head_only)
             elif path == "/rig/rig.glb":
-                self._send_file(src.glb, "model/gltf-binary", head_only=head_only)
+                glb = src.glb()
+                if isinstance(glb, Path):
+                    self._send_file(glb, "model/gltf-binary", head_only=head_only)
+                else:
+                    self.send_body(200, glb, "model/gltf-binary", head_only=head_only)
             elif path == "/api/manifest.json":
-                self._send(200, json.dumps(src.manifest()).encode("utf-8"), "application/json",
+                self.send_body(200, json.dumps(src.manifest()).encode("utf-8"), "application/json",
                            head_only=head_only)
             elif path == "/api/vertex_masks.bin" and src.vertex_masks_bin() is not None:
-                self._send(200, src.vertex_masks_bin(), "application/octet-stream", head_only=head_only)
+                self.send_body(200, src.vertex_masks_bin(), "application/octet-stream", head_only=head_only)
             elif path == "/api/masks.bin" and src.masks_bin() is not None:
-                self._send(200, src.masks_bin(), "application/octet-stream", head_only=head_only)
+                self.send_body(200, src.masks_bin(), "application/octet-stream", head_only=head_only)
             elif (m := _SCAN_PATH.fullmatch(path)) and (payload := src.scan_payload(m.group(1))) is not None:
                 blob, png = payload
                 if m.group(2) == "bin":
-                    self._send(200, blob, "application/octet-stream", head_only=head_only)
+                    self.send_body(200, blob, "application/octet-stream", head_only=head_only)
                 elif png is not None:
-                    self._send(200, png, "image/png", head_only=head_only)
+                    self.send_body(200, png, "image/png", head_only=head_only)
                 else:
                     self._not_found(head_only)
             elif path == "/ws" and not head_only:
@@ -506,18 +565,18 @@ class _Handler(BaseHTTPRequestHandler):
         except (BrokenPipeError, ConnectionResetError):
             pass
         except InputError as exc:
-            self._send(500, f"{exc}\n".encode(), "text/plain; charset=utf-8", head_only=head_only)
+            self.send_body(500, f"{exc}\n".encode(), "text/plain; charset=utf-8", head_only=head_only)
 
     def _websocket(self) -> None:
         viewer = self.server.viewer
         key = self.headers.get("Sec-WebSocket-Key")
         if (self.headers.get("Upgrade", "").lower() != "websocket" or not key
                 or self.headers.get("Sec-WebSocket-Version") != "13"):
-            self._send(400, b"expected a WebSocket upgrade\n", "text/plain; charset=utf-8")
+            self.send_body(400, b"expected a WebSocket upgrade\n", "text/plain; charset=utf-8")
             return
         origin = self.headers.get("Origin")
         if origin is not None and urlsplit(origin).netloc.lower() not in viewer.allowed_hosts():
-            self._send(403, b"forbidden origin\n", "text/plain; charset=utf-8")
+            self.send_body(403, b"forbidden origin\n", "text/plain; charset=utf-8")
             return
         ws = websocket.accept_upgrade(self, key)
         viewer._add_client(ws)
@@ -531,6 +590,20 @@ class _Handler(BaseHTTPRequestHandler):
         finally:
             viewer._remove_client(ws)
             ws.close()
+
+
+def _glb_deltas(path: Path) -> str | None:
+    """``asset.extras.deltas`` of a GLB (``"masked"`` / ``"raw"``), read from its JSON chunk; None if absent."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(20)
+            if len(head) < 20 or head[:4] != b"glTF" or head[16:20] != b"JSON":
+                return None
+            doc = json.loads(f.read(int.from_bytes(head[12:16], "little")))
+        deltas = doc.get("asset", {}).get("extras", {}).get("deltas")
+        return deltas if isinstance(deltas, str) else None
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 def _ctype(path: Path) -> str:
