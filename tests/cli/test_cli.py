@@ -23,3 +23,10 @@ def test_help_shows_flags_without_type_metavars(command):
     assert result.exit_code == 0, result.output
     assert "--help" in result.output
     assert "<bool>" not in result.output  # a flag takes no value: "--strict  Stop at ...", not "--strict <bool>"
+
+
+def test_counts_are_pluralised():
+    from scanrig.cli.console import plural
+
+    assert plural(1, "expression") == "1 expression"
+    assert plural(0, "expression") == "0 expressions" and plural(3, "scan") == "3 scans"

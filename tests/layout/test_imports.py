@@ -110,8 +110,8 @@ def test_no_circles_between_packages():
 #: ARCHITECTURE.md's layers, lowest first: a package imports only from packages before it.
 LAYERS = ["scanrig._version", "scanrig.core", "scanrig.scans", "scanrig.landmarks", "scanrig.align", "scanrig.unwrap",
           "scanrig.correspond", "scanrig.mesh", "scanrig.extract", "scanrig.masks", "scanrig.rig", "scanrig.export",
-          "scanrig.pipeline", "scanrig.batch", "scanrig.capture", "scanrig.viewer", "scanrig.puppet", "scanrig.synth", "scanrig.bench",
-          "scanrig.cli"]
+          "scanrig.pipeline", "scanrig.batch", "scanrig.capture", "scanrig.viewer", "scanrig.editor", "scanrig.puppet",
+          "scanrig.synth", "scanrig.bench", "scanrig.cli"]
 
 
 def test_every_package_has_a_layer():

@@ -180,6 +180,6 @@ def test_an_interrupted_build_keeps_finished_expressions_and_resumes(scans, refe
     rerun = subprocess.run([sys.executable, "-c", "from scanrig.cli import app; app()", "build", str(scans),
                             "-o", str(out), *BUILD_ARGS], capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr
-    m = re.search(r"\((\d+) expressions from the cache\)", " ".join(rerun.stderr.split()))
+    m = re.search(r"\((\d+) expressions? from the cache\)", " ".join(rerun.stderr.split()))
     assert m and int(m[1]) >= kept, rerun.stderr
     _assert_same_rig(reference[0], Rig.load(out))

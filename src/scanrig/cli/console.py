@@ -12,6 +12,11 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 console = Console(stderr=True)
 
 
+def plural(count: int, noun: str) -> str:
+    """``"1 expression"``, ``"3 expressions"`` (English nouns that take an ``s``)."""
+    return f"{count} {noun}" + ("" if count == 1 else "s")
+
+
 @contextmanager
 def progress_bar(label: str):
     """A rich progress bar; yields a ``(description, done, total)`` callback."""

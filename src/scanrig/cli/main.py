@@ -24,8 +24,9 @@ from ..synth import synthesize, write_session
 from ..viewer import view
 from .batch import batch_command
 from .capture import capture_command
+from .edit import edit_command
 from .export import export_command
-from .console import console, fail, progress_bar
+from .console import console, fail, plural, progress_bar
 
 #: Exit status of ``scanrig build`` when some expressions failed and the rig holds the others.
 PARTIAL_RIG_EXIT = 3
@@ -84,14 +85,15 @@ def build(
     except ScanrigError as exc:
         fail(exc)
     except BuildInterrupted as stop:  # running expressions finished and were kept; the rest cancelled
-        console.print(f"[bold yellow]interrupted:[/] {stop.kept} of {stop.total} expressions kept in "
+        console.print(f"[bold yellow]interrupted:[/] {stop.kept} of {plural(stop.total, 'expression')} kept in "
                       f"{escape(str(stop.cache_dir))}; run the same command again to resume", highlight=False,
                       soft_wrap=True)
         raise typer.Exit(INTERRUPTED_EXIT) from None
     t = rig.metadata["timings"]
     cached = sum(q.get("cached", False) for q in rig.metadata["quality"].values())
-    console.print(f"rig: {len(rig.names)} expressions, {len(rig.neutral)} vertices, unit {rig.unit}; "
-                  f"{t['total_s']:.1f} s ({cached} expressions from the cache)")
+    console.print(f"rig: {plural(len(rig.names), 'expression')}, {len(rig.neutral)} vertices, unit {rig.unit}; "
+                  f"{t['total_s']:.1f} s ({plural(cached, 'expression')} from the cache)",
+                  highlight=False, soft_wrap=True)
     failed = rig.metadata.get("failed") or {}
     for name, why in failed.items():
         console.print(f"[bold red]failed:[/] {escape(name)} ({why['stage']}): {escape(why['error'])}",
@@ -132,7 +134,7 @@ def synth(
                               seed=seed, n_frames=n_frames, ict_dir=ict_dir, progress=progress)
     except ScanrigError as exc:
         fail(exc)
-    console.print(f"synth: {len(result.expressions)} scans of the {subject} subject ({sensor}) in {out_dir}"
+    console.print(f"synth: {plural(len(result.expressions), 'scan')} of the {subject} subject ({sensor}) in {out_dir}"
                   + (f", raw frames in {out_dir / 'frames'}" if frames else ""))
 
 
@@ -163,6 +165,7 @@ def bench(
 app.command("capture")(capture_command)
 app.command("batch")(batch_command)
 app.command("export")(export_command)
+app.command("edit")(edit_command)
 
 
 @app.command("view")
