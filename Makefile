@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.scanrig-installed
 DEMO   := demo
 
-.PHONY: setup blender demo view test bench bench-quick bench-population bench-population-quick bench-capture bench-play clean
+.PHONY: setup blender demo view test bench bench-quick bench-population bench-population-quick bench-capture bench-play bench-deltas bench-batch bench-editor clean
 
 setup: $(STAMP)
 
@@ -69,6 +69,18 @@ bench-capture: setup
 bench-play: setup
 	$(PY) benchmarks/bench_runtime.py
 	$(PY) benchmarks/bench_puppet.py
+
+# Clean deltas before/after (motion outside each region, folds, accuracy) on 4 sealed subjects.
+bench-deltas: setup
+	$(PY) benchmarks/bench_deltas.py --sealed 4 --out bench-results
+
+# scanrig batch: 3 ICT subjects x 12 expressions on 1 and 2 Dask workers, and a projection.
+bench-batch: setup
+	$(PY) benchmarks/bench_batch.py --subjects 3 --out bench-results
+
+# The correspondence editor: a damaged jawOpen fixed with pins and a mask; re-solve and page-update times.
+bench-editor: setup
+	$(PY) benchmarks/bench_editor.py --json
 
 clean:
 	rm -rf $(DEMO) bench-results .pytest_cache

@@ -61,6 +61,9 @@ def test_each_subject_is_reported_and_the_broken_expression_named(first):
     assert by["s0"].expressions == ["blink", "jawOpen"]
     assert summary.workers == 2
     assert summary.tasks == 3 * 2 + (2 + 3 + 2)  # per subject a neutral and a writer; one task per expression
+    timed = summary.task_seconds
+    assert (len(timed["neutral"]), len(timed["expression"]), len(timed["write"])) == (3, 7, 3)
+    assert min(timed["neutral"]) > 0 and min(timed["expression"]) > 0
     on_disk = json.loads((out / "batch.json").read_text())
     assert [s["status"] for s in on_disk["subjects"]] == ["ok", "partial", "ok"]
     assert "smile (landmarks)" in (out / "batch.html").read_text()

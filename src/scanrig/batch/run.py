@@ -78,7 +78,7 @@ def run_batch(subjects: str | Path, out_dir: str | Path, *, scheduler: str | Non
         No subjects, a bad manifest, or an option out of range (bad inputs of one subject fail
         only that subject).
     """
-    from dask.distributed import as_completed  # heavy: dask, only for batches
+    from dask.distributed import as_completed, get_task_stream  # heavy: dask, only for batches
 
     report = progress or (lambda *_: None)
     if not 1 <= int(local) <= 256:
@@ -105,35 +105,41 @@ def run_batch(subjects: str | Path, out_dir: str | Path, *, scheduler: str | Non
         if on_connect is not None:
             on_connect(address, dashboard)
         token = uuid.uuid4().hex[:8]  # task keys unique to this batch on a shared scheduler
-        writers, labels = {}, {}
-        for name, plan in plans.items():
-            nf = client.submit(_neutral_task, plan, key=f"neutral-{name}-{token}", retries=retries)
-            labels[nf] = f"{name}: neutral"
-            efs = []
-            for e in plan.names:
-                ef = client.submit(run_expression, plan, nf, e, key=f"expression-{name}-{e}-{token}", retries=retries)
-                labels[ef] = f"{name}: {e}"
-                efs.append(ef)
-            wf = client.submit(_write_task, plan, nf, *efs, key=f"write-{name}-{token}", retries=retries)
-            labels[wf] = f"{name}: rig written"
-            writers[wf] = name
-        for done, future in enumerate(as_completed(list(labels)), start=1):
-            failed = future.status == "error"
-            report(labels[future] + (" failed" if failed else ""), done, len(labels))
-            if future in writers:
-                name = writers[future]
-                seconds = time.perf_counter() - t0
-                if failed:
-                    reports[name] = SubjectReport(name, "failed", why=_reason(future.exception()), seconds=seconds)
-                else:
-                    r = future.result()
-                    why = "; ".join(f"{n} ({f['stage']}): {f['error']}" for n, f in r["failed"].items())
-                    reports[name] = SubjectReport(name, "partial" if r["failed"] else "ok", why=why, seconds=seconds,
-                                                  expressions=r["expressions"], failed=r["failed"],
-                                                  cached=r["cached"], rig_dir=str(plans[name].out_dir))
+        with get_task_stream(client) as stream:  # each task's compute time on its worker
+            writers, labels = {}, {}
+            for name, plan in plans.items():
+                nf = client.submit(_neutral_task, plan, key=f"neutral-{name}-{token}", retries=retries)
+                labels[nf] = f"{name}: neutral"
+                efs = []
+                for e in plan.names:
+                    ef = client.submit(run_expression, plan, nf, e, key=f"expression-{name}-{e}-{token}",
+                                       retries=retries)
+                    labels[ef] = f"{name}: {e}"
+                    efs.append(ef)
+                wf = client.submit(_write_task, plan, nf, *efs, key=f"write-{name}-{token}", retries=retries)
+                labels[wf] = f"{name}: rig written"
+                writers[wf] = name
+            for done, future in enumerate(as_completed(list(labels)), start=1):
+                failed = future.status == "error"
+                report(labels[future] + (" failed" if failed else ""), done, len(labels))
+                if future in writers:
+                    name = writers[future]
+                    seconds = time.perf_counter() - t0
+                    if failed:
+                        reports[name] = SubjectReport(name, "failed", why=_reason(future.exception()),
+                                                      seconds=seconds)
+                    else:
+                        r = future.result()
+                        why = "; ".join(f"{n} ({f['stage']}): {f['error']}" for n, f in r["failed"].items())
+                        reports[name] = SubjectReport(name, "partial" if r["failed"] else "ok", why=why,
+                                                      seconds=seconds, expressions=r["expressions"],
+                                                      failed=r["failed"], cached=r["cached"],
+                                                      rig_dir=str(plans[name].out_dir))
+        task_seconds = _task_seconds(stream.data)
         workers = len(client.scheduler_info().get("workers", {}))
     summary = BatchSummary(subjects=[reports[s.name] for s in found], scheduler=address, dashboard=dashboard,
-                           workers=workers, seconds=time.perf_counter() - t0, tasks=len(labels))
+                           workers=workers, seconds=time.perf_counter() - t0, tasks=len(labels),
+                           task_seconds=task_seconds)
     summary.write(out_dir)
     return summary
 
@@ -154,6 +160,18 @@ def _client(scheduler: str | None, local: int):
     with LocalCluster(n_workers=local, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address="127.0.0.1:0") as cluster, Client(cluster) as client:
         yield client
+
+
+def _task_seconds(records: list[dict]) -> dict[str, list[float]]:
+    """Compute seconds of each finished task, by kind (``neutral``, ``expression``, ``write``), from
+    Dask's task stream (the first part of a key names its kind: see the ``key=`` of each submit)."""
+    out: dict[str, list[float]] = {"neutral": [], "expression": [], "write": []}
+    for rec in records:
+        kind = str(rec.get("key", "")).split("-", 1)[0]
+        compute = sum(ss["stop"] - ss["start"] for ss in rec.get("startstops", ()) if ss.get("action") == "compute")
+        if kind in out:
+            out[kind].append(round(float(compute), 4))
+    return out
 
 
 def _reason(exc: BaseException | None) -> str:

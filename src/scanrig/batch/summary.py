@@ -34,7 +34,8 @@ class SubjectReport:
 
 @dataclass
 class BatchSummary:
-    """Every subject's report, the scheduler used and the batch's wall time (s)."""
+    """Every subject's report, the scheduler used, the batch's wall time (s) and the compute time
+    of each task on its worker (Dask's task stream), by kind."""
 
     subjects: list[SubjectReport]
     scheduler: str
@@ -42,6 +43,7 @@ class BatchSummary:
     workers: int
     seconds: float
     tasks: int
+    task_seconds: dict = field(default_factory=dict)  # kind (neutral, expression, write) -> compute s per task
 
     @property
     def ok(self) -> bool:
@@ -49,7 +51,7 @@ class BatchSummary:
 
     def to_dict(self) -> dict:
         return {"scheduler": self.scheduler, "dashboard": self.dashboard, "workers": self.workers,
-                "seconds": round(self.seconds, 3), "tasks": self.tasks,
+                "seconds": round(self.seconds, 3), "tasks": self.tasks, "task_seconds": self.task_seconds,
                 "subjects": [asdict(s) for s in self.subjects]}
 
     def write(self, out_dir: Path) -> None:
