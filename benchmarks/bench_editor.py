@@ -191,7 +191,7 @@ def main() -> None:
     print(f"  re-solve: median {r['median']:.3f} s, max {r['max']:.3f} s over {r['count']}; first solve "
           f"{out['first_solve_s']:.2f} s; plain build {out['build_s']} s")
     r = out["page_update_s"]
-    print(f"  page update (edit posted, re-solved, 3 images fetched over HTTP): median {r['median']:.3f} s, "
+    print(f"  page update (edit posted, re-solved, 3 images and the 3D preview fetched over HTTP): median {r['median']:.3f} s, "
           f"max {r['max']:.3f} s")
 
 
