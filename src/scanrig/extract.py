@@ -328,7 +328,7 @@ def noise_weights(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
 def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *,
                  source_index: np.ndarray | None = None, keep: np.ndarray | None = None, keep_rounds: int = 30,
                  rings: int = 1, steps: int = 4, smooth_rounds: int = 30,
-                 max_rounds: int = 60) -> tuple[np.ndarray, np.ndarray]:
+                 max_rounds: int = 60, patch_rounds: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """``vertices`` with its folded triangles (:func:`flipped_faces`) unfolded.
 
     Folds come from noise in the delta (``vertices - neutral``) at the scale
@@ -345,17 +345,22 @@ def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *
     2. after that, gives the corners of each triangle still folded (a
        near-sliver that any variation of the delta folds) the mean delta of
        its corners: a triangle whose corners share one delta is the neutral's
-       triangle moved, never folded.
+       triangle moved, never folded;
+    3. if folds survive ``max_rounds`` (clusters of slivers, whose corners
+       the averaging of one triangle moves out of line in the next), each
+       connected patch of their corners and a ring around them takes its mean
+       delta (a translated piece of the neutral folds nowhere inside); the
+       patches grow by the corners of what still folds and one more ring, at
+       most ``patch_rounds`` times, and the state with the fewest folds is kept.
 
     Vertices away from the folds keep their delta exactly.  Vertices in ``keep``
     (the large motions: a closing lid) are not relaxed in the first
     ``keep_rounds`` rounds unless every corner of a folded triangle is one: a
     lid that comes down over still skin folds the triangles between them, and
     the fold is healed by the still side following the lid, not by the lid
-    opening again.  A fold that survives those rounds is relaxed as any other.  Measured on the
-    demo rig and two population subjects (3-9 expressions, 12k vertices): 12-315
-    folds per target before, none left after at most 60 rounds, about 0.1 s
-    per target.
+    opening again.  A fold that survives those rounds is relaxed as any other.  Measured
+    through :func:`clean_shapes` on 4 sealed population subjects (36 targets, 12k vertices):
+    1,129 folds before, 1 left (a sliver), about 0.2 s per target.
 
     Parameters
     ----------
@@ -412,6 +417,24 @@ def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *
         hit = count > 0
         delta[hit] = total[hit] / count[hit, None]
         region |= hit
+    patch = np.zeros(m, bool)
+    best = (int(flipped_faces(neutral, faces, neutral + delta[node]).sum()), delta.copy(), region.copy())
+    for _ in range(patch_rounds):  # the last resort: patches moved as one piece, grown until no fold is left
+        if best[0] == 0:
+            break
+        bad = flipped_faces(neutral, faces, neutral + delta[node])
+        patch[node[faces[bad]].ravel()] = True
+        patch |= (adj @ patch.astype(np.float64)) > 0
+        _, label = connected_components(adj[patch][:, patch], directed=False)
+        inside = np.flatnonzero(patch)
+        mean = np.zeros((label.max() + 1, 3))
+        np.add.at(mean, label, delta[inside])
+        delta[inside] = (mean / np.bincount(label)[:, None])[label]  # the neutral's patch, translated: no fold inside
+        region |= patch
+        folds = int(flipped_faces(neutral, faces, neutral + delta[node]).sum())
+        if folds < best[0]:
+            best = (folds, delta.copy(), region.copy())
+    _, delta, region = best  # never worse than before the last resort
     out = np.array(vertices, dtype=np.float64, copy=True)
     out[region[node]] = neutral[region[node]] + delta[node][region[node]]
     return out, region[node]
@@ -462,8 +485,10 @@ def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
         w = weight[i][:, None]
         cleaned = np.where(w == 1.0, shapes[i], neutral + w * (shapes[i] - neutral))  # motion kept exactly
         large = np.linalg.norm(cleaned - neutral, axis=1) > KEEP_NOISE * noise  # kept by the fold repair
+        # the large motions held while the noise around them is smoothed; no membrane yet (it
+        # would pull a kept motion, the jaw, towards its still surroundings)
         out[i], repaired[i] = repair_folds(neutral, faces, cleaned, source_index=source_index, keep=large,
-                                           max_rounds=max_rounds)
+                                           max_rounds=max_rounds, patch_rounds=0)
         if flipped_faces(neutral, faces, out[i]).any():  # folds the kept motion pins: relax them as any other
             out[i], again = repair_folds(neutral, faces, out[i], source_index=source_index, max_rounds=max_rounds)
             repaired[i] |= again

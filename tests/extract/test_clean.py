@@ -154,6 +154,27 @@ def test_repair_folds_moves_copies_of_a_vertex_together():
     np.testing.assert_array_equal(out[seam] - v2[seam], out[n] - v2[n])
 
 
+def test_repair_folds_unfolds_a_cluster_of_slivers():
+    """A band of slivers (a decimation's leftovers: 0.02 mm wide) under a jittering motion folds
+    again wherever one sliver is averaged; the last resort, patches moved as one piece, ends it."""
+    n = 41
+    v, f = grid(n)
+    rows = np.arange(n * n).reshape(n, n)
+    mid = v[rows[20], 1][0]
+    for r in (19, 21):  # the rows beside row 20 squeezed onto it
+        v[rows[r], 1] = mid + (v[rows[r], 1] - mid) * 0.01
+    rng = np.random.default_rng(4)
+    band = (np.abs(v[:, 1] - mid) < 3.0)[:, None]
+    shape = v + bump(v, (0, 0), radius=12.0) + rng.normal(0.0, 0.05, v.shape) * band
+    assert flipped_faces(v, f, shape).sum() > 50
+    stuck, _ = repair_folds(v, f, shape, patch_rounds=0)
+    assert flipped_faces(v, f, stuck).sum() > 20  # smoothing and averaging alone do not converge here
+    out, repaired = repair_folds(v, f, shape)
+    assert flipped_faces(v, f, out).sum() == 0
+    assert np.all(np.abs(v[repaired, 1] - mid) < 8 * SPACING)  # only around the band
+    assert np.linalg.norm(out - shape, axis=1).max() < 4.0  # mm: within the motion's own size
+
+
 def test_clean_shapes_of_no_expressions():
     v, f = grid(5)
     res = clean_shapes(v, f, np.zeros((0, len(v), 3)))
