@@ -64,12 +64,12 @@ CHECKS = (
           "alignment (scan noise included)",
           "the scan moved or deformed where the face should be rigid: check that the forehead is uncovered "
           "(hair, glasses off) and the frown relaxed in both scans, and that the landmarks (below) sit on the "
-          "eye corners; give them by hand in <name>.landmarks.json if not, or rescan"),
+          "eye corners; drag them in `scanrig edit SCANS_DIR` (or write <name>.landmarks.json) if not, or rescan"),
     Check("flow confidence", "flow_confidence", "", 0.62, 0.5, False,
           "mean agreement (0-1) of the forward and backward optical flow between the two textures",
           "the textures differ beyond what flow can follow (shadows, lighting, hair, an open mouth): compare "
-          "the two textures, mask what is not the same skin in <name>.edits.json (occlusion) and pin a few "
-          "features that do not line up (pins)"),
+          "the two textures in `scanrig edit SCANS_DIR`, paint out what is not the same skin (occlusion) and "
+          "pin a few features that do not line up (saved as <name>.edits.json)"),
     Check("filled vertices", "filled_fraction", "", 0.3, 0.45, True,
           "share of the rig's vertices that the expression scan does not cover (or where its correspondence "
           "is not trusted), filled from the surrounding motion",
@@ -171,10 +171,11 @@ the same skin points in every expression, and on the benchmark the residual did 
 really changed colour, e.g. inside an open mouth, or where the correspondence drifted); <b>displacement
 magnitude</b> (how far each point of the skin moved from the neutral, colour bar beside it: motion where
 the face does not move is an alignment error); <b>landmarks</b> on the frontal renders of both scans
-(misplaced points there mislead the pre-warp: give them by hand in <code>&lt;name&gt;.landmarks.json</code>).
-Hand edits (<code>&lt;name&gt;.edits.json</code>: occlusion masks, pinned points) and hand landmarks are
-described in the README; after editing, run the same <code>scanrig build</code> again: the other
-expressions come from the cache.</p></details>"""
+(misplaced points there mislead the pre-warp).
+<code>scanrig edit SCANS_DIR</code> opens the correspondence editor: move landmarks, pin points, paint
+occlusion masks, see each re-solve at once, and save them as <code>&lt;name&gt;.landmarks.json</code> and
+<code>&lt;name&gt;.edits.json</code> (their formats are in the README); then run the same
+<code>scanrig build</code> again: the other expressions come from the cache.</p></details>"""
 
 
 def write_report(path: Path, rig, neutral, results, *, failed=()) -> None:
