@@ -64,11 +64,11 @@ CHECKS = (
           "alignment (scan noise included)",
           "the scan moved or deformed where the face should be rigid: check that the forehead is uncovered "
           "(hair, glasses off) and the frown relaxed in both scans, and that the landmarks (below) sit on the "
-          "eye corners; drag them in `scanrig edit SCANS_DIR` (or write <name>.landmarks.json) if not, or rescan"),
+          "eye corners; drag them in scanrig edit SCANS_DIR (or write <name>.landmarks.json) if not, or rescan"),
     Check("flow confidence", "flow_confidence", "", 0.62, 0.5, False,
           "mean agreement (0-1) of the forward and backward optical flow between the two textures",
           "the textures differ beyond what flow can follow (shadows, lighting, hair, an open mouth): compare "
-          "the two textures in `scanrig edit SCANS_DIR`, paint out what is not the same skin (occlusion) and "
+          "the two textures in scanrig edit SCANS_DIR, paint out what is not the same skin (occlusion) and "
           "pin a few features that do not line up (saved as <name>.edits.json)"),
     Check("filled vertices", "filled_fraction", "", 0.3, 0.45, True,
           "share of the rig's vertices that the expression scan does not cover (or where its correspondence "
