@@ -485,8 +485,8 @@ def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
         w = weight[i][:, None]
         cleaned = np.where(w == 1.0, shapes[i], neutral + w * (shapes[i] - neutral))  # motion kept exactly
         large = np.linalg.norm(cleaned - neutral, axis=1) > KEEP_NOISE * noise  # kept by the fold repair
-        # the large motions held while the noise around them is smoothed; no membrane yet (it
-        # would pull a kept motion, the jaw, towards its still surroundings)
+        # the large motions held while the noise around them is smoothed; no patch moved as one
+        # piece yet (it would give a kept motion, the jaw, the mean of its still surroundings)
         out[i], repaired[i] = repair_folds(neutral, faces, cleaned, source_index=source_index, keep=large,
                                            max_rounds=max_rounds, patch_rounds=0)
         if flipped_faces(neutral, faces, out[i]).any():  # folds the kept motion pins: relax them as any other
