@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.scanrig-installed
 DEMO   := demo
 
-.PHONY: setup blender demo view test bench bench-quick bench-population bench-population-quick bench-capture bench-play bench-deltas bench-batch bench-editor clean
+.PHONY: setup blender demo view test bench bench-quick bench-population bench-population-quick bench-capture bench-play bench-puppet-subject bench-deltas bench-batch bench-editor clean
 
 setup: $(STAMP)
 
@@ -69,6 +69,10 @@ bench-capture: setup
 bench-play: setup
 	$(PY) benchmarks/bench_runtime.py
 	$(PY) benchmarks/bench_puppet.py
+
+# Puppeteering on webcam videos of the subject (not of its rig): 3 tuning subjects, 300 frames.
+bench-puppet-subject: setup
+	$(PY) benchmarks/bench_puppet_subject.py --subjects 3 --frames 300 --out bench-results
 
 # Clean deltas before/after (motion outside each region, folds, accuracy) on 4 sealed subjects.
 bench-deltas: setup
