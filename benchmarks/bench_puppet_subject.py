@@ -15,8 +15,10 @@ its own model.  Here, for each virtual subject of the population benchmark
    length the solver is not told (55-65 degrees horizontal field of view, 640x480), a moving key
    light that changes direction, strength and colour mid-video, a lagging auto-exposure with drift,
    lens blur, read and shot noise, JPEG (the webcam's MJPEG) and MP4 (``mp4v``) compression;
-3. :func:`scanrig.puppet.run_puppet` runs on the video with the rig (the optical-flow refinement,
-   the default, and ``--landmarks-only``), and its weights are compared with the truth.
+3. :func:`scanrig.puppet.run_puppet` runs on the video with the rig, once per ``--modes`` entry:
+   ``dense`` (the default: optical-flow refinement and rest baseline), ``landmarks_only``
+   (``--landmarks-only``) and ``dense_no_rest`` (``--no-rest-baseline``), and its weights are
+   compared with the truth.
 
 Expressions: neutral, jawOpen, smile, blink, browsUp, puff, pucker, mouthLeft, sneer, and
 ``surprise`` when the subject has one (none of today's bases has: the ICT-FaceKit shapes and the
@@ -80,7 +82,10 @@ from scanrig.synth import draw_variation, expression_schedule, make_subject, syn
 CORE = ("neutral", "jawOpen", "smile", "blink", "browsUp", "puff", "pucker", "mouthLeft", "sneer")
 #: Combination expressions kept when the subject has them (the issue: surprise takes browsUp + jawOpen).
 OPTIONAL = ("surprise",)
-MODES = {"dense": True, "landmarks_only": False}
+#: mode -> run_puppet options: the default (flow refinement, rest baseline), landmarks only, and
+#: the default without the rest baseline (:class:`scanrig.puppet.RestBaseline`'s before / after).
+MODES = {"dense": {"dense": True}, "landmarks_only": {"dense": False},
+         "dense_no_rest": {"dense": True, "rest_baseline": False}}
 FPS = 30.0
 #: A true weight at or below this counts as "not acting" (false firing is measured there).
 ZERO = 1e-6
@@ -184,7 +189,7 @@ def best_lag(truth: np.ndarray, recovered: np.ndarray, lags=range(-3, 7)) -> dic
     return {"frames": int(lag), "mae": _r(maes[lag])}
 
 
-def run_mode(rig_dir: Path, video: Path, truth: np.ndarray, names, *, dense: bool) -> dict:
+def run_mode(rig_dir: Path, video: Path, truth: np.ndarray, names, **options) -> dict:
     """One ``run_puppet`` on ``video``: speed, start-up and :func:`weight_metrics`."""
     first = []
     t0 = time.perf_counter()
@@ -193,7 +198,7 @@ def run_mode(rig_dir: Path, video: Path, truth: np.ndarray, names, *, dense: boo
         if not first:
             first.append(time.perf_counter() - t0)
 
-    res = run_puppet(rig_dir, video=video, dense=dense, on_frame=on_frame)
+    res = run_puppet(rig_dir, video=video, on_frame=on_frame, **options)
     wall = time.perf_counter() - t0
     n = min(res.frames, len(truth))
     out = {"frames": res.frames, "processing_fps": _r(res.fps, 1), "startup_s": _r(first[0] if first else None, 2),
@@ -232,7 +237,7 @@ def bench_subject(seed: int, work: Path, *, frames: int, resolution: int, modes,
     recovered = {}
     for mode in modes:
         _log(f"seed {seed}: run_puppet ({mode})")
-        out = run_mode(prep["rig_dir"], video, truth, names, dense=MODES[mode])
+        out = run_mode(prep["rig_dir"], video, truth, names, **MODES[mode])
         recovered[mode] = out.pop("recovered")
         res[mode] = out
         _log(f"seed {seed}: {mode}: MAE {out['all']['mae']} (zeros {out['all']['mae_zeros']}), "

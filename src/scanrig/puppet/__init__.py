@@ -29,7 +29,7 @@ from .livelink import (
 from .pose import Pose, box_qp, pose_jacobian
 from .render import face_axes, head_rotation, render_rig
 from .run import PuppetResult, puppet, recording_glb, run_puppet, sys_stdin_interactive
-from .solver import LANDMARK_WEIGHTS, FrameResult, PoseExpressionSolver, VideoPuppeteer
+from .solver import LANDMARK_WEIGHTS, FrameResult, PoseExpressionSolver, RestBaseline, VideoPuppeteer
 from .sources import FrameSource, LiveSource, SourceFrame, VideoSource, WeightFileSource
 from .tracking import LandmarkTracker, OneEuroFilter
 from .weight_files import WeightTrack, read_weights
@@ -38,8 +38,8 @@ from .weights import NameMap, Recorder, add_weights_animation, arkit_matrix, loa
 __all__ = [
     "DenseRefiner", "FrameResult", "FrameSource", "LANDMARK_WEIGHTS", "LIVE_LINK_NAMES", "LIVE_LINK_VERSION",
     "LandmarkCalibration", "LandmarkTracker", "LiveFrame", "LiveListener", "LiveSource", "NameMap",
-    "OneEuroFilter", "Pose", "PoseExpressionSolver", "PuppetResult", "Recorder", "SourceFrame", "VideoPuppeteer",
-    "VideoSource", "WeightFileSource", "WeightTrack", "add_weights_animation", "arkit_matrix", "box_qp",
+    "OneEuroFilter", "Pose", "PoseExpressionSolver", "PuppetResult", "Recorder", "RestBaseline", "SourceFrame",
+    "VideoPuppeteer", "VideoSource", "WeightFileSource", "WeightTrack", "add_weights_animation", "arkit_matrix", "box_qp",
     "calibrate_landmarks", "calibration_weights", "check_live_link", "face_axes", "head_rotation",
     "live_link_packet", "load_mapping", "map_dict", "parse_json_message", "parse_live_link", "pose_jacobian",
     "puppet", "read_weights", "recording_glb", "render_rig", "run_puppet", "sys_stdin_interactive",

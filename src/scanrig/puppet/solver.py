@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -31,7 +32,8 @@ from .pose import Pose, box_qp, pose_jacobian
 from .render import face_axes
 from .tracking import LandmarkTracker, OneEuroFilter
 
-__all__ = ["LANDMARK_WEIGHTS", "FrameResult", "PoseExpressionSolver", "VideoPuppeteer"]
+__all__ = ["LANDMARK_WEIGHTS", "REST_QUANTILE", "REST_SECONDS", "REST_WARMUP", "FrameResult", "PoseExpressionSolver", "RestBaseline",
+           "VideoPuppeteer"]
 
 
 #: Per-landmark confidence.  The jaw contour (0-16) is a silhouette that slides over the face as
@@ -197,6 +199,79 @@ class PoseExpressionSolver:
         return out, pose
 
 
+#: :class:`RestBaseline`'s defaults: each expression's rest level is the 10th percentile of its
+#: weight over the last 20 s, applied from 2 s into the stream and in full from 4 s.  Chosen on
+#: the subject-video benchmark's tuning seeds 100, 101, 103 (``benchmarks/bench_puppet_subject.py``,
+#: 10 s videos; mean weight error 0.143 without; with no warm-up 0.101 / 0.091 / 0.079 at the
+#: 5th / 10th / 20th percentile; the 10th with a 1 / 2 / 3 s warm-up 0.101 / 0.108 / 0.117).  The
+#: 10th, not the best (20th), so that an expression held for up to 90 % of the window is not taken
+#: for the rest state; the warm-up because a percentile of the first second or two is no estimate
+#: of anything (a take may start mid-expression).
+REST_QUANTILE = 10.0
+REST_SECONDS = 20.0
+REST_WARMUP = 2.0
+
+
+class RestBaseline:
+    """Each expression's rest level in a stream of solved weights, subtracted from it.
+
+    The rig and the person in the video never match exactly: glasses, a beard, the rig's lids
+    that close less than the person's, the landmark detector's bias on a face it has not seen.
+    The solve then explains the difference with some expression, which fires on every frame
+    (on the subject-video benchmark, blink at 0.95 through a whole video with the eyes open).
+    A person's face is at rest much of the time, so a low percentile of an expression's weight
+    over a sliding window is that expression's false level at rest; it is subtracted (not
+    rescaled: the rest of the range keeps its size) and the result clipped to [0, 1].  Causal:
+    frame ``t`` only sees frames up to ``t``.  Nothing is subtracted in the first ``warmup``
+    seconds of the stream, then a share growing to all of it by ``2 * warmup``.
+
+    Parameters
+    ----------
+    count : int
+        Expressions (K).
+    quantile : float
+        Percentile (0-100) of the window taken as the rest level.
+    seconds : float
+        Length of the window, in the stream's time.
+    warmup : float
+        Seconds of stream before any of the rest level is subtracted.
+
+    Attributes
+    ----------
+    level : (K,) float64
+        The rest level last subtracted (after the warm-up's share).
+    """
+
+    def __init__(self, count: int, *, quantile: float = REST_QUANTILE, seconds: float = REST_SECONDS,
+                 warmup: float = REST_WARMUP):
+        self.count, self.quantile, self.seconds, self.warmup = int(count), float(quantile), float(seconds), float(warmup)
+        self._times: deque[float] = deque()
+        self._weights: deque[np.ndarray] = deque()
+        self._start: float | None = None
+        self.level = np.zeros(self.count)
+
+    def reset(self) -> None:
+        self._times.clear()
+        self._weights.clear()
+        self._start = None
+        self.level = np.zeros(self.count)
+
+    def __call__(self, weights: np.ndarray, t: float) -> np.ndarray:
+        """The (K,) ``weights`` of time ``t`` (s) less each expression's rest level, in [0, 1]."""
+        w = np.asarray(weights, np.float64)
+        if self._start is None:
+            self._start = float(t)
+        self._times.append(float(t))
+        self._weights.append(w.copy())
+        while self._times and self._times[0] < t - self.seconds:
+            self._times.popleft()
+            self._weights.popleft()
+        span = float(t) - self._start
+        share = 1.0 if self.warmup <= 0 else float(np.clip((span - self.warmup) / self.warmup, 0.0, 1.0))
+        self.level = share * np.percentile(np.stack(self._weights), self.quantile, axis=0)
+        return np.clip(w - self.level, 0.0, 1.0).astype(np.float32)
+
+
 @dataclass
 class FrameResult:
     """One video frame's puppeteering result."""
@@ -213,17 +288,20 @@ class FrameResult:
 class VideoPuppeteer:
     """Frames in, weights out: :class:`LandmarkTracker`, One-Euro smoothing, :class:`PoseExpressionSolver`.
 
-    A frame without a face repeats the previous weights (or zeros before any).
+    A frame without a face repeats the previous weights (or zeros before any).  With
+    ``rest_baseline`` (the default) the weights given out have each expression's rest level
+    removed (:class:`RestBaseline`); :attr:`solver` keeps the weights as solved.
     """
 
     def __init__(self, rig: Rig, *, masks: bool = True, smoothing: float = 0.05, min_cutoff: float = 2.0,
                  beta: float = 1.0, refine_scale: int = 2, calibrate: bool = True, dense: bool = True,
-                 progress: Callable[[int, int], None] | None = None):
+                 rest_baseline: bool = True, progress: Callable[[int, int], None] | None = None):
         self.tracker = LandmarkTracker(refine_scale=refine_scale)
         self.calibration = calibrate_landmarks(rig, masks=masks, progress=progress) if calibrate else None
         self.solver = PoseExpressionSolver(rig, masks=masks, smoothing=smoothing, calibration=self.calibration)
         self.dense = DenseRefiner(rig, self.solver, masks=masks) if dense else None
         self.filter = OneEuroFilter(min_cutoff=min_cutoff, beta=beta)
+        self.rest = RestBaseline(len(rig.names)) if rest_baseline else None
         self.last = np.zeros(len(rig.names), np.float32)
         self.lost = 0
 
@@ -252,5 +330,7 @@ class VideoPuppeteer:
             pose = self.solver.pose
             w = np.zeros(len(w), np.float32)
             w[self.solver.observable] = self.solver.w_obs
+        if self.rest is not None:
+            w = self.rest(w, t)
         self.last = w
         return FrameResult(index, t, w, smooth, pose, detected, time.perf_counter() - t0)

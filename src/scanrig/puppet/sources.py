@@ -132,7 +132,7 @@ class VideoSource(FrameSource):
         The rig to drive (loaded with textures if ``calibrate`` or ``dense``).
     video, camera :
         Exactly one: a video file, or a camera index.
-    masks, calibrate, dense, progress :
+    masks, calibrate, dense, rest_baseline, progress :
         Passed to :class:`VideoPuppeteer` (``progress`` is its calibration
         progress, ``(done, total)`` after each render).
 
@@ -148,7 +148,7 @@ class VideoSource(FrameSource):
     """
 
     def __init__(self, rig: Rig, *, video: str | Path | None = None, camera: int | None = None,
-                 masks: bool = True, calibrate: bool = True, dense: bool = True,
+                 masks: bool = True, calibrate: bool = True, dense: bool = True, rest_baseline: bool = True,
                  progress: Callable[[int, int], None] | None = None):
 
         if (video is None) == (camera is None):
@@ -166,7 +166,8 @@ class VideoSource(FrameSource):
         fps = self.capture.get(cv2.CAP_PROP_FPS) or 30.0
         self.fps = fps if 1.0 <= fps <= 240.0 else 30.0
         try:
-            self.puppeteer = VideoPuppeteer(rig, masks=masks, calibrate=calibrate, dense=dense, progress=progress)
+            self.puppeteer = VideoPuppeteer(rig, masks=masks, calibrate=calibrate, dense=dense,
+                                            rest_baseline=rest_baseline, progress=progress)
         except BaseException:
             self.capture.release()
             raise
