@@ -253,7 +253,8 @@ class _Handler(LocalRequestHandler):
         editor = self.server.editor
         s = editor.session
         if path in ("/", "/index.html"):
-            self.send_body(200, (STATIC_DIR / "index.html").read_bytes(), "text/html; charset=utf-8", head_only=head_only)
+            self.send_body(200, (STATIC_DIR / "index.html").read_bytes(), "text/html; charset=utf-8",
+                           head_only=head_only)
         elif path.startswith("/static/") and path[len("/static/"):] in editor.static:
             p = editor.static[path[len("/static/"):]]
             self.send_body(200, p.read_bytes(), _ctype(p), head_only=head_only)

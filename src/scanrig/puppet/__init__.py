@@ -39,8 +39,8 @@ __all__ = [
     "DenseRefiner", "FrameResult", "FrameSource", "LANDMARK_WEIGHTS", "LIVE_LINK_NAMES", "LIVE_LINK_VERSION",
     "LandmarkCalibration", "LandmarkTracker", "LiveFrame", "LiveListener", "LiveSource", "NameMap",
     "OneEuroFilter", "Pose", "PoseExpressionSolver", "PuppetResult", "Recorder", "RestBaseline", "SourceFrame",
-    "VideoPuppeteer", "VideoSource", "WeightFileSource", "WeightTrack", "add_weights_animation", "arkit_matrix", "box_qp",
-    "calibrate_landmarks", "calibration_weights", "check_live_link", "face_axes", "head_rotation",
+    "VideoPuppeteer", "VideoSource", "WeightFileSource", "WeightTrack", "add_weights_animation", "arkit_matrix",
+    "box_qp", "calibrate_landmarks", "calibration_weights", "check_live_link", "face_axes", "head_rotation",
     "live_link_packet", "load_mapping", "map_dict", "parse_json_message", "parse_live_link", "pose_jacobian",
     "puppet", "read_weights", "recording_glb", "render_rig", "run_puppet", "sys_stdin_interactive",
 ]

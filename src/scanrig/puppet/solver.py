@@ -32,8 +32,8 @@ from .pose import Pose, box_qp, pose_jacobian
 from .render import face_axes
 from .tracking import LandmarkTracker, OneEuroFilter
 
-__all__ = ["LANDMARK_WEIGHTS", "REST_QUANTILE", "REST_SECONDS", "REST_WARMUP", "FrameResult", "PoseExpressionSolver", "RestBaseline",
-           "VideoPuppeteer"]
+__all__ = ["LANDMARK_WEIGHTS", "REST_QUANTILE", "REST_SECONDS", "REST_WARMUP", "FrameResult", "PoseExpressionSolver",
+           "RestBaseline", "VideoPuppeteer"]
 
 
 #: Per-landmark confidence.  The jaw contour (0-16) is a silhouette that slides over the face as
@@ -244,7 +244,8 @@ class RestBaseline:
 
     def __init__(self, count: int, *, quantile: float = REST_QUANTILE, seconds: float = REST_SECONDS,
                  warmup: float = REST_WARMUP):
-        self.count, self.quantile, self.seconds, self.warmup = int(count), float(quantile), float(seconds), float(warmup)
+        self.count, self.quantile = int(count), float(quantile)
+        self.seconds, self.warmup = float(seconds), float(warmup)
         self._times: deque[float] = deque()
         self._weights: deque[np.ndarray] = deque()
         self._start: float | None = None
