@@ -81,6 +81,46 @@ def test_pin_paint_undo_save_in_the_page(page, session, scans):
     assert log.errors == []
 
 
+def test_a_pin_is_moved_by_dragging_either_end(page, session):
+    page, log = page
+    tx, ty = np.rint(session.neutral.landmarks_xy[8] + [0, -10])
+    sx, sy = np.rint(session.prepared(NAME)[1][8] + [0, -4])
+    page.click("button[data-tool=pin]")
+    page.mouse.click(*_at(page, "source", sx, sy))
+    page.mouse.click(*_at(page, "target", tx, ty))
+    _idle(page, "window.scanrig.state.solve && window.scanrig.state.solve.pins.count === 1")
+    step = page.evaluate("window.scanrig.state.step")
+
+    page.click("button[data-tool=pin-move]")
+    nx, ny = tx + 6, ty - 4  # the target end dragged 6 px right, 4 px up on the neutral
+    page.mouse.move(*_at(page, "target", tx, ty))
+    page.mouse.down()
+    page.mouse.move(*_at(page, "target", nx, ny), steps=5)
+    page.mouse.up()
+    _idle(page, f"window.scanrig.state.step === {step + 1}")
+    pin = session.get(NAME).current["edits"]["pins"][0]
+    tol = 1.0 / RESOLUTION
+    assert len(session.get(NAME).current["edits"]["pins"]) == 1  # moved, not added
+    assert np.allclose(pin["target"], [(nx + 0.5) / RESOLUTION, (ny + 0.5) / RESOLUTION], atol=tol)
+    assert np.allclose(pin["source"], [(sx + 0.5) / RESOLUTION, (sy + 0.5) / RESOLUTION], atol=tol)
+    # the warp follows the pin: the neutral pixel at the new target reads the pinned source point
+    got = session.solve(NAME).source_xy[int(ny), int(nx)]
+    assert np.hypot(*(got - [sx, sy])) < 1.5
+
+    page.mouse.move(*_at(page, "source", sx, sy))  # and the source end, on the expression
+    page.mouse.down()
+    page.mouse.move(*_at(page, "source", sx - 3, sy + 2), steps=3)
+    page.mouse.up()
+    _idle(page, f"window.scanrig.state.step === {step + 2}")
+    pin = session.get(NAME).current["edits"]["pins"][0]
+    assert np.allclose(pin["source"], [(sx - 3 + 0.5) / RESOLUTION, (sy + 2 + 0.5) / RESOLUTION], atol=tol)
+    page.click("#undo")
+    _idle(page, f"window.scanrig.state.step === {step + 1}")
+    assert np.allclose(session.get(NAME).current["edits"]["pins"][0]["source"],
+                       [(sx + 0.5) / RESOLUTION, (sy + 0.5) / RESOLUTION], atol=tol)
+    assert log.errors == []
+
+
 def test_compare_views_differ_and_zoom(page):
     page, log = page
     page.select_option("#mode", "neutral")

@@ -294,6 +294,11 @@ function onDown(id, e) {
     else if (S.pending) { const ed = edits(); ed.pins.push({ source: S.pending, target: imgToUv(p) }); S.pending = null; commit(ed); }
     return;
   }
+  if (S.tool === "pin-move") {  // drag one end of a pin: its source on the expression, its target elsewhere
+    const k = nearest(S.state.edits.pins.map((pin) => uvToImg(pin[side])), p);
+    if (k >= 0) S.drag = { kind: "pin", index: k, side, edits: edits() };
+    return;
+  }
   if (S.tool === "pin-delete") {
     const k = nearest(S.state.edits.pins.map((pin) => uvToImg(pin[side])), p);
     if (k >= 0) { const ed = edits(); ed.pins.splice(k, 1); commit(ed); }
@@ -329,6 +334,9 @@ function onMove(id, e) {
   } else if (d.kind === "lm") {
     d.lm[d.index] = imgToPx(p);
     S.state = { ...S.state, landmarks: d.lm };
+  } else if (d.kind === "pin") {
+    d.edits.pins[d.index][d.side] = imgToUv(p);
+    S.state = { ...S.state, edits: d.edits };
   } else if (Math.hypot(p[0] - d.last[0], p[1] - d.last[1]) >= brushRadius() / 2) {
     if (d.kind === "paint") d.edits.occlusion[d.side].push(dab(p));
     else d.edits.occlusion[d.side] = erase(d.edits.occlusion[d.side], p);
@@ -343,6 +351,7 @@ function onUp() {
   S.drag = null;
   if (!d) return;
   if (d.kind === "lm") commit(null, d.lm);
+  else if (d.kind === "pin") commit(d.edits);
   else if (d.kind === "paint" || d.kind === "erase") commit(d.edits);
 }
 
