@@ -37,14 +37,21 @@ def _canvas(page, pane):
     return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
 
 
-def test_pin_paint_undo_save_in_the_page(page, session, scans):
-    page, log = page
+def _place_chin_pin(page, session):
+    """Place one pin with the pin tool (just above the chin), wait for its solve; its map pixels
+    ``(sx, sy)`` on the expression and ``(tx, ty)`` on the neutral."""
     tx, ty = np.rint(session.neutral.landmarks_xy[8] + [0, -10])  # the chin
     sx, sy = np.rint(session.prepared(NAME)[1][8] + [0, -4])
     page.click("button[data-tool=pin]")
     page.mouse.click(*_at(page, "source", sx, sy))
     page.mouse.click(*_at(page, "target", tx, ty))
     _idle(page, "window.scanrig.state.solve && window.scanrig.state.solve.pins.count === 1")
+    return sx, sy, tx, ty
+
+
+def test_pin_paint_undo_save_in_the_page(page, session, scans):
+    page, log = page
+    sx, sy, tx, ty = _place_chin_pin(page, session)
     pin = page.evaluate("window.scanrig.state.edits.pins[0]")
     # the page speaks the edits file's convention: u = (x + 0.5) / W (to a screen pixel's precision)
     tol = 1.0 / RESOLUTION
@@ -83,12 +90,7 @@ def test_pin_paint_undo_save_in_the_page(page, session, scans):
 
 def test_a_pin_is_moved_by_dragging_either_end(page, session):
     page, log = page
-    tx, ty = np.rint(session.neutral.landmarks_xy[8] + [0, -10])
-    sx, sy = np.rint(session.prepared(NAME)[1][8] + [0, -4])
-    page.click("button[data-tool=pin]")
-    page.mouse.click(*_at(page, "source", sx, sy))
-    page.mouse.click(*_at(page, "target", tx, ty))
-    _idle(page, "window.scanrig.state.solve && window.scanrig.state.solve.pins.count === 1")
+    sx, sy, tx, ty = _place_chin_pin(page, session)
     step = page.evaluate("window.scanrig.state.step")
 
     page.click("button[data-tool=pin-move]")
@@ -150,11 +152,7 @@ def test_the_3d_preview_follows_each_solve(page, session):
     pixels = _canvas(page, "preview")
     assert pixels.reshape(-1, 3).std(axis=0).max() > 20  # a shaded face, not a blank canvas
 
-    tx, ty = np.rint(session.neutral.landmarks_xy[8] + [0, -10])  # a pin re-solves: the preview follows
-    sx, sy = np.rint(session.prepared(NAME)[1][8] + [0, -4])
-    page.click("button[data-tool=pin]")
-    page.mouse.click(*_at(page, "source", sx, sy))
-    page.mouse.click(*_at(page, "target", tx, ty))
+    _place_chin_pin(page, session)  # a pin re-solves: the preview follows
     _idle(page, f"window.scanrig.state.solve.version > {first} && "
                 "window.scanrig.preview.version === window.scanrig.state.solve.version")
     shape = (session.solve(NAME).shape_mm - cyl.origin) @ cyl.rotation
