@@ -360,7 +360,8 @@ def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *
     the fold is healed by the still side following the lid, not by the lid
     opening again.  A fold that survives those rounds is relaxed as any other.  Measured
     through :func:`clean_shapes` on 4 sealed population subjects (36 targets, 12k vertices):
-    1,129 folds before, 1 left (a sliver), about 0.2 s per target.
+    1,129 folds before (in seed 9000's pucker mostly slivers, 1 % of the median area), 1 left,
+    about 0.2 s per target.
 
     Parameters
     ----------
