@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import subprocess
 import zipfile
 from pathlib import Path

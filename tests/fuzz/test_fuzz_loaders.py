@@ -38,7 +38,7 @@ from hypothesis import strategies as st
 from _synthrig import make_grid_rig
 from scanrig.capture import open_frames
 from scanrig.capture.frames import read_intrinsics
-from scanrig.core import ScanrigError, read_obj, write_png
+from scanrig.core import ScanrigError, read_obj
 from scanrig.correspond import load_edits
 from scanrig.landmarks import load_manual_landmarks
 from scanrig.masks import load_overrides

@@ -1,6 +1,5 @@
 """The report's verdict per expression, and what the page tells a reader."""
 
-import numpy as np
 import pytest
 
 from scanrig.pipeline import status

@@ -8,18 +8,18 @@ The paper's three steps, one module each, composed by :func:`correspond`:
   (:func:`dense_flow`, :func:`normalised_grey`);
 * :mod:`.warp`: resampling maps through a field (:func:`warp_maps`); points are read from fields
   with :func:`scanrig.core.sample_texture` (``outside="nan"``);
-* :mod:`.edits`: the user's masks and pins (:class:`Edits`, :func:`load_edits`);
+* :mod:`.edits`: the user's masks and pins (:class:`Edits`, :func:`load_edits`, :func:`parse_edits`);
 * :mod:`.correspondence`: :class:`Correspondence` and :func:`correspond`.
 """
 
 from .correspondence import Correspondence, correspond
-from .edits import EDITS_SUFFIX, Edits, find_edits, load_edits
+from .edits import EDITS_SUFFIX, Edits, find_edits, load_edits, parse_edits
 from .flow import NEUTRAL_GREY, dense_flow, flow_image, normalised_grey, push_pull
 from .prewarp import eye_closure_weight, prewarp, prewarp_field
 from .warp import warp_maps
 
 __all__ = [
     "Correspondence", "EDITS_SUFFIX", "Edits", "NEUTRAL_GREY", "correspond", "dense_flow", "eye_closure_weight",
-    "find_edits", "flow_image", "load_edits", "normalised_grey", "prewarp", "prewarp_field", "push_pull",
+    "find_edits", "flow_image", "load_edits", "parse_edits", "normalised_grey", "prewarp", "prewarp_field", "push_pull",
     "warp_maps",
 ]

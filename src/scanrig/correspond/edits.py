@@ -108,6 +108,22 @@ def load_edits(path: str | Path) -> Edits:
         raise InputError(path, f"invalid JSON at line {exc.lineno}, column {exc.colno}: {exc.msg}") from exc
     except ValueError as exc:  # e.g. a number of more than 4300 digits
         raise InputError(path, f"invalid JSON ({exc})") from None
+    return parse_edits(doc, path)
+
+
+def parse_edits(doc, path: str | Path) -> Edits:
+    """Validate an edits document already parsed from JSON (:func:`load_edits`'s rules).
+
+    ``path`` is the edits file the document is, or will be, in: every error names it (and the
+    offending entry), as :func:`load_edits`'s do.  The correspondence editor checks every edit
+    with it before anything is written.
+
+    Raises
+    ------
+    InputError
+        Naming ``path`` and the offending entry.
+    """
+    path = Path(path)
 
     def fail(where: str, problem: str):
         raise InputError(path, f"{where}: {problem}")

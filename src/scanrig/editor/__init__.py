@@ -5,8 +5,9 @@ the neutral's UV (overlay, blink, difference, zoom and pan), with both sets of l
 pins and the occlusion masks, and the build's quality overlays (flow confidence, filled
 vertices), and a 3D preview of the solved shape.  Every edit (landmarks moved, added or deleted;
 pins placed, moved or deleted; occlusion painted or erased on either map; undo / redo) re-solves
-only that expression's correspondence and extraction (:mod:`.session`), and is written only on save, as the edits files ``scanrig build`` reads
-(``<name>.edits.json``, ``<name>.landmarks.json``), so a later plain build reproduces it.
+only that expression's correspondence and extraction (:mod:`.session`), and is written only on
+save, as the edits files ``scanrig build`` reads (``<name>.edits.json``, ``<name>.landmarks.json``),
+so a later plain build reproduces it.
 
 * :mod:`.session`: :class:`EditorSession`, the per-expression state and the re-solve;
 * :mod:`.server`: :class:`EditorServer`, the page's local HTTP server (the viewer's rules:

@@ -46,7 +46,6 @@ import threading
 from collections.abc import Callable
 from http.server import ThreadingHTTPServer
 from pathlib import Path
-from urllib.parse import unquote, urlsplit
 
 import cv2
 import numpy as np
@@ -208,8 +207,11 @@ class _Handler(LocalRequestHandler):
     def _json(self, status: int, doc: dict, *, head_only: bool = False) -> None:
         self.send_body(status, json.dumps(doc).encode("utf-8"), "application/json", head_only=head_only)
 
+    def refuse(self, status: int, message: str, *, head_only: bool = False) -> None:
+        self._json(status, {"error": message}, head_only=head_only)
+
     def _not_found(self, head_only: bool = False) -> None:
-        self._json(404, {"error": "not found"}, head_only=head_only)
+        self.refuse(404, "not found", head_only=head_only)
 
     def do_HEAD(self):  # noqa: N802
         self._route("GET", head_only=True)
@@ -225,20 +227,8 @@ class _Handler(LocalRequestHandler):
 
     do_DELETE = do_PATCH = do_PUT  # noqa: N815
 
-    def _checked_path(self, head_only: bool) -> str | None:
-        editor = self.server.editor
-        host = (self.headers.get("Host") or "").strip().lower()
-        if host not in editor.allowed_hosts():
-            self._json(403, {"error": "forbidden host"}, head_only=head_only)
-            return None
-        path = unquote(urlsplit(self.path).path)
-        if "\\" in path or "\0" in path or any(seg in ("..", ".") for seg in path.split("/")):
-            self._not_found(head_only)
-            return None
-        return path
-
     def _route(self, method: str, *, head_only: bool) -> None:
-        path = self._checked_path(head_only)
+        path = self.checked_path(self.server.editor.allowed_hosts(), head_only=head_only)
         if path is None:
             return
         try:
@@ -296,9 +286,7 @@ class _Handler(LocalRequestHandler):
             self._not_found(head_only)
 
     def _body(self) -> dict | None:
-        origin = self.headers.get("Origin")
-        if origin is not None and urlsplit(origin).netloc.lower() not in self.server.editor.allowed_hosts():
-            self._json(403, {"error": "forbidden origin"})
+        if self.origin_refused(self.server.editor.allowed_hosts()):
             return None
         if (self.headers.get("Content-Type") or "").split(";")[0].strip().lower() != "application/json":
             self._json(415, {"error": "expected Content-Type: application/json"})

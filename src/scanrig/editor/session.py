@@ -230,7 +230,7 @@ class EditorSession:
     def save(self, name: str) -> list[Path]:
         """Write expression ``name``'s current edits to the files ``scanrig build`` reads, atomically.
 
-        ``<name>.edits.json`` always (validated by :func:`scanrig.correspond.load_edits` first);
+        ``<name>.edits.json`` always (validated by :func:`scanrig.correspond.parse_edits` first);
         ``<name>.landmarks.json`` only when landmarks were moved, added or deleted: each landmark
         lifted from the expression's map onto its surface, then into the scan's frame and unit.
 
@@ -289,24 +289,14 @@ class EditorSession:
 
     # -- edits and history ----------------------------------------------------------------------
     def edits_of(self, name: str, doc: dict) -> correspond.Edits:
-        """``doc`` (the edits file's JSON) validated by :func:`scanrig.correspond.load_edits`.
+        """``doc`` (the edits file's JSON) validated by :func:`scanrig.correspond.parse_edits` (the build's rules).
 
         Raises
         ------
         InputError
             Naming expression ``name``'s edits file and the offending entry.
         """
-        st = self.get(name)
-        with tempfile.TemporaryDirectory(prefix="scanrig-edit-check-") as tmp:
-            path = Path(tmp) / st.edits_path.name
-            try:
-                path.write_text(json.dumps(doc), encoding="utf-8")
-            except (TypeError, ValueError) as exc:
-                raise InputError(st.edits_path, f"edits are not JSON data ({exc})") from None
-            try:
-                return correspond.load_edits(path)
-            except InputError as exc:
-                raise InputError(st.edits_path, exc.problem) from None
+        return correspond.parse_edits(doc, self.get(name).edits_path)
 
     def apply(self, name: str, *, edits: dict | None = None, landmarks_xy: list | None = None) -> ExpressionState:
         """Make a new edit state the current one (one undo step), dropping any redo states.
@@ -381,19 +371,17 @@ class EditorSession:
     def _prepare(self, st: ExpressionState, landmarks_xy: list | None) -> PreparedExpression:
         """Landmarks, unit, rigid alignment and unwrap of the expression (cached per landmarks state):
         :func:`scanrig.pipeline.prepare_expression`, with the edited landmarks when there are any."""
-        if landmarks_xy is None and st.base is not None:
+        if st.base is None:  # the scan as detected (or its landmarks file): read once
+            scan = load_scan(self.plan.paths[st.name], name=st.name)
+            st.base = prepare_expression(scan, self.neutral, detector=self.plan.detector)
+        if landmarks_xy is None:
             return st.base
         key = json.dumps(landmarks_xy)
-        if landmarks_xy is not None and st.prepared is not None and st.prepared_for == key:
-            return st.prepared
-        scan = load_scan(self.plan.paths[st.name], name=st.name)
-        points = None if landmarks_xy is None else self._scan_landmarks(st, landmarks_xy)
-        prep = prepare_expression(scan, self.neutral, detector=self.plan.detector, points=points)
-        if landmarks_xy is None:
-            st.base = prep
-        else:
-            st.prepared, st.prepared_for = prep, key
-        return prep
+        if st.prepared is None or st.prepared_for != key:
+            points = self._scan_landmarks(st, landmarks_xy)
+            st.prepared = prepare_expression(st.base.scan, self.neutral, detector=self.plan.detector, points=points)
+            st.prepared_for = key
+        return st.prepared
 
     def prepared(self, name: str):
         """Expression ``name``'s maps before correspondence and its landmarks (computed on first use).

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..core import ARKIT_BILATERAL, ARKIT_NAMES, ScanrigError, arkit_sources, canonical_name
+from ..core import ARKIT_BILATERAL, ScanrigError, arkit_sources, canonical_name
 
 #: The name schemes ``scanrig export --names`` accepts.
 NAME_SCHEMES = ("scan", "arkit")

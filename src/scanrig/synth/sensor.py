@@ -256,25 +256,35 @@ def wall_view(sensor: SensorModel, wall_z_mm: float, wall_tex: np.ndarray):
     return color, np.full((h, w), wall_z_mm, np.float32), (1.0 / np.linalg.norm(rw, axis=-1)).astype(np.float32)
 
 
+def _pinhole_surface(vertices_cam: np.ndarray, faces: np.ndarray, *, fx: float, fy: float, cx: float, cy: float,
+                     width: int, height: int):
+    """Rasterise a mesh (camera frame, mm, +z forward) through a pinhole camera.
+
+    Returns the (H, W) mask of covered pixels, the (P, 3) vertex indices of the triangle under
+    each covered pixel (row-major order), its (P, 3) perspective-correct barycentrics, and the
+    (P,) depth (mm) there.
+    """
+    v = np.asarray(vertices_cam, dtype=np.float64)
+    z = v[:, 2]
+    xy = np.stack([fx * v[:, 0] / z + cx, fy * v[:, 1] / z + cy], 1)
+    xy[z <= 1.0] = np.nan
+    gb = rasterize(xy, z, faces, width=width, height=height)
+    m = gb.mask
+    tri = faces[gb.face[m]]
+    bz = gb.bary[m].astype(np.float64) / z[tri]  # perspective-correct barycentrics
+    inv_z = bz.sum(1)
+    return m, tri, bz / inv_z[:, None], 1.0 / inv_z
+
+
 def render_view(vertices_cam: np.ndarray, faces: np.ndarray, uv_px: np.ndarray, albedo: np.ndarray,
                 normals_cam: np.ndarray, sensor: SensorModel, wall: tuple[np.ndarray, np.ndarray, np.ndarray]):
     """Noise-free colour (H, W, 3) float32, depth (H, W) mm, |cos| to the ray (H, W) and the head
     mask of one view of a mesh (``uv_px``: texture pixel coordinates per vertex) in front of ``wall``
     (:func:`wall_view`)."""
-    h, w = sensor.height, sensor.width
-    v = np.asarray(vertices_cam, dtype=np.float64)
-    z = v[:, 2]
-    xy = np.stack([sensor.fx * v[:, 0] / z + sensor.cx, sensor.fy * v[:, 1] / z + sensor.cy], 1)
-    xy[z <= 1.0] = np.nan
-    gb = rasterize(xy, z, faces, width=w, height=h)
-    m = gb.mask
-    tri = faces[gb.face[m]]
-    b = gb.bary[m].astype(np.float64)
-    bz = b / z[tri]  # perspective-correct barycentrics
-    inv_z = bz.sum(1)
-    bp = bz / inv_z[:, None]
+    m, tri, bp, z_px = _pinhole_surface(vertices_cam, faces, fx=sensor.fx, fy=sensor.fy, cx=sensor.cx, cy=sensor.cy,
+                                        width=sensor.width, height=sensor.height)
     color, depth, cos = wall[0].copy(), wall[1].copy(), wall[2].copy()
-    depth[m] = 1.0 / inv_z
+    depth[m] = z_px
     tex_xy = np.einsum("pk,pkc->pc", bp, uv_px[tri])
     color[m] = sample_texture(albedo, tex_xy)
     nrm = np.einsum("pk,pkc->pc", bp, normals_cam[tri])

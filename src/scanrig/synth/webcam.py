@@ -28,17 +28,17 @@ lens blur softens them), specular highlights, cast shadows, hair, a body under t
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from ..core import MOUTH_CORNERS, OUTER_EYE_CORNERS, rasterize, rotation_from_vector, sample_texture, vertex_normals
+from ..core import MOUTH_CORNERS, OUTER_EYE_CORNERS, rotation_from_vector, sample_texture, vertex_normals
 from ..scans import uv_to_pixels
 from .population import _to_linear, _to_srgb
-from .sensor import FACING, _rotate, _wall_texture
+from .sensor import FACING, _pinhole_surface, _rotate, _wall_texture
 from .subject import Subject
 
 #: The default take: segments acted in this order (names missing from the rig are dropped), each
@@ -266,14 +266,7 @@ def render_subject(vertices_cam: np.ndarray, faces: np.ndarray, uv_px: np.ndarra
     """
     h, w = background_linear.shape[:2]
     v = np.asarray(vertices_cam, np.float64)
-    z = v[:, 2]
-    xy = np.stack([fx * v[:, 0] / z + cx, fy * v[:, 1] / z + cy], 1)
-    xy[z <= 1.0] = np.nan
-    gb = rasterize(xy, z, faces, width=w, height=h)
-    m = gb.mask
-    tri = faces[gb.face[m]]
-    bz = gb.bary[m].astype(np.float64) / z[tri]  # perspective-correct barycentrics
-    bp = bz / bz.sum(1, keepdims=True)
+    m, tri, bp, _ = _pinhole_surface(v, faces, fx=fx, fy=fy, cx=cx, cy=cy, width=w, height=h)
     rgb = np.asarray(light_rgb, np.float32)
     img = background_linear * np.float32(ambient + 0.5 * key) * rgb
     colour = sample_texture(albedo_linear, np.einsum("pk,pkc->pc", bp, uv_px[tri]))

@@ -125,7 +125,8 @@ class RigSource:
         if path.is_dir():
             self.glb_path = path / "rig.glb"
             if not self.glb_path.is_file():
-                raise InputError(self.glb_path, "not found: the rig folder has no rig.glb (rebuild it with `scanrig build`)")
+                raise InputError(self.glb_path,
+                                 "not found: the rig folder has no rig.glb (rebuild it with `scanrig build`)")
 
             self.rig = Rig.load(path, textures=False)
             self.title = path.resolve().name
@@ -143,6 +144,9 @@ class RigSource:
         self._masks_bin: bytes | None = None
         self._vmask_bin: bytes | None = None
         self._raw_glb: bytes | None = None
+        # a build's rig.glb has the masks applied; the page needs the raw deltas (it masks them)
+        self._remake_raw = (self.rig is not None and self.rig.masks is not None
+                            and _glb_deltas(self.glb_path) == "masked")
 
     # -- manifest and binary payloads --------------------------------------
     def manifest(self) -> dict:
@@ -169,7 +173,7 @@ class RigSource:
         the rig's unmasked ``shapes/`` and textures (about a second for a 12k-vertex rig).
         A standalone ``.glb`` (a recording) is served as it is.
         """
-        if self.rig is None or self.rig.masks is None or _glb_deltas(self.glb_path) != "masked":
+        if not self._remake_raw:
             return self.glb_path
         with self._lock:
             if self._raw_glb is None:
@@ -464,6 +468,34 @@ class LocalRequestHandler(BaseHTTPRequestHandler):
         if not head_only:
             self.wfile.write(body)
 
+    def refuse(self, status: int, message: str, *, head_only: bool = False) -> None:
+        """An error response: ``message`` as text (a subclass may answer in its own format)."""
+        self.send_body(status, f"{message}\n".encode(), "text/plain; charset=utf-8", head_only=head_only)
+
+    def checked_path(self, allowed_hosts: frozenset[str], *, head_only: bool = False) -> str | None:
+        """The request's decoded URL path, or None once it is refused: 403 when the ``Host``
+        header is not one of ``allowed_hosts`` (no DNS rebinding), 404 when the path has a
+        ``.`` or ``..`` segment, a backslash or a NUL (nothing is ever joined onto a folder,
+        but such a path names no file of these servers either)."""
+        host = (self.headers.get("Host") or "").strip().lower()
+        if host not in allowed_hosts:
+            self.refuse(403, "forbidden host", head_only=head_only)
+            return None
+        path = unquote(urlsplit(self.path).path)
+        if "\\" in path or "\0" in path or any(seg in ("..", ".") for seg in path.split("/")):
+            self.refuse(404, "not found", head_only=head_only)
+            return None
+        return path
+
+    def origin_refused(self, allowed_hosts: frozenset[str]) -> bool:
+        """True (and 403 sent) when the request has an ``Origin`` header naming another site:
+        a page elsewhere may not drive these servers from the user's browser."""
+        origin = self.headers.get("Origin")
+        if origin is not None and urlsplit(origin).netloc.lower() not in allowed_hosts:
+            self.refuse(403, "forbidden origin")
+            return True
+        return False
+
 
 def serve_until_interrupted(server, *, url: str, open_browser: bool) -> None:
     """Open the web browser on ``url`` (if asked) and return on Ctrl-C, the server stopped."""
@@ -499,7 +531,7 @@ class _Handler(LocalRequestHandler):
                 self.wfile.write(chunk)
 
     def _not_found(self, head_only: bool = False) -> None:
-        self.send_body(404, b"not found\n", "text/plain; charset=utf-8", head_only=head_only)
+        self.refuse(404, "not found", head_only=head_only)
 
     # -- routing --------------------------------------------------------------
     def do_HEAD(self):  # noqa: N802
@@ -515,14 +547,8 @@ class _Handler(LocalRequestHandler):
 
     def _route(self, *, head_only: bool) -> None:
         viewer = self.server.viewer
-        host = (self.headers.get("Host") or "").strip().lower()
-        if host not in viewer.allowed_hosts():
-            self.send_body(403, b"forbidden host\n", "text/plain; charset=utf-8", head_only=head_only)
-            return
-        raw = urlsplit(self.path).path
-        path = unquote(raw)
-        if "\\" in path or "\0" in path or any(seg in ("..", ".") for seg in path.split("/")):
-            self._not_found(head_only)
+        path = self.checked_path(viewer.allowed_hosts(), head_only=head_only)
+        if path is None:
             return
         src = viewer.source
         try:
@@ -574,9 +600,7 @@ class _Handler(LocalRequestHandler):
                 or self.headers.get("Sec-WebSocket-Version") != "13"):
             self.send_body(400, b"expected a WebSocket upgrade\n", "text/plain; charset=utf-8")
             return
-        origin = self.headers.get("Origin")
-        if origin is not None and urlsplit(origin).netloc.lower() not in viewer.allowed_hosts():
-            self.send_body(403, b"forbidden origin\n", "text/plain; charset=utf-8")
+        if self.origin_refused(viewer.allowed_hosts()):
             return
         ws = websocket.accept_upgrade(self, key)
         viewer._add_client(ws)
