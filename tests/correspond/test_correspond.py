@@ -594,3 +594,13 @@ def test_eye_closure_weight_covers_a_closing_eye_and_its_lid_only():
     # an eye without its corners is left alone
     usable[[42, 45]] = False
     assert eye_closure_weight(src, tgt, usable, shape=(512, 512)) is None
+
+
+def test_parse_edits_checks_a_document_as_the_file_would_be_checked(tmp_path):
+    path = tmp_path / "smile.edits.json"  # named in the errors, never read or written
+    doc = {"pins": [{"source": [0.4, 0.7], "target": [0.41, 0.69]}]}
+    np.testing.assert_allclose(cs.parse_edits(doc, path).pins, [[[0.4, 0.7], [0.41, 0.69]]])
+    with pytest.raises(InputError) as info:
+        cs.parse_edits({"pins": [{"source": [0.4, 7], "target": [0.4, 0.7]}]}, path)
+    assert str(info.value).startswith(str(path)) and "pins[0].source" in str(info.value)
+    assert not path.exists()
