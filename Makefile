@@ -5,6 +5,7 @@ PYTHON ?= python3.11
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.scanrig-installed
+MEDIAPIPE_VERSION := 0.10.21
 DEMO   := demo
 
 .PHONY: setup blender demo view test bench bench-quick bench-population bench-population-quick bench-capture bench-play bench-puppet-subject bench-deltas bench-batch bench-editor clean
@@ -17,6 +18,9 @@ $(STAMP): pyproject.toml package.json package-lock.json
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e ".[test]"
+	# MediaPipe's Face Mesh (the video tracker; its models ship in this wheel, not in 0.10.30+):
+	# without its declared dependencies, which pin numpy<2 (what it needs to import is in pyproject.toml)
+	$(PY) -m pip install --quiet --no-deps "mediapipe==$(MEDIAPIPE_VERSION)"
 	npm ci --no-audit --no-fund --loglevel=error
 	@touch $(STAMP)
 

@@ -85,7 +85,8 @@ OPTIONAL = ("surprise",)
 #: mode -> run_puppet options: the default (flow refinement, rest baseline), landmarks only, and
 #: the default without the rest baseline (:class:`scanrig.puppet.RestBaseline`'s before / after).
 MODES = {"dense": {"dense": True}, "landmarks_only": {"dense": False},
-         "dense_no_rest": {"dense": True, "rest_baseline": False}}
+         "dense_no_rest": {"dense": True, "rest_baseline": False},
+         "dense_dlib": {"dense": True, "tracker": "dlib"}, "landmarks_only_dlib": {"dense": False, "tracker": "dlib"}}
 FPS = 30.0
 #: A true weight at or below this counts as "not acting" (false firing is measured there).
 ZERO = 1e-6

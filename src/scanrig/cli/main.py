@@ -200,7 +200,8 @@ def puppet_command(
     viewer: Annotated[str | None, typer.Option(help="URL of an open `scanrig view` to drive instead of starting one.")] = None,
     port: Annotated[int, typer.Option(help="Port of the viewer started here (0: any free port).")] = 0,
     fps: Annotated[float | None, typer.Option(help="Frame rate of a weights file without times.")] = None,
-    landmarks_only: Annotated[bool, typer.Option("--landmarks-only", help="Video/webcam: solve from the 68 landmarks only, without the optical-flow refinement (faster on a slow machine, follows blinks and puckers less).")] = False,
+    tracker: Annotated[str, typer.Option(help="Video/webcam landmark tracker: auto (MediaPipe's Face Mesh, 478 points, when installed; else dlib), mediapipe or dlib (68 points).")] = "auto",
+    landmarks_only: Annotated[bool, typer.Option("--landmarks-only", help="Video/webcam: solve from the landmarks only, without the optical-flow refinement (faster on a slow machine, follows blinks and puckers less).")] = False,
     duration: Annotated[float | None, typer.Option(min=0.0, help="End the session after S seconds (a live stream: from its first message, or of listening while none came).")] = None,
     frames: Annotated[int | None, typer.Option(min=1, help="End the session after N frames.")] = None,
     record_names: Annotated[str, typer.Option(help="Columns of OUT.csv, scan or arkit: the rig's expressions (scan) or Apple's 52 ARKit shapes (arkit).")] = "scan",
@@ -217,7 +218,8 @@ def puppet_command(
         puppet(rig_dir, video=video, camera=camera, weights=weights, listen=listen, listen_host=listen_host,
                mapping=mapping, record=record, no_masks=no_masks, view=not no_view,
                open_browser=not no_browser, port=port, viewer_url=viewer, fps=fps, dense=not landmarks_only,
-               duration=duration, frames=frames, record_names=record_names, rest_baseline=not no_rest_baseline)
+               duration=duration, frames=frames, record_names=record_names, rest_baseline=not no_rest_baseline,
+               tracker=tracker)
     except (ScanrigError, RuntimeError, ConnectionError) as exc:  # no camera, viewer unreachable
         fail(exc)
 

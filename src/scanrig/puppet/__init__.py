@@ -3,7 +3,7 @@
 * :mod:`.run`: :func:`puppet` and :func:`run_puppet`, one loop over a frame source;
 * :mod:`.sources`: the frame sources (:class:`VideoSource`, :class:`WeightFileSource`,
   :class:`LiveSource`), iterators of :class:`SourceFrame`;
-* :mod:`.tracking`: 68 landmarks per video frame, One-Euro smoothing;
+* :mod:`.tracking`: landmarks per video frame (MediaPipe's 478, or dlib's 68), One-Euro smoothing;
 * :mod:`.pose`: the head :class:`Pose`, its Jacobian, the weights' box QP;
 * :mod:`.solver`: :class:`PoseExpressionSolver` (landmarks), :class:`VideoPuppeteer`;
 * :mod:`.dense`: :class:`DenseRefiner`, the optical-flow refinement of each frame;
@@ -27,20 +27,38 @@ from .livelink import (
     parse_live_link,
 )
 from .pose import Pose, box_qp, pose_jacobian
-from .render import face_axes, head_rotation, render_rig
+from .render import face_axes, head_rotation, inter_ocular_distance, render_rig
 from .run import PuppetResult, puppet, recording_glb, run_puppet, sys_stdin_interactive
-from .solver import LANDMARK_WEIGHTS, FrameResult, PoseExpressionSolver, RestBaseline, VideoPuppeteer
+from .solver import (
+    LANDMARK_WEIGHTS,
+    FrameResult,
+    NeutralAdapter,
+    PoseExpressionSolver,
+    RestBaseline,
+    VideoPuppeteer,
+)
 from .sources import FrameSource, LiveSource, SourceFrame, VideoSource, WeightFileSource
-from .tracking import LandmarkTracker, OneEuroFilter
+from .tracking import (
+    DLIB68,
+    MEDIAPIPE478,
+    TRACKERS,
+    LandmarkScheme,
+    LandmarkTracker,
+    MeshTracker,
+    OneEuroFilter,
+    eye_frame,
+    make_tracker,
+    mediapipe_available,
+)
 from .weight_files import WeightTrack, read_weights
 from .weights import NameMap, Recorder, add_weights_animation, arkit_matrix, load_mapping, map_dict
 
 __all__ = [
-    "DenseRefiner", "FrameResult", "FrameSource", "LANDMARK_WEIGHTS", "LIVE_LINK_NAMES", "LIVE_LINK_VERSION",
-    "LandmarkCalibration", "LandmarkTracker", "LiveFrame", "LiveListener", "LiveSource", "NameMap",
+    "DLIB68", "MEDIAPIPE478", "TRACKERS", "DenseRefiner", "FrameResult", "FrameSource", "LANDMARK_WEIGHTS", "LIVE_LINK_NAMES", "LIVE_LINK_VERSION",
+    "LandmarkCalibration", "LandmarkScheme", "LandmarkTracker", "MeshTracker", "LiveFrame", "LiveListener", "LiveSource", "NameMap", "NeutralAdapter",
     "OneEuroFilter", "Pose", "PoseExpressionSolver", "PuppetResult", "Recorder", "RestBaseline", "SourceFrame",
     "VideoPuppeteer", "VideoSource", "WeightFileSource", "WeightTrack", "add_weights_animation", "arkit_matrix",
-    "box_qp", "calibrate_landmarks", "calibration_weights", "check_live_link", "face_axes", "head_rotation",
-    "live_link_packet", "load_mapping", "map_dict", "parse_json_message", "parse_live_link", "pose_jacobian",
+    "box_qp", "calibrate_landmarks", "calibration_weights", "check_live_link", "eye_frame", "face_axes", "head_rotation", "inter_ocular_distance",
+    "live_link_packet", "load_mapping", "make_tracker", "map_dict", "mediapipe_available", "parse_json_message", "parse_live_link", "pose_jacobian",
     "puppet", "read_weights", "recording_glb", "render_rig", "run_puppet", "sys_stdin_interactive",
 ]

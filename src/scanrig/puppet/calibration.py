@@ -1,26 +1,29 @@
-"""Landmark calibration for ``scanrig puppet``: the rig as the 2D landmark detector sees it.
+"""Landmark calibration for ``scanrig puppet``: the rig as the 2D landmark tracker sees it.
 
-A 2D landmark detector does not put a face's landmarks where the rig's
-landmark vertices are: the jaw contour is a silhouette, lips and lids are
-found where the image edges are, and the detector's shape prior shrinks
-unusual motion and couples regions (a blink of one eye moves the other eye's
-landmarks a little, an open jaw moves the lip corners).  Solving the head pose
-and the weights against the landmark *vertices* inherits all of those biases.
+A 2D landmark tracker does not put a face's landmarks where the rig's surface is under them: the
+jaw contour is a silhouette, lips and lids are found where the image edges are, and the tracker's
+shape prior shrinks unusual motion and couples regions (a blink of one eye moves the other eye's
+landmarks a little, an open jaw moves the lip corners).  Solving the head pose and the weights
+against the rig's own points inherits all of those biases.
 
-:func:`calibrate_landmarks` renders the rig frontally with known weights (the
-neutral, every expression alone at two strengths, and sparse random
-combinations), detects its landmarks as a video frame would be tracked, and
-moves every detected landmark back into 3D in the face's plane.  A linear
-landmark model, neutral positions plus one offset per expression, is then
-fitted to all renders by least squares: the model the solver uses is the
-detector's average linear response, coupling included.
+:func:`calibrate_landmarks` renders the rig frontally with known weights (the neutral, every
+expression alone at two strengths, and sparse random combinations), tracks its landmarks as a
+video frame would be tracked, and moves every landmark back into 3D in the face's plane.  A linear
+landmark model, neutral positions plus one offset per expression, is then fitted to all renders by
+least squares: the model the solver uses is the tracker's average linear response, coupling
+included.
 
-What a linear model cannot hold (the detector follows a blink or a pucker
-only part of the way, and not linearly) is left to the dense refinement of
-:mod:`scanrig.retarget_dense`, which has no detector in the loop.
+Where a landmark is on the rig: dlib's 68 points are the rig's landmark vertices
+(:attr:`scanrig.rig.Rig.landmark_vertices`, found when the rig was built); MediaPipe's 478 points
+are embedded on the rig's surface where the tracker puts them on the render of the neutral (the
+triangle and barycentric coordinates under each point): the rig needs no landmark vertices.
 
-Convention: landmark positions are in rig coordinates (rig units); images are
-``(H, W, 3)`` uint8 RGB, pixel centres at integer coordinates.
+What a linear model cannot hold (the tracker follows a blink or a pucker only part of the way,
+and not linearly) is left to the dense refinement of :mod:`scanrig.puppet.dense`, which has no
+tracker in the loop.
+
+Convention: landmark positions are in rig coordinates (rig units); images are ``(H, W, 3)``
+uint8 RGB, pixel centres at integer coordinates.
 """
 
 from __future__ import annotations
@@ -29,11 +32,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
-from ..core import StageError
+from ..core import InputError, StageError, rasterize
 from ..rig import Rig
-from .render import face_axes, render_rig
-from .tracking import LandmarkTracker
+from .render import face_axes, inter_ocular_distance, render_rig
+from .tracking import DLIB68, LandmarkScheme, make_tracker
 
 __all__ = ["LandmarkCalibration", "calibrate_landmarks", "calibration_weights"]
 
@@ -44,19 +48,30 @@ class LandmarkCalibration:
 
     Attributes
     ----------
-    neutral : (68, 3) float64
-        Landmark positions of the neutral, rig coordinates (NaN where the rig
-        has no landmark vertex).
-    deltas : (K, 68, 3) float64
+    neutral : (N, 3) float64
+        Landmark positions of the neutral, rig coordinates (NaN where the landmark is not on
+        the rig: no landmark vertex, or off the rig's surface in the neutral's render).
+    deltas : (K, N, 3) float64
         Offset of each landmark per unit weight of each expression.
     detected : (K,) bool
-        Expressions whose offsets were measured (the others keep their vertex
+        Expressions whose offsets were measured (the others keep their ``prior``
         offsets: every render of them lost the face).
+    prior : (K, N, 3) float64
+        Offset of the rig's surface point under each landmark per unit weight (what a tracker
+        without bias would see; 0 where the landmark is not on the rig).
+    scheme : LandmarkScheme
+        The tracker's landmarks (:data:`scanrig.puppet.DLIB68` or :data:`scanrig.puppet.MEDIAPIPE478`).
+    spread : (N,) float64, optional
+        RMS distance of each landmark from the model over the renders, in inter-ocular distances:
+        how far the tracker's response is from linear there (inf where it was never seen).
     """
 
     neutral: np.ndarray
     deltas: np.ndarray
     detected: np.ndarray
+    prior: np.ndarray
+    scheme: LandmarkScheme = DLIB68
+    spread: np.ndarray | None = None
 
 
 def calibration_weights(k: int, *, random_samples: int | None = None, seed: int = 0) -> np.ndarray:
@@ -76,87 +91,196 @@ def calibration_weights(k: int, *, random_samples: int | None = None, seed: int 
     return np.concatenate([single, mix])
 
 
-def calibrate_landmarks(rig: Rig, *, masks: bool = True, face_width: float = 0.35,
+def calibrate_landmarks(rig: Rig, *, tracker: str = "auto", masks: bool = True, face_width: float = 0.35,
                         size: tuple[int, int] = (640, 480), random_samples: int | None = None, seed: int = 0,
                         progress: Callable[[int, int], None] | None = None) -> LandmarkCalibration:
-    """Fit the rig's landmark model, as the detector sees it, to frontal renders with known weights.
+    """Fit the rig's landmark model, as ``tracker`` sees it, to frontal renders with known weights.
 
-    The neutral is rendered first, then every row of :func:`calibration_weights`.
-    Each render is tracked from the neutral's landmarks (the predictor's box
-    placed as in a video, so box jitter does not enter the fit); each detected
-    landmark's image offset from its vertex's projection is moved back into
-    3D at the vertex's depth (the near-orthographic camera makes that exact).
-    Renders at other head poses were tried and made the fit worse: the
-    detector's contour slides over a turned face, which one 3D model cannot
-    follow.  Needs the rig's textures; costs one render and one landmark
-    prediction per row (about 40 ms each at 640x480); ``progress(done,
-    total)`` is called after each.
+    The neutral is rendered first, then every row of :func:`calibration_weights`.  Each
+    render's landmarks are found as in a video (dlib: the predictor's box placed from the
+    neutral's landmarks, so box jitter does not enter the fit; MediaPipe: tracked from its own
+    landmarks, each render given twice); each landmark's image offset from its rig point's projection is moved back into 3D at
+    the point's depth (the near-orthographic camera makes that exact).  Renders at other head
+    poses were tried (with dlib) and made the fit worse: the contour slides over a turned face,
+    which one 3D model cannot follow.  Needs the rig's textures; costs one render and one
+    landmark search per row; ``progress(done, total)`` is called after each.
+
+    Parameters
+    ----------
+    tracker : {"auto", "mediapipe", "dlib"}
+        The landmark tracker the video will be tracked with (:func:`scanrig.puppet.make_tracker`).
 
     Raises
     ------
     StageError
         No face is found in the render of the neutral.
+    InputError
+        dlib's landmarks on a rig without landmark vertices.
     """
     if rig.neutral_texture.size == 0:
         raise ValueError("landmark calibration renders the rig: load it with textures")
+    track = make_tracker(tracker)
+    scheme = track.scheme
     centre, right, up, fwd = face_axes(rig)
     base = np.stack([right, -up, -fwd])
-    lmv = np.asarray(rig.landmark_vertices)
-    ok = lmv >= 0
-    iod = float(np.linalg.norm(rig.neutral[lmv[42:48]].mean(0) - rig.neutral[lmv[36:42]].mean(0)))
     w_img, h_img = size
-    f_eff = face_width * w_img / (2.5 * iod)
+    iod_rig = inter_ocular_distance(rig)
+    f_eff = face_width * w_img / (2.5 * iod_rig)
     k = len(rig.names)
     table = np.concatenate([np.zeros((1, k)), calibration_weights(k, random_samples=random_samples, seed=seed)])
-    tracker = LandmarkTracker()
 
-    anchor: np.ndarray | None = None
-    lifted, kept = [], []
-    for i, w in enumerate(table):
-        img = render_rig(rig, w, size=size, face_width=face_width, distance_iod=1e4, masks=masks)
-        pts, _ = tracker(img, anchor)
-        if i == 0:
-            if pts is None:
-                raise StageError(None, "landmark calibration: no face found in a frontal render of the rig's neutral")
-            anchor = pts
-        if pts is not None:
-            verts = np.full((68, 3), np.nan)
-            verts[ok] = rig.evaluate(w, masks=masks)[lmv[ok]]
-            cam = (verts - centre) @ base.T
-            proj = f_eff * cam[:, :2] + [0.5 * w_img - 0.5, 0.5 * h_img - 0.5]
-            off = (pts - proj) / f_eff
-            lifted.append(verts + off[:, :1] * right - off[:, 1:2] * up)
-            kept.append(i)
-        if progress is not None:
-            progress(i + 1, len(table))
+    def project(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        cam = (points - centre) @ base.T
+        return f_eff * cam[:, :2] + [0.5 * w_img - 0.5, 0.5 * h_img - 0.5], cam[:, 2]
+
+    try:
+        anchor: np.ndarray | None = None
+        embedding = None
+        lifted, kept = [], []
+        for i, w in enumerate(table):
+            img = render_rig(rig, w, size=size, face_width=face_width, distance_iod=1e4, masks=masks)
+            if track.uses_anchor:
+                pts, _ = track(img, anchor)
+            else:
+                # a video tracker's result depends on the region it tracks from, which a video places
+                # from the previous frame, nearly the same face: so it is here, from the same render
+                track(img)
+                pts, _ = track(img)
+            if i == 0:
+                if pts is None:
+                    raise StageError(None, "landmark calibration: no face found in a frontal render of the rig's neutral")
+                anchor = pts
+                embedding = _vertex_embedding(rig, scheme) if scheme is DLIB68 else \
+                    _surface_embedding(rig, pts, project, size, masks=masks)
+                on_rig = np.asarray(embedding.getnnz(axis=1) > 0)
+                neutral_proj, _ = project(embedding @ rig.neutral.astype(np.float64))
+            if pts is not None:
+                verts = embedding @ rig.evaluate(w, masks=masks).astype(np.float64)
+                verts[~on_rig] = np.nan
+                proj, _ = project(verts)
+                if not track.uses_anchor:
+                    pts = _undrift(pts, anchor, proj - neutral_proj, on_rig & (scheme.confidence >= 1), f_eff * iod_rig)
+                off = (pts - proj) / f_eff
+                lifted.append(verts + off[:, :1] * right - off[:, 1:2] * up)
+                kept.append(i)
+            if progress is not None:
+                progress(i + 1, len(table))
+    finally:
+        track.close()
 
     weights = table[kept]
-    vert_deltas = rig.deltas[:, lmv.clip(0)].astype(np.float64)
+    vert_deltas = rig.deltas.astype(np.float64)
     if masks and rig.masks is not None:
-        vert_deltas = vert_deltas * rig.vertex_masks()[:, lmv.clip(0)][..., None]
+        vert_deltas = vert_deltas * rig.vertex_masks()[..., None]
+    prior = np.stack([embedding @ d for d in vert_deltas]) if k else np.zeros((0, scheme.count, 3))
     detected = (weights > 0).sum(axis=0) >= 2
-    neutral, deltas = _fit_linear_model(weights, np.stack(lifted), prior=vert_deltas, detected=detected)
-    return LandmarkCalibration(neutral=neutral, deltas=deltas, detected=detected)
+    lifted = np.stack(lifted)
+    neutral, deltas = _fit_linear_model(weights, lifted, prior=prior, detected=detected)
+    model = neutral + np.tensordot(weights, deltas, axes=(1, 0))
+    misfit = np.sum((lifted - model) ** 2, axis=2)  # (renders, N)
+    seen = np.isfinite(misfit)
+    spread = np.full(misfit.shape[1], np.inf)
+    has = seen.any(axis=0)
+    spread[has] = np.sqrt(np.where(seen, misfit, 0.0).sum(0)[has] / seen.sum(0)[has]) / iod_rig  # (N,)
+    return LandmarkCalibration(neutral=neutral, deltas=deltas, detected=detected, prior=prior, scheme=scheme,
+                               spread=spread)
+
+
+def _undrift(points: np.ndarray, neutral_points: np.ndarray, motion: np.ndarray, usable: np.ndarray,
+             iod_px: float, *, still: float = 0.01) -> np.ndarray:
+    """``points`` less the tracker's own drift: the 2D similarity that takes their still landmarks
+    back onto the neutral render's, applied to all of them.
+
+    A video tracker moves the whole face a little with the expression (its region follows the
+    face's outline: an open jaw makes the face longer and shifts every point, the forehead's
+    included).  That motion is a pose change, which the solver's pose takes in the video; left in
+    the landmark model, it would be explained by either, and the solve would trade the two.  Still
+    landmarks are those whose rig point moves less than ``still`` inter-ocular distances in the
+    image (``motion``, (N, 2) px, the rig's own motion under the render's weights); with fewer than
+    12 of them the points are returned as they are.
+    """
+    keep = usable & (np.linalg.norm(motion, axis=1) < still * iod_px) & np.isfinite(points).all(1)
+    if keep.sum() < 12:
+        return points
+    src, dst = points[keep], neutral_points[keep]
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    # the least-squares similarity (Umeyama), 2D: complex ratio of the centred point sets
+    zs, zd = a[:, 0] + 1j * a[:, 1], b[:, 0] + 1j * b[:, 1]
+    m = np.vdot(zs, zd) / max(float(np.vdot(zs, zs).real), 1e-12)
+    z = (points[:, 0] - mu_s[0]) + 1j * (points[:, 1] - mu_s[1])
+    out = m * z
+    return np.stack([out.real + mu_d[0], out.imag + mu_d[1]], axis=1)
+
+
+def _vertex_embedding(rig: Rig, scheme: LandmarkScheme) -> sp.csr_matrix:
+    """(N, V) selection of the rig's landmark vertices (empty rows where it has none)."""
+    if rig.landmark_vertices is None:
+        raise InputError(None, "the rig has no landmark vertices (rig.json 'landmark_vertices'), which dlib's "
+                         "landmarks need: rebuild it with this scanrig version, or use the MediaPipe tracker")
+    idx = np.asarray(rig.landmark_vertices)
+    rows = np.flatnonzero(idx >= 0)
+    return sp.csr_matrix((np.ones(len(rows)), (rows, idx[rows])), shape=(scheme.count, len(rig.neutral)))
+
+
+def _surface_embedding(rig: Rig, points: np.ndarray, project, size: tuple[int, int], *,
+                       masks: bool) -> sp.csr_matrix:
+    """(N, V) barycentric rows: the rig's visible surface point under each landmark of the neutral's render.
+
+    A landmark that falls off the rig (its render's background) gets an empty row.
+    """
+    w_img, h_img = size
+    neutral = rig.evaluate(np.zeros(len(rig.names)), masks=masks).astype(np.float64)
+    xy, depth = project(neutral)
+    faces = np.asarray(rig.faces, np.int64)
+    gb = rasterize(xy, depth, faces, width=w_img, height=h_img)
+    rows, cols, vals = [], [], []
+    for i, p in enumerate(np.asarray(points, np.float64)):
+        c, r = int(round(p[0])), int(round(p[1]))
+        if not (np.isfinite(p).all() and 0 <= c < w_img and 0 <= r < h_img) or gb.face[r, c] < 0:
+            continue
+        tri = faces[gb.face[r, c]]
+        a, b, d = xy[tri]
+        m = np.stack([b - a, d - a], axis=1)
+        try:
+            l1, l2 = np.linalg.solve(m, p - a)
+            bary = np.array([1.0 - l1 - l2, l1, l2])
+        except np.linalg.LinAlgError:
+            bary = np.asarray(gb.bary[r, c], np.float64)
+        if bary.min() < -0.5:  # the point's pixel centre is in the triangle, the point is not: take the centre's
+            bary = np.asarray(gb.bary[r, c], np.float64)
+        bary = np.clip(bary, 0.0, None)
+        rows += [i] * 3
+        cols += list(tri)
+        vals += list(bary / bary.sum())
+    return sp.csr_matrix((vals, (rows, cols)), shape=(len(points), len(neutral)))
 
 
 def _fit_linear_model(weights: np.ndarray, lifted: np.ndarray, *, prior: np.ndarray, detected: np.ndarray,
                       ridge: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares ``lifted[i] = neutral + sum_k weights[i, k] deltas[k]``, per landmark coordinate.
+    """Least-squares ``lifted[i] = neutral + sum_k weights[i, k] deltas[k]``, per landmark coordinate,
+    with ``neutral = lifted[0]`` (the render of the neutral, ``weights[0] = 0``).
 
-    Expressions not ``detected`` keep their ``prior`` offsets; a small ridge
-    towards the prior keeps rarely seen expressions well posed.
+    The model is exact at rest, where a face spends most of a performance: a free intercept is
+    pulled away from the neutral by the tracker's non-linear response to strong expressions,
+    and every still face then reads as a little of several expressions.  Expressions not
+    ``detected`` keep their ``prior`` offsets; a small ridge towards the prior keeps rarely seen
+    expressions well posed.
     """
     n, k = weights.shape
     det = np.flatnonzero(detected)
-    target = lifted.reshape(n, -1) - np.tensordot(weights[:, ~detected], prior[~detected], axes=(1, 0)).reshape(n, -1)
-    a = np.concatenate([np.ones((n, 1)), weights[:, det]], axis=1)
+    neutral = lifted[0]
+    target = (lifted - neutral).reshape(n, -1) \
+        - np.tensordot(weights[:, ~detected], prior[~detected], axes=(1, 0)).reshape(n, -1)
+    a = weights[:, det]
     scale = ridge * max(n, 1)
-    reg = np.sqrt(scale) * np.eye(len(det) + 1)[1:]
-    a_aug = np.concatenate([a, reg])
+    a_aug = np.concatenate([a, np.sqrt(scale) * np.eye(len(det))])
     t_aug = np.concatenate([target, np.sqrt(scale) * prior[det].reshape(len(det), -1)])
-    out = np.full((len(det) + 1, target.shape[1]), np.nan)
+    out = np.full((len(det), target.shape[1]), np.nan)
     finite = np.isfinite(target).all(axis=0)
-    out[:, finite] = np.linalg.lstsq(a_aug, t_aug[:, finite], rcond=None)[0]
+    if len(det):
+        out[:, finite] = np.linalg.lstsq(a_aug, t_aug[:, finite], rcond=None)[0]
+    n_points = lifted.shape[1]
     deltas = prior.copy()
-    deltas[det] = out[1:].reshape(len(det), 68, 3)
-    return out[0].reshape(68, 3), np.nan_to_num(deltas)
+    deltas[det] = out.reshape(len(det), n_points, 3)
+    return neutral.copy(), np.nan_to_num(deltas)

@@ -15,7 +15,7 @@ from ..core import interpolate, rasterize, rotation_from_vector, sample_texture,
 from ..rig import Rig, face_view
 from ..scans import uv_to_pixels
 
-__all__ = ["face_axes", "head_rotation", "render_rig"]
+__all__ = ["face_axes", "head_rotation", "inter_ocular_distance", "render_rig"]
 
 
 def head_rotation(yaw: float = 0.0, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
@@ -37,6 +37,18 @@ def face_axes(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     return (np.asarray(v["target"]) * k, np.asarray(v["right"]), np.asarray(v["up"]), np.asarray(v["forward"]))
 
 
+def inter_ocular_distance(rig: Rig) -> float:
+    """The distance between the rig's eye centres (rig units): the scale of :func:`render_rig`'s framing.
+
+    From the rig's landmark vertices (dlib's 68: the eyes are 36-41 and 42-47), or a third of the
+    neutral's extent when it has none.
+    """
+    lmv = rig.landmark_vertices
+    if lmv is not None and (np.asarray(lmv[36:48]) >= 0).all():
+        return float(np.linalg.norm(rig.neutral[lmv[42:48]].mean(0) - rig.neutral[lmv[36:42]].mean(0)))
+    return float(np.linalg.norm(rig.neutral.max(0) - rig.neutral.min(0)) / 3)
+
+
 def render_rig(rig: Rig, weights, *, size: tuple[int, int] = (640, 480), yaw: float = 0.0, pitch: float = 0.0,
                roll: float = 0.0, shift: tuple[float, float] = (0.0, 0.0), face_width: float = 0.45,
                distance_iod: float = 10.0, background: float = 0.45, masks: bool = True) -> np.ndarray:
@@ -53,9 +65,7 @@ def render_rig(rig: Rig, weights, *, size: tuple[int, int] = (640, 480), yaw: fl
     centre, right, up, fwd = face_axes(rig)
     base = np.stack([right, -up, -fwd])  # rig -> camera axes (x right, y down, z into the scene)
     rot = head_rotation(yaw, pitch, roll)
-    lmv = rig.landmark_vertices
-    iod = float(np.linalg.norm(rig.neutral[lmv[42:48]].mean(0) - rig.neutral[lmv[36:42]].mean(0))) \
-        if lmv is not None else float(np.linalg.norm(verts.max(0) - verts.min(0)) / 3)
+    iod = inter_ocular_distance(rig)
     cam = (verts - centre) @ (rot @ base).T
     dist = distance_iod * iod
     z = cam[:, 2] + dist

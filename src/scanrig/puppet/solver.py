@@ -30,27 +30,29 @@ from .calibration import LandmarkCalibration, calibrate_landmarks
 from .dense import DenseRefiner
 from .pose import Pose, box_qp, pose_jacobian
 from .render import face_axes
-from .tracking import LandmarkTracker, OneEuroFilter
+from .tracking import DLIB68, OneEuroFilter, eye_frame, make_tracker
 
 __all__ = ["LANDMARK_WEIGHTS", "REST_QUANTILE", "REST_SECONDS", "REST_WARMUP", "FrameResult", "PoseExpressionSolver",
            "RestBaseline", "VideoPuppeteer"]
 
 
-#: Per-landmark confidence.  The jaw contour (0-16) is a silhouette that slides over the face as
-#: the head turns, which no fixed 3D landmark model follows: it counts 1/50 (in the retargeting
-#: benchmark, 0.5 (the chin 1) gave a mean weight error of 0.145 with landmarks alone, 0.1 gave 0.113,
-#: 0.02 gave 0.107); the jaw's opening is seen by the lips.
-LANDMARK_WEIGHTS = np.ones(68)
-LANDMARK_WEIGHTS[0:17] = 0.02
+#: dlib's per-landmark confidence (:data:`scanrig.puppet.DLIB68`'s): the jaw contour counts 1/50.
+LANDMARK_WEIGHTS = DLIB68.confidence
+#: Weight each calibrated landmark by the inverse of its model misfit (:attr:`LandmarkCalibration.spread`).
+SPREAD_WEIGHTING = True
 
 
 class PoseExpressionSolver:
-    """Head pose and expression weights from 2D landmarks, against the rig's landmark vertices.
+    """Head pose and expression weights from 2D landmarks, against the rig's landmark model.
+
+    The landmark model is the ``calibration``'s (any tracker's landmarks, as the tracker sees
+    the rig: :func:`scanrig.puppet.calibrate_landmarks`) or, without one, the rig's own 68
+    landmark vertices moved by the expressions (dlib's landmarks, taken at face value).
 
     Parameters
     ----------
     rig : Rig
-        Needs :attr:`Rig.landmark_vertices`.
+        Needs :attr:`Rig.landmark_vertices` when no ``calibration`` is given.
     masks : bool
         Use the masked expressions (what the viewer shows).
     smoothing : float
@@ -66,45 +68,67 @@ class PoseExpressionSolver:
         Estimate the perspective strength (``Pose.kappa``) along with the pose.
     iterations : int
         Pose / weights alternations per frame.
+    landmark_weights : (N,) array, optional
+        Per-landmark confidence (default: the scheme's, :attr:`LandmarkScheme.confidence`).
+    calibration : LandmarkCalibration, optional
+        The landmark model as the tracker sees the rig.
+
+    Attributes
+    ----------
+    scheme : LandmarkScheme
+        The landmarks :meth:`solve` takes (N per frame).
+    valid : (N,) bool
+        The landmarks on the rig (the others are ignored).
     """
 
     def __init__(self, rig: Rig, *, masks: bool = True, smoothing: float = 0.05, damping: float = 0.01,
                  min_motion: float = 0.02, perspective: bool = True, iterations: int = 3,
                  landmark_weights: np.ndarray | None = None, calibration: LandmarkCalibration | None = None):
-        if rig.landmark_vertices is None:
-            raise InputError(None, "the rig has no landmark vertices (rig.json 'landmark_vertices'): "
-                             "rebuild it with a scanrig version that records them to puppeteer it from video")
-        idx = np.asarray(rig.landmark_vertices)
-        self.valid = idx >= 0
-        if self.valid.sum() < 20:
-            raise InputError(None, f"the rig knows only {int(self.valid.sum())} of its 68 landmark vertices")
         self.names = list(rig.names)
-        sel = idx[self.valid]
-        L0 = rig.neutral[sel].astype(np.float64)
-        self.origin = L0.mean(axis=0)
-        self.L0 = L0
-        deltas = rig.deltas[:, sel].astype(np.float64)
-        if masks and rig.masks is not None:
-            deltas = deltas * rig.vertex_masks()[:, sel][..., None]
-        _, right, up, _ = face_axes(rig)
-        vertex_in_plane = np.linalg.norm(np.stack([deltas @ right, deltas @ up], -1), axis=2)  # (K, n)
         self.calibrated = calibration is not None
-        if calibration is not None:
-            L0 = calibration.neutral[self.valid]
-            self.origin = L0.mean(axis=0)
-            self.L0 = L0
-            # the detector's view of every landmark, including those that it moves along with the
+        if calibration is None:
+            if rig.landmark_vertices is None:
+                raise InputError(None, "the rig has no landmark vertices (rig.json 'landmark_vertices'): "
+                                 "rebuild it with a scanrig version that records them to puppeteer it from video")
+            self.scheme = DLIB68
+            idx = np.asarray(rig.landmark_vertices)
+            neutral = np.full((68, 3), np.nan)
+            neutral[idx >= 0] = rig.neutral[idx[idx >= 0]]
+            prior = rig.deltas[:, idx.clip(0)].astype(np.float64)
+            if masks and rig.masks is not None:
+                prior = prior * rig.vertex_masks()[:, idx.clip(0)][..., None]
+            deltas = prior
+        else:
+            self.scheme = calibration.scheme
+            neutral, prior = calibration.neutral, calibration.prior
+            # the tracker's view of every landmark, including those that it moves along with the
             # moving ones (its shape prior couples the eyes, the lips and the jaw)
-            deltas = np.where(calibration.detected[:, None, None], calibration.deltas[:, self.valid], deltas)
-        lm_all = np.full((68, 3), np.nan)
-        lm_all[self.valid] = L0
-        er, el = np.nanmean(lm_all[36:42], 0), np.nanmean(lm_all[42:48], 0)
+            deltas = np.where(calibration.detected[:, None, None], calibration.deltas, prior)
+        confidence = self.scheme.confidence if landmark_weights is None else np.asarray(landmark_weights, np.float64)
+        if calibration is not None and calibration.spread is not None and SPREAD_WEIGHTING and landmark_weights is None:
+            # each landmark weighted by how well the linear model holds it (inverse variance, the
+            # median landmark's spread as the floor)
+            spread = calibration.spread
+            ref = float(np.median(spread[np.isfinite(spread) & (confidence > 0)]))
+            confidence = confidence / (1.0 + (spread / max(ref, 1e-9)) ** 2) * 2.0
+        self.valid = np.isfinite(neutral).all(axis=1) & (confidence > 0)
+        if self.valid.sum() < 20:
+            raise InputError(None, f"the rig has only {int(self.valid.sum())} of its {self.scheme.count} "
+                             "landmarks (too few to solve a head pose and expressions)")
+        self.L0 = neutral[self.valid]
+        self.L0_model = self.L0.copy()  # the calibrated neutral; L0 = L0_model + the adapted offset
+        self.origin = self.L0.mean(axis=0)
+        _, right, up, _ = face_axes(rig)
+        prior = prior[:, self.valid]
+        vertex_in_plane = np.linalg.norm(np.stack([prior @ right, prior @ up], -1), axis=2)  # (K, n)
+        er = np.nanmean(neutral[self.scheme.right_eye], 0)
+        el = np.nanmean(neutral[self.scheme.left_eye], 0)
         self.iod = float(np.linalg.norm(el - er)) if np.isfinite(er).all() and np.isfinite(el).all() else \
-            float(np.linalg.norm(L0.max(0) - L0.min(0)) / 2.5)
-        self.motion = vertex_in_plane.max(axis=1) / self.iod  # (K,) largest in-plane landmark motion
+            float(np.linalg.norm(self.L0.max(0) - self.L0.min(0)) / 2.5)
+        self.motion = vertex_in_plane.max(axis=1) / self.iod if len(prior) else np.zeros(0)  # (K,)
         self.observable = self.motion >= min_motion
-        self.dL = deltas[self.observable]  # (Ko, n, 3)
-        self.c = (landmark_weights if landmark_weights is not None else LANDMARK_WEIGHTS)[self.valid]
+        self.dL = deltas[self.observable][:, self.valid]  # (Ko, n, 3)
+        self.c = confidence[self.valid]
         self.smoothing, self.damping, self.iterations = float(smoothing), float(damping), int(iterations)
         self.perspective = bool(perspective)
         self.pose: Pose | None = None
@@ -115,6 +139,23 @@ class PoseExpressionSolver:
     def reset(self) -> None:
         self.pose = None
         self.w_obs[:] = 0
+
+    def deviation(self, points: np.ndarray) -> np.ndarray | None:
+        """The frame's landmarks' offset from the calibrated neutral, (n, 3) rig units, after :meth:`solve`.
+
+        The model's own offset (adapted neutral and expressions) plus the landmark residual
+        moved back into the face's plane through the pose (depth is not seen: 0).
+        """
+        if self.pose is None:
+            return None
+        x = np.asarray(points, np.float64)[self.valid]
+        model = self._shape(self.w_obs)
+        r = (x - self.pose.project(model)) / self.pose.scale
+        return model - self.L0_model + np.concatenate([r, np.zeros((len(r), 1))], axis=1) @ self.pose.rotation
+
+    def set_neutral_offset(self, offset: np.ndarray) -> None:
+        """Solve from now on against the calibrated neutral moved by ``offset`` (n, 3) rig units."""
+        self.L0 = self.L0_model + offset
 
     def _shape(self, w: np.ndarray) -> np.ndarray:
         return self.L0 + np.tensordot(w, self.dL, axes=(0, 0)) if len(w) else self.L0
@@ -177,7 +218,7 @@ class PoseExpressionSolver:
         return box_qp(h, g, w_cur)
 
     def solve(self, points: np.ndarray) -> tuple[np.ndarray, Pose]:
-        """Weights (K,) in rig order (unobservable ones 0) and the pose, for 68 landmarks (pixels)."""
+        """Weights (K,) in rig order (unobservable ones 0) and the pose, for (N, 2) landmarks (pixels)."""
         x = np.asarray(points, np.float64)[self.valid]
         w_prev = self.w_obs.copy()
         self.w_prev = w_prev
@@ -273,6 +314,70 @@ class RestBaseline:
         return np.clip(w - self.level, 0.0, 1.0).astype(np.float32)
 
 
+#: :class:`NeutralAdapter`'s defaults (tuned on the subject-video benchmark's tuning seeds).
+ADAPT_DEFAULT = True
+ADAPT_QUANTILE = 15.0
+ADAPT_SECONDS = 20.0
+ADAPT_WARMUP = 1.0
+
+
+class NeutralAdapter:
+    """The person's face at rest, as the tracker sees it, learned from the video: the landmark
+    model's neutral follows it.
+
+    A rig calibrated on its own renders meets a face under other light, behind a real camera,
+    with a tracker that places the lips and lids a little differently on it: the person's rest
+    face reads as some expression (on the subject-video benchmark, jawOpen near 0.3 with the
+    mouth closed) or below some (brows lower than the rig's: browsUp can then never fire).
+    The weights' :class:`RestBaseline` can remove the first (weights are clipped at 0) but not
+    the second.  Here the correction is in landmark space: the frames whose solved expression
+    activity (each weight times its expression's landmark motion) is in the lowest
+    ``quantile`` percent of the last ``seconds`` are taken as the face at rest, and the model's
+    neutral is moved onto their mean deviation (:meth:`PoseExpressionSolver.deviation`).  Causal;
+    nothing moves in the first ``warmup`` seconds, then a share growing to all by ``2 * warmup``.
+    """
+
+    def __init__(self, solver: "PoseExpressionSolver", *, quantile: float = ADAPT_QUANTILE,
+                 seconds: float = ADAPT_SECONDS, warmup: float = ADAPT_WARMUP):
+        self.solver = solver
+        self.quantile, self.seconds, self.warmup = float(quantile), float(seconds), float(warmup)
+        self._times: deque[float] = deque()
+        self._activity: deque[float] = deque()
+        self._deviation: deque[np.ndarray] = deque()
+        self._start: float | None = None
+        self.offset = np.zeros_like(solver.L0)
+
+    def __call__(self, points: np.ndarray, t: float) -> None:
+        """Record the frame just solved (its landmarks ``points``, time ``t`` s) and move the neutral."""
+        s = self.solver
+        dev = s.deviation(points)
+        if dev is None:
+            return
+        if self._start is None:
+            self._start = float(t)
+        self._times.append(float(t))
+        self._activity.append(float(s.w_obs @ s.motion[s.observable]))
+        self._deviation.append(dev)
+        while self._times and self._times[0] < t - self.seconds:
+            self._times.popleft()
+            self._activity.popleft()
+            self._deviation.popleft()
+        share = 1.0 if self.warmup <= 0 else float(np.clip((t - self._start - self.warmup) / self.warmup, 0.0, 1.0))
+        if share <= 0:
+            return
+        act = np.asarray(self._activity)
+        calm = act <= np.percentile(act, self.quantile)
+        devs = np.stack([d for d, c in zip(self._deviation, calm) if c])
+        self.offset = share * devs.mean(axis=0)
+        s.set_neutral_offset(self.offset)
+
+    def reset(self) -> None:
+        self._times.clear()
+        self._activity.clear()
+        self._deviation.clear()
+        self._start = None
+
+
 @dataclass
 class FrameResult:
     """One video frame's puppeteering result."""
@@ -287,42 +392,59 @@ class FrameResult:
 
 
 class VideoPuppeteer:
-    """Frames in, weights out: :class:`LandmarkTracker`, One-Euro smoothing, :class:`PoseExpressionSolver`.
+    """Frames in, weights out: a landmark tracker, One-Euro smoothing, :class:`PoseExpressionSolver`,
+    :class:`DenseRefiner`.
 
-    A frame without a face repeats the previous weights (or zeros before any).  With
-    ``rest_baseline`` (the default) the weights given out have each expression's rest level
-    removed (:class:`RestBaseline`); :attr:`solver` keeps the weights as solved.
+    ``tracker``: ``"auto"`` (MediaPipe's Face Mesh when it imports, else dlib), ``"mediapipe"``
+    or ``"dlib"`` (:func:`scanrig.puppet.make_tracker`).  Without ``calibrate`` the solver takes
+    the landmarks at face value against the rig's landmark vertices, which are dlib's: the
+    tracker is then dlib.  A frame without a face repeats the previous weights (or zeros before
+    any).  With ``rest_baseline`` (the default) the weights given out have each expression's rest
+    level removed (:class:`RestBaseline`); :attr:`solver` keeps the weights as solved.
     """
 
     def __init__(self, rig: Rig, *, masks: bool = True, smoothing: float = 0.05, min_cutoff: float = 2.0,
                  beta: float = 1.0, refine_scale: int = 2, calibrate: bool = True, dense: bool = True,
-                 rest_baseline: bool = True, progress: Callable[[int, int], None] | None = None):
-        self.tracker = LandmarkTracker(refine_scale=refine_scale)
-        self.calibration = calibrate_landmarks(rig, masks=masks, progress=progress) if calibrate else None
+                 rest_baseline: bool = True, tracker: str = "auto", adapt_neutral: bool | None = None,
+                 progress: Callable[[int, int], None] | None = None):
+        if not calibrate:
+            tracker = "dlib"
+        self.tracker = make_tracker(tracker)
+        if hasattr(self.tracker, "refine_scale"):
+            self.tracker.refine_scale = max(1, int(refine_scale))
+        self.calibration = calibrate_landmarks(rig, tracker=tracker, masks=masks, progress=progress) \
+            if calibrate else None
         self.solver = PoseExpressionSolver(rig, masks=masks, smoothing=smoothing, calibration=self.calibration)
+        self.scheme = self.solver.scheme
         self.dense = DenseRefiner(rig, self.solver, masks=masks) if dense else None
         self.filter = OneEuroFilter(min_cutoff=min_cutoff, beta=beta)
         self.rest = RestBaseline(len(rig.names)) if rest_baseline else None
+        if adapt_neutral is None:
+            adapt_neutral = ADAPT_DEFAULT
+        self.adapter = NeutralAdapter(self.solver, quantile=ADAPT_QUANTILE, seconds=ADAPT_SECONDS,
+                                       warmup=ADAPT_WARMUP) if adapt_neutral else None
         self.last = np.zeros(len(rig.names), np.float32)
         self.lost = 0
 
     def process(self, image: np.ndarray, index: int, t: float) -> FrameResult:
+        """Weights of one frame ((H, W, 3) RGB or (H, W) grey uint8) at time ``t`` (s)."""
         t0 = time.perf_counter()
         anchor = None
-        if self.solver.pose is not None:
-            anchor = np.full((68, 2), np.nan)
+        if self.tracker.uses_anchor and self.solver.pose is not None:
+            anchor = np.full((self.scheme.count, 2), np.nan)
             anchor[self.solver.valid] = self.solver.pose.project(self.solver.L0)
-            if not np.isfinite(anchor[36:48]).all():
+            eyes = np.concatenate([self.scheme.right_eye, self.scheme.left_eye])
+            if not np.isfinite(anchor[eyes]).all():
                 anchor = None
 
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-        pts, detected = self.tracker(gray, anchor)
+        pts, detected = self.tracker(image, anchor)
         if pts is None:
             self.lost += 1
             self.filter.reset()
             self.solver.reset()
             return FrameResult(index, t, None, None, None, detected, time.perf_counter() - t0)
-        c, iod = LandmarkTracker._eye_frame(pts)
+        c, iod = eye_frame(pts, self.scheme)
         # smooth the face's shape (landmarks relative to the eyes), not the head's motion: no lag on head moves
         smooth = self.filter((pts - c) / iod, t) * iod + c
         w, pose = self.solver.solve(smooth)
@@ -331,7 +453,13 @@ class VideoPuppeteer:
             pose = self.solver.pose
             w = np.zeros(len(w), np.float32)
             w[self.solver.observable] = self.solver.w_obs
+        if self.adapter is not None:
+            self.adapter(smooth, t)
         if self.rest is not None:
             w = self.rest(w, t)
         self.last = w
         return FrameResult(index, t, w, smooth, pose, detected, time.perf_counter() - t0)
+
+    def close(self) -> None:
+        """Free the tracker's model (MediaPipe's graph)."""
+        self.tracker.close()

@@ -132,7 +132,7 @@ class VideoSource(FrameSource):
         The rig to drive (loaded with textures if ``calibrate`` or ``dense``).
     video, camera :
         Exactly one: a video file, or a camera index.
-    masks, calibrate, dense, rest_baseline, progress :
+    masks, calibrate, dense, rest_baseline, tracker, progress :
         Passed to :class:`VideoPuppeteer` (``progress`` is its calibration
         progress, ``(done, total)`` after each render).
 
@@ -149,7 +149,7 @@ class VideoSource(FrameSource):
 
     def __init__(self, rig: Rig, *, video: str | Path | None = None, camera: int | None = None,
                  masks: bool = True, calibrate: bool = True, dense: bool = True, rest_baseline: bool = True,
-                 progress: Callable[[int, int], None] | None = None):
+                 tracker: str = "auto", progress: Callable[[int, int], None] | None = None):
 
         if (video is None) == (camera is None):
             raise ValueError("give exactly one of video and camera")
@@ -167,7 +167,7 @@ class VideoSource(FrameSource):
         self.fps = fps if 1.0 <= fps <= 240.0 else 30.0
         try:
             self.puppeteer = VideoPuppeteer(rig, masks=masks, calibrate=calibrate, dense=dense,
-                                            rest_baseline=rest_baseline, progress=progress)
+                                            rest_baseline=rest_baseline, tracker=tracker, progress=progress)
         except BaseException:
             self.capture.release()
             raise
@@ -202,6 +202,7 @@ class VideoSource(FrameSource):
 
     def close(self) -> None:
         self.capture.release()
+        self.puppeteer.close()
 
 
 class WeightFileSource(FrameSource):

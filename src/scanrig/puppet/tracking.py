@@ -1,23 +1,218 @@
-"""Landmark tracking for ``scanrig puppet``: 68 landmarks per video frame, smoothed over time.
+"""Landmark tracking for ``scanrig puppet``: 2D landmarks per video frame, smoothed over time.
 
-:class:`LandmarkTracker` runs dlib's HOG face detector only when tracking is
-lost, otherwise the 68-point predictor on a box placed from the previous
-frame; :class:`OneEuroFilter` smooths the landmarks without lag on fast
-motion.  :class:`scanrig.retarget.VideoPuppeteer` chains the two with the pose
-and expression solve of :mod:`scanrig.retarget`; :mod:`scanrig.puppet`
-re-exports these names.
+Two trackers, one interface (``tracker(image, anchor) -> (points | None, detected)``):
+
+* :class:`MeshTracker` (the default): MediaPipe's Face Mesh, 478 points (468 on the face's surface
+  and 10 on the irises) from a model that ships inside the ``mediapipe`` wheel.  On the issue's
+  webcam video of a subject it follows the person where dlib does not (Pearson r of eye openness
+  against blink -0.86 against -0.51, inner-lip opening against jawOpen 0.99 against 0.70,
+  nose-bridge jitter on still frames 0.24 px against 0.60 px) at 9 ms a frame;
+* :class:`LandmarkTracker`: dlib's 68 points, the fallback when mediapipe cannot be imported,
+  running dlib's HOG face detector only when tracking is lost, otherwise the 68-point predictor on
+  a box placed from the previous frame.
+
+A :class:`LandmarkScheme` says what a tracker's points are: how many, which are the eyes (the
+inter-ocular frame the smoothing and the solver scale by) and how much the solver trusts each.
+:class:`OneEuroFilter` smooths the landmarks without lag on fast motion.
+:class:`scanrig.puppet.VideoPuppeteer` chains a tracker with the pose and expression solve;
+:func:`make_tracker` picks one.
+
+Convention: pixel coordinates ``(x, y) = (column, row)``, pixel centres at integers.
 """
 
 from __future__ import annotations
 
 import math
+import os
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from ..core import InputError
 from ..landmarks import predictor_model_path, shape_plausibility
 
-__all__ = ["LandmarkTracker", "OneEuroFilter"]
+__all__ = ["DLIB68", "MEDIAPIPE478", "TRACKERS", "LandmarkScheme", "LandmarkTracker", "MeshTracker",
+           "OneEuroFilter", "eye_frame", "make_tracker", "mediapipe_available"]
+
+
+@dataclass(frozen=True, eq=False)
+class LandmarkScheme:
+    """What a tracker's landmarks are.
+
+    Attributes
+    ----------
+    name : str
+        ``"dlib68"`` or ``"mediapipe478"``.
+    count : int
+        Landmarks per frame (N).
+    right_eye, left_eye : (E,) int arrays
+        The points around the subject's right eye (on the image's left in a frontal view) and
+        left eye: their centres and the distance between them are the face's frame
+        (:func:`eye_frame`).
+    confidence : (N,) float64
+        The solver's weight per landmark: 1 for points on the skin that a detector places
+        well; low for silhouette contours (they slide over the face as the head turns, which no
+        fixed 3D landmark model follows); 0 for points that are not skin (irises: the gaze is
+        not in the rig).
+    """
+
+    name: str
+    count: int
+    right_eye: np.ndarray
+    left_eye: np.ndarray
+    confidence: np.ndarray
+
+
+def _dlib68() -> LandmarkScheme:
+    confidence = np.ones(68)
+    # the jaw contour counts 1/50 (in the retargeting benchmark, 0.5 (the chin 1) gave a mean weight
+    # error of 0.145 with landmarks alone, 0.1 gave 0.113, 0.02 gave 0.107); the lips see the jaw open
+    confidence[0:17] = 0.02
+    return LandmarkScheme("dlib68", 68, np.arange(36, 42), np.arange(42, 48), confidence)
+
+
+#: Face Mesh points (the topology of ``mediapipe.solutions.face_mesh_connections``): the eye
+#: contours, the face oval (a silhouette), the irises.
+_MESH_RIGHT_EYE = np.array([7, 33, 133, 144, 145, 153, 154, 155, 157, 158, 159, 160, 161, 163, 173, 246])
+_MESH_LEFT_EYE = np.array([249, 263, 362, 373, 374, 380, 381, 382, 384, 385, 386, 387, 388, 390, 398, 466])
+_MESH_OVAL = np.array([10, 21, 54, 58, 67, 93, 103, 109, 127, 132, 136, 148, 149, 150, 152, 162, 172, 176, 234,
+                       251, 284, 288, 297, 323, 332, 338, 356, 361, 365, 377, 378, 379, 389, 397, 400, 454])
+_MESH_IRISES = np.arange(468, 478)
+
+
+def _mediapipe478() -> LandmarkScheme:
+    confidence = np.ones(478)
+    confidence[_MESH_OVAL] = 0.02  # as dlib's jaw contour
+    confidence[_MESH_IRISES] = 0.0
+    return LandmarkScheme("mediapipe478", 478, _MESH_RIGHT_EYE, _MESH_LEFT_EYE, confidence)
+
+
+DLIB68 = _dlib68()
+MEDIAPIPE478 = _mediapipe478()
+#: ``--tracker`` choices: ``auto`` is MediaPipe's Face Mesh when it imports, else dlib.
+TRACKERS = ("auto", "mediapipe", "dlib")
+
+
+def eye_frame(points: np.ndarray, scheme: LandmarkScheme) -> tuple[np.ndarray, float]:
+    """The face's frame in an image: the midpoint of the eye centres (2,) and their distance (px, at least 1)."""
+    right, left = points[scheme.right_eye].mean(0), points[scheme.left_eye].mean(0)
+    return 0.5 * (right + left), max(float(np.linalg.norm(left - right)), 1.0)
+
+
+def mediapipe_available() -> bool:
+    """Whether MediaPipe's Face Mesh (``mediapipe.solutions.face_mesh``) can be imported."""
+    try:
+        _import_face_mesh()
+    except ImportError:
+        return False
+    return True
+
+
+def _import_face_mesh():
+    # before the import: mediapipe's C++ logging (TF Lite's delegate, absl) goes to stderr otherwise
+    os.environ.setdefault("GLOG_minloglevel", "2")
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    from mediapipe.python.solutions import face_mesh  # heavy: loads the TF Lite runtime
+
+    return face_mesh
+
+
+def make_tracker(kind: str = "auto", *, static: bool = False):
+    """A landmark tracker: ``"mediapipe"`` (:class:`MeshTracker`), ``"dlib"`` (:class:`LandmarkTracker`)
+    or ``"auto"`` (MediaPipe when it imports, else dlib).
+
+    ``static``: every image on its own (no tracking from the previous one), for renders that are
+    not a video.
+
+    Raises
+    ------
+    InputError
+        An unknown ``kind``, or ``"mediapipe"`` when it cannot be imported (the message says how
+        to install it).
+    """
+    if kind not in TRACKERS:
+        raise InputError(None, f"tracker {kind!r}: choose from {', '.join(TRACKERS)}")
+    if kind == "dlib" or (kind == "auto" and not mediapipe_available()):
+        return LandmarkTracker()
+    try:
+        _import_face_mesh()
+    except ImportError as exc:
+        raise InputError(None, f"the MediaPipe tracker cannot be imported ({exc}): `make setup` installs it "
+                         "(mediapipe 0.10.21 without its declared dependencies), or pass --tracker dlib") from exc
+    return MeshTracker(static=static)
+
+
+class MeshTracker:
+    """478 landmarks per video frame from MediaPipe's Face Mesh (legacy solution, model in the wheel).
+
+    In video mode the mesh model runs on a region placed from the previous frame's points and
+    the face detector (BlazeFace) only when the face was lost; ``static`` runs the detector on
+    every image.  ``refine_landmarks`` (the attention model) places the lips, the lids and the
+    irises more precisely: the points the expressions move most.
+
+    Attributes
+    ----------
+    scheme : LandmarkScheme
+        :data:`MEDIAPIPE478`.
+    detections, frames : int
+        Frames on which the face had to be found afresh (no track from the previous frame), and
+        all frames.
+    """
+
+    scheme = MEDIAPIPE478
+    uses_anchor = False
+
+    def __init__(self, *, static: bool = False, min_detection_confidence: float = 0.5,
+                 min_tracking_confidence: float = 0.5):
+        self.static = bool(static)
+        self.min_detection_confidence = float(min_detection_confidence)
+        self.min_tracking_confidence = float(min_tracking_confidence)
+        self.previous: np.ndarray | None = None
+        self.detections = 0
+        self.frames = 0
+        self._mesh = None
+
+    def _load(self):
+        if self._mesh is None:
+            self._mesh = _import_face_mesh().FaceMesh(
+                static_image_mode=self.static, max_num_faces=1, refine_landmarks=True,
+                min_detection_confidence=self.min_detection_confidence,
+                min_tracking_confidence=self.min_tracking_confidence)
+        return self._mesh
+
+    def __call__(self, image: np.ndarray, anchor: np.ndarray | None = None) -> tuple[np.ndarray | None, bool]:
+        """Landmarks of the face in ``image`` ((H, W, 3) RGB or (H, W) grey, uint8).
+
+        ``anchor`` is ignored (the model tracks its own region).
+
+        Returns
+        -------
+        (478, 2) float64 or None, bool
+            Pixel coordinates (or None: no face), and whether the face had to be found afresh.
+        """
+        self.frames += 1
+        rgb = cv2.cvtColor(image, cv2.COLOR_GRAY2RGB) if image.ndim == 2 else image
+        rgb = np.ascontiguousarray(rgb, np.uint8)
+        detected = self.static or self.previous is None
+        self.detections += int(detected)
+        result = self._load().process(rgb)
+        if not result.multi_face_landmarks:
+            self.previous = None
+            return None, detected
+        h, w = rgb.shape[:2]
+        marks = result.multi_face_landmarks[0].landmark
+        pts = np.array([(m.x, m.y) for m in marks], np.float64) * [w, h] - 0.5  # normalised edges -> centres
+        self.previous = pts
+        return pts, detected
+
+    def reset(self) -> None:
+        self.previous = None
+
+    def close(self) -> None:
+        if self._mesh is not None:
+            self._mesh.close()
+            self._mesh = None
 
 
 class LandmarkTracker:
@@ -42,6 +237,9 @@ class LandmarkTracker:
         self.frames = 0
         self._models = None
 
+    scheme = DLIB68
+    uses_anchor = True
+
     def _load(self):
         if self._models is None:
             import dlib  # heavy: dlib loads its models on first use
@@ -51,9 +249,7 @@ class LandmarkTracker:
 
     @staticmethod
     def _eye_frame(pts: np.ndarray):
-        c = 0.5 * (pts[36:42].mean(0) + pts[42:48].mean(0))
-        iod = float(np.linalg.norm(pts[42:48].mean(0) - pts[36:42].mean(0)))
-        return c, max(iod, 1.0)
+        return eye_frame(pts, DLIB68)
 
     def _predict(self, gray: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray:
         import dlib  # heavy: dlib loads its models on first use
@@ -141,6 +337,9 @@ class LandmarkTracker:
 
     def reset(self) -> None:
         self.previous = None
+
+    def close(self) -> None:
+        pass
 
 
 class OneEuroFilter:
