@@ -232,17 +232,19 @@ def photo_dir(tmp_path_factory):
     return out
 
 
-def _virtual_take(rig: Rig, n: int, fps: float, seed: int = 1):
+def _virtual_take(rig: Rig, n: int, fps: float, seed: int = 1, *, rest: int = 0):
+    """``rest`` frames of the neutral, then ``n`` frames in which every expression rises and
+    falls twice (often together)."""
     rng = np.random.default_rng(seed)
-    t = np.arange(n) / fps
-    w = np.zeros((n, len(rig.names)))
+    t = np.arange(rest + n) / fps
+    w = np.zeros((rest + n, len(rig.names)))
     for k in range(len(rig.names)):
         for _ in range(2):
-            c, width, amp = rng.uniform(0, n / fps), rng.uniform(0.5, 1.2), rng.uniform(0.5, 1.0)
+            c, width, amp = rest / fps + rng.uniform(0, n / fps), rng.uniform(0.5, 1.2), rng.uniform(0.5, 1.0)
             w[:, k] += amp * 0.5 * (1 + np.cos(np.clip((t - c) / width, -1, 1) * np.pi)) * (np.abs(t - c) < width)
     w = np.clip(w, 0, 1)
     frames = []
-    for i in range(n):
+    for i in range(rest + n):
         frames.append(render_rig(rig, w[i], face_width=0.35, yaw=10 * np.sin(2 * np.pi * 0.25 * t[i]),
                                  pitch=5 * np.sin(2 * np.pi * 0.17 * t[i] + 1), roll=3 * np.sin(2 * np.pi * 0.13 * t[i])))
     return w, frames
@@ -259,22 +261,24 @@ def _write_video(path, frames, fps, *, size=(640, 480)):
 def test_retargeting_a_video_of_the_rig_itself(photo_dir, tmp_path):
     rig = Rig.load(photo_dir)
     fps = 30.0
-    truth, frames = _virtual_take(rig, 60, fps)
+    # the take starts at rest, as the README asks of a user (the neutral's adaptation to the face
+    # in the video, NeutralAdapter, learns the face at rest from the calmest frames)
+    truth, frames = _virtual_take(rig, 60, fps, rest=30)
     video = _write_video(tmp_path / "take.mp4", frames, fps)
     res = run_puppet(photo_dir, video=video)
-    assert res.frames == 60 and res.frames_without_face == 0
+    assert res.frames == 90 and res.frames_without_face == 0
     assert res.detections <= 3  # tracked, not detected, frame to frame
     assert "cheekPuff" not in res.observable  # moves the cheeks out of the face plane only
     obs = [rig.names.index(n) for n in res.observable]
-    err = np.abs(res.weights[:, obs] - truth[:, obs])
+    err = np.abs(res.weights[30:, obs] - truth[30:, obs])  # scored on the 60 frames that act
     print(f"retargeting MAE {err.mean():.3f} over {res.observable}, {res.fps:.0f} frames/s")
     assert err.mean() < 0.1  # the issue's target (the 300-frame benchmark: 0.05)
     assert err.mean(axis=0).max() < 0.2  # no expression left behind
-    corr = [np.corrcoef(res.weights[:, k], truth[:, k])[0, 1] for k in obs]
+    corr = [np.corrcoef(res.weights[30:, k], truth[30:, k])[0, 1] for k in obs]
     assert min(corr) > 0.8
     # the flow refinement is what gets there: landmarks alone follow blinks and puckers part-way
     alone = run_puppet(photo_dir, video=video, dense=False)
-    err_alone = np.abs(alone.weights[:, obs] - truth[:, obs]).mean()
+    err_alone = np.abs(alone.weights[30:, obs] - truth[30:, obs]).mean()
     assert err.mean() < 0.8 * err_alone
 
 

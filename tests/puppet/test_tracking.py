@@ -125,7 +125,7 @@ def test_the_neutral_follows_a_face_that_differs_from_the_rig_at_rest(photo_rig)
     ref.solve(_project_frontal(rig, rig.neutral[lmv]))
     runs = {}
     for adapt in (False, True):
-        solver = PoseExpressionSolver(rig, smoothing=0.0)
+        solver = PoseExpressionSolver(rig, smoothing=0.0, sparsity=0.0)  # the adaptation alone
         adapter = NeutralAdapter(solver, warmup=1.0)
         out = []
         for i in range(n):
@@ -150,3 +150,35 @@ def _project_frontal(rig: Rig, points: np.ndarray, *, face_width=0.35, size=(640
     iod = float(np.linalg.norm(rig.neutral[lmv[42:48]].mean(0) - rig.neutral[lmv[36:42]].mean(0)))
     cam = (points - centre) @ np.stack([right, -up, -fwd]).T
     return face_width * size[0] / (2.5 * iod) * cam[:, :2] + [0.5 * size[0] - 0.5, 0.5 * size[1] - 0.5]
+
+
+@pytest.mark.parametrize("penalty", [True, False])
+def test_a_combination_expression_does_not_steal_its_parts_weight(photo_rig, penalty, monkeypatch):
+    """A rig holding browInnerUp, jawOpen and surprise (= the two together): a face doing
+    browInnerUp + jawOpen is read as the two parts, not as surprise."""
+    import dataclasses
+
+    from scanrig.puppet import solver as solver_module
+
+    rig = photo_rig
+    k_brow, k_jaw = rig.names.index("browInnerUp"), rig.names.index("jawOpen")
+    both = rig.shapes[k_brow] + rig.shapes[k_jaw] - rig.neutral
+    tex = rig.textures[k_brow] + rig.textures[k_jaw] - rig.neutral_texture
+    with_surprise = dataclasses.replace(rig, names=[*rig.names, "surprise"], masks=None,
+                                        shapes=np.concatenate([rig.shapes, both[None]]),
+                                        textures=np.concatenate([rig.textures, tex[None]]))
+    if not penalty:
+        monkeypatch.setattr(solver_module, "COMBINATION_PENALTY", 0.0)
+    solver = PoseExpressionSolver(with_surprise, masks=False, smoothing=0.0)
+    k_surprise = with_surprise.names.index("surprise")
+    assert solver.combination[np.flatnonzero(solver.observable).tolist().index(k_surprise)] > 0.95
+    lmv = np.asarray(rig.landmark_vertices)
+    truth = _weights(rig, browInnerUp=0.7, jawOpen=0.7)
+    points = _project_frontal(rig, rig.evaluate(truth, masks=False)[lmv])
+    for _ in range(5):
+        got, _ = solver.solve(points)
+    if penalty:
+        assert got[k_surprise] < 0.05
+        assert abs(got[k_brow] - 0.7) < 0.12 and abs(got[k_jaw] - 0.7) < 0.12
+    else:  # the test's own check: without the penalty surprise takes a share of the parts' weight
+        assert got[k_surprise] > 0.1

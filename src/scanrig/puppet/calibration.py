@@ -36,10 +36,14 @@ import scipy.sparse as sp
 
 from ..core import InputError, StageError, rasterize
 from ..rig import Rig
-from .render import face_axes, inter_ocular_distance, render_rig
+from .render import RigRenderer, face_axes, inter_ocular_distance
 from .tracking import DLIB68, LandmarkScheme, make_tracker
 
-__all__ = ["LandmarkCalibration", "calibrate_landmarks", "calibration_weights"]
+__all__ = ["CALIBRATION_TEXTURE_SIZE", "LandmarkCalibration", "calibrate_landmarks", "calibration_weights"]
+
+#: Texels across the textures of the calibration renders (:class:`RigRenderer`): the face is
+#: 224 px wide in them.
+CALIBRATION_TEXTURE_SIZE = 512
 
 
 @dataclass
@@ -133,12 +137,13 @@ def calibrate_landmarks(rig: Rig, *, tracker: str = "auto", masks: bool = True, 
         cam = (points - centre) @ base.T
         return f_eff * cam[:, :2] + [0.5 * w_img - 0.5, 0.5 * h_img - 0.5], cam[:, 2]
 
+    renderer = RigRenderer(rig, masks=masks, texture_size=CALIBRATION_TEXTURE_SIZE)
     try:
         anchor: np.ndarray | None = None
         embedding = None
         lifted, kept = [], []
         for i, w in enumerate(table):
-            img = render_rig(rig, w, size=size, face_width=face_width, distance_iod=1e4, masks=masks)
+            img = renderer.render(w, size=size, face_width=face_width, distance_iod=1e4)
             if track.uses_anchor:
                 pts, _ = track(img, anchor)
             else:

@@ -32,7 +32,7 @@ from ..core import rasterize, rotation_from_vector, sample_texture
 from ..correspond import dense_flow, normalised_grey
 from ..rig import Rig
 from ..scans import uv_to_pixels
-from .pose import box_qp, pose_jacobian
+from .pose import pose_jacobian, sparse_box_qp
 
 __all__ = ["DenseRefiner"]
 
@@ -199,7 +199,7 @@ class DenseRefiner:
         w_prev = s.w_prev
         h = a_red + np.diag(lam_t + lam_0)
         g = b_red + a_red @ w_cur + lam_t * w_prev
-        w_new = box_qp(h, g, w_cur)
+        w_new = sparse_box_qp(h, g, s.l1 * diag, w_cur, relax=s.relax)
         dp = hpp_inv @ (gp - hpw @ (w_new - w_cur))
         rot = rotation_from_vector(dp[:3]) @ pose.rotation
         u, _, vt = np.linalg.svd(rot)

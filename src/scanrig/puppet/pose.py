@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Pose", "box_qp", "pose_jacobian"]
+__all__ = ["Pose", "box_qp", "pose_jacobian", "sparse_box_qp"]
 
 
 def box_qp(h: np.ndarray, g: np.ndarray, x0: np.ndarray | None = None, *, max_iter: int = 50) -> np.ndarray:
@@ -53,6 +53,24 @@ def box_qp(h: np.ndarray, g: np.ndarray, x0: np.ndarray | None = None, *, max_it
         j = int(np.argmax(np.where(rel_lo, -grad, 0) + np.where(rel_hi, grad, 0)))
         lo[j] = hi[j] = False
     return np.clip(x, 0.0, 1.0)
+
+
+def sparse_box_qp(h: np.ndarray, g: np.ndarray, penalty: np.ndarray, x0: np.ndarray | None = None, *,
+                  relax: float = 1.0) -> np.ndarray:
+    """``argmin 1/2 x'Hx - g'x + penalty'x`` on ``0 <= x <= 1``, then relaxed (the relaxed lasso).
+
+    The L1 ``penalty`` (>= 0) chooses which variables act (the support); with ``relax`` > 0 the
+    support is solved again without it (the others held at 0) and the result is
+    ``(1 - relax) * penalised + relax * refitted``: the penalty then decides which expressions
+    act, and shrinks how much they act only by ``1 - relax`` of its own size.
+    """
+    x = box_qp(h, g - penalty, x0)
+    act = x > 0
+    if relax <= 0 or not act.any():
+        return x
+    refit = np.zeros_like(x)
+    refit[act] = box_qp(h[np.ix_(act, act)], g[act], x[act])
+    return (1.0 - relax) * x + relax * refit
 
 
 @dataclass

@@ -9,13 +9,14 @@ renders the rig, :mod:`scanrig.retarget` uses its face frame;
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from ..core import interpolate, rasterize, rotation_from_vector, sample_texture, to_uint8
 from ..rig import Rig, face_view
 from ..scans import uv_to_pixels
 
-__all__ = ["face_axes", "head_rotation", "inter_ocular_distance", "render_rig"]
+__all__ = ["RigRenderer", "face_axes", "head_rotation", "inter_ocular_distance", "render_rig"]
 
 
 def head_rotation(yaw: float = 0.0, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
@@ -49,6 +50,73 @@ def inter_ocular_distance(rig: Rig) -> float:
     return float(np.linalg.norm(rig.neutral.max(0) - rig.neutral.min(0)) / 3)
 
 
+class RigRenderer:
+    """Many renders of one rig (:meth:`render`), its textures reduced once.
+
+    ``texture_size``: the textures are reduced to this many texels across (the face spans about
+    a third of the texture's width, so 512 is enough for a face of 200-300 px) and each
+    expression's masked texture offset ``M_k (T_k - T0)`` is made once, on its first use:
+    a render then costs its rasterisation and one weighted sum at the reduced size, instead
+    of a blend of the full-size textures (22 ms at 1024 x 1024 for a few expressions).  None
+    keeps the full size (what :func:`render_rig` does).
+    """
+
+    def __init__(self, rig: Rig, *, masks: bool = True, texture_size: int | None = 512):
+        if rig.neutral_texture.size == 0:
+            raise ValueError("rendering the rig needs its textures: load it with textures")
+        self.rig, self.masks = rig, bool(masks)
+        full = rig.neutral_texture.shape[0]
+        self.size = full if texture_size is None else min(int(texture_size), full)
+        self.t0 = self._reduce(np.asarray(rig.neutral_texture, np.float32))
+        self._offsets: dict[int, np.ndarray] = {}
+        self.uv_px = uv_to_pixels(rig.uv, self.size, self.size)
+
+    def _reduce(self, image: np.ndarray) -> np.ndarray:
+        if image.shape[0] == self.size:
+            return image
+        return cv2.resize(image, (self.size, self.size), interpolation=cv2.INTER_AREA)
+
+    def _offset(self, k: int) -> np.ndarray:
+        if k not in self._offsets:
+            rig = self.rig
+            d = np.subtract(rig.textures[k], rig.neutral_texture, dtype=np.float32)
+            if self.masks and rig.masks is not None:
+                d *= rig.texture_mask(k)[..., None]
+            self._offsets[k] = self._reduce(d)
+        return self._offsets[k]
+
+    def texture(self, weights) -> np.ndarray:
+        """The blended texture at the reduced size, (S, S, 3) float32 in [0, 1]."""
+        w = self.rig.weight_vector(weights)
+        out = self.t0.copy()
+        for k in np.flatnonzero(w > 0):
+            out += w[k] * self._offset(int(k))
+        return np.clip(out, 0.0, 1.0, out=out)
+
+    def render(self, weights, *, size: tuple[int, int] = (640, 480), yaw: float = 0.0, pitch: float = 0.0,
+               roll: float = 0.0, shift: tuple[float, float] = (0.0, 0.0), face_width: float = 0.45,
+               distance_iod: float = 10.0, background: float = 0.45) -> np.ndarray:
+        """A perspective render of the rig with ``weights``, (H, W, 3) uint8 RGB (see :func:`render_rig`)."""
+        rig = self.rig
+        w_img, h_img = size
+        verts = rig.evaluate(weights, masks=self.masks).astype(np.float64)
+        centre, right, up, fwd = face_axes(rig)
+        base = np.stack([right, -up, -fwd])  # rig -> camera axes (x right, y down, z into the scene)
+        rot = head_rotation(yaw, pitch, roll)
+        iod = inter_ocular_distance(rig)
+        cam = (verts - centre) @ (rot @ base).T
+        dist = distance_iod * iod
+        z = cam[:, 2] + dist
+        f = face_width * w_img / (2.5 * iod) * dist
+        xy = np.stack([f * cam[:, 0] / z + 0.5 * w_img - 0.5 + shift[0],
+                       f * cam[:, 1] / z + 0.5 * h_img - 0.5 + shift[1]], 1)
+        gb = rasterize(xy, z, rig.faces, width=w_img, height=h_img)
+        uvp = interpolate(gb, rig.faces, self.uv_px)
+        img = sample_texture(self.texture(weights), uvp)
+        img[~gb.mask] = background
+        return to_uint8(img)
+
+
 def render_rig(rig: Rig, weights, *, size: tuple[int, int] = (640, 480), yaw: float = 0.0, pitch: float = 0.0,
                roll: float = 0.0, shift: tuple[float, float] = (0.0, 0.0), face_width: float = 0.45,
                distance_iod: float = 10.0, background: float = 0.45, masks: bool = True) -> np.ndarray:
@@ -57,24 +125,9 @@ def render_rig(rig: Rig, weights, *, size: tuple[int, int] = (640, 480), yaw: fl
     The head turns by ``yaw``/``pitch``/``roll`` degrees from facing the camera
     and moves by ``shift`` pixels; ``face_width`` is the width of the face (2.5
     inter-ocular distances) as a fraction of the image width, ``distance_iod``
-    the camera distance in inter-ocular distances (10: about 63 cm).
+    the camera distance in inter-ocular distances (10: about 63 cm).  Full-size
+    textures; for many renders of one rig, :class:`RigRenderer`.
     """
-
-    w_img, h_img = size
-    verts = rig.evaluate(weights, masks=masks).astype(np.float64)
-    centre, right, up, fwd = face_axes(rig)
-    base = np.stack([right, -up, -fwd])  # rig -> camera axes (x right, y down, z into the scene)
-    rot = head_rotation(yaw, pitch, roll)
-    iod = inter_ocular_distance(rig)
-    cam = (verts - centre) @ (rot @ base).T
-    dist = distance_iod * iod
-    z = cam[:, 2] + dist
-    f = face_width * w_img / (2.5 * iod) * dist
-    xy = np.stack([f * cam[:, 0] / z + 0.5 * w_img - 0.5 + shift[0], f * cam[:, 1] / z + 0.5 * h_img - 0.5 + shift[1]], 1)
-    gb = rasterize(xy, z, rig.faces, width=w_img, height=h_img)
-    tex = rig.texture(weights, masks=masks)
-    s = tex.shape[0]
-    uvp = interpolate(gb, rig.faces, uv_to_pixels(rig.uv, s, s))
-    img = sample_texture(tex, uvp)
-    img[~gb.mask] = background
-    return to_uint8(img)
+    return RigRenderer(rig, masks=masks, texture_size=None).render(
+        weights, size=size, yaw=yaw, pitch=pitch, roll=roll, shift=shift, face_width=face_width,
+        distance_iod=distance_iod, background=background)

@@ -28,7 +28,7 @@ from ..core import InputError, rotation_from_vector
 from ..rig import Rig
 from .calibration import LandmarkCalibration, calibrate_landmarks
 from .dense import DenseRefiner
-from .pose import Pose, box_qp, pose_jacobian
+from .pose import Pose, pose_jacobian, sparse_box_qp
 from .render import face_axes
 from .tracking import DLIB68, OneEuroFilter, eye_frame, make_tracker
 
@@ -40,6 +40,51 @@ __all__ = ["LANDMARK_WEIGHTS", "REST_QUANTILE", "REST_SECONDS", "REST_WARMUP", "
 LANDMARK_WEIGHTS = DLIB68.confidence
 #: Weight each calibrated landmark by the inverse of its model misfit (:attr:`LandmarkCalibration.spread`).
 SPREAD_WEIGHTING = True
+#: The solves' sparsity prior (``sparsity`` of :class:`PoseExpressionSolver`).  Chosen on the
+#: subject-video benchmark's tuning seeds 100, 101, 103 (mean weight error over the three, with
+#: the MediaPipe tracker and the neutral adaptation): 0 gave 0.084, 0.05 0.064, 0.075 0.064,
+#: 0.1 0.064, 0.2 0.073; 0.05 keeps the most correlation (r 0.86 / 0.91 / 0.79).
+SPARSITY = 0.05
+#: How much of the sparsity's shrinkage the solves take back on the expressions it lets act
+#: (:func:`scanrig.puppet.pose.sparse_box_qp`'s ``relax``).  Mean weight error on the
+#: subject-video tuning seeds / on the rig's own video (``benchmarks/bench_puppet.py``, photo
+#: rig): 0 gave 0.064 / 0.099, 0.5 0.067 / 0.083, 1 0.075 / 0.074 (no sparsity: 0.084 / 0.074).
+RELAX = 0.5
+
+
+#: An expression whose landmark motion is explained this much (1 - relative residual) by a
+#: non-negative mix of the others counts as their combination (:func:`combination_shares`),
+#: fully so at 1; its L1 pull grows by up to :data:`COMBINATION_PENALTY` between the two.
+#: Look-alikes are not combinations: on the benchmark's rigs pucker and puff explain each
+#: other up to 0.63 (each the other's best match), every other expression less than 0.45.
+COMBINATION_SHARE = 0.75
+COMBINATION_PENALTY = 0.5
+
+
+def combination_shares(deltas: np.ndarray, confidence: np.ndarray | None = None) -> np.ndarray:
+    """How much of each expression's landmark motion the others explain together, (K,) in [0, 1].
+
+    ``deltas`` (K, n, 3): each expression's landmark offsets; ``confidence`` (n,): per-landmark
+    weights.  For each expression, the non-negative least-squares mix of the others (NNLS)
+    that comes closest to its offsets; the share is ``1 - |residual| / |offsets|`` (``surprise``
+    made of browsUp + jawOpen: near 1; an expression of its own: near 0).
+    """
+    from scipy.optimize import nnls
+
+    k = len(deltas)
+    out = np.zeros(k)
+    if k < 2:
+        return out
+    w = np.sqrt(np.ones(deltas.shape[1]) if confidence is None else np.asarray(confidence, np.float64))
+    flat = (np.asarray(deltas, np.float64) * w[None, :, None]).reshape(k, -1)
+    for i in range(k):
+        norm = float(np.linalg.norm(flat[i]))
+        if norm <= 0:
+            continue
+        others = np.delete(flat, i, axis=0)
+        _, residual = nnls(others.T, flat[i])
+        out[i] = max(0.0, 1.0 - residual / norm)
+    return out
 
 
 class PoseExpressionSolver:
@@ -72,6 +117,14 @@ class PoseExpressionSolver:
         Per-landmark confidence (default: the scheme's, :attr:`LandmarkScheme.confidence`).
     calibration : LandmarkCalibration, optional
         The landmark model as the tracker sees the rig.
+    sparsity : float, optional
+        An L1 pull of every weight towards 0, as a weight: an expression must explain more than
+        this share of its own full motion before it takes any weight (default
+        :data:`SPARSITY`).  A face does a few things at a time; without it every expression
+        that can explain a little of the residual (a lighting change, the tracker's
+        coupling of the eyes and the mouth) takes a little, and a combination expression
+        takes what its parts explain (``surprise`` for browsUp + jawOpen).  Also in the
+        flow refinement's solve (:class:`DenseRefiner`).
 
     Attributes
     ----------
@@ -83,7 +136,8 @@ class PoseExpressionSolver:
 
     def __init__(self, rig: Rig, *, masks: bool = True, smoothing: float = 0.05, damping: float = 0.01,
                  min_motion: float = 0.02, perspective: bool = True, iterations: int = 3,
-                 landmark_weights: np.ndarray | None = None, calibration: LandmarkCalibration | None = None):
+                 landmark_weights: np.ndarray | None = None, calibration: LandmarkCalibration | None = None,
+                 sparsity: float | None = None):
         self.names = list(rig.names)
         self.calibrated = calibration is not None
         if calibration is None:
@@ -130,6 +184,13 @@ class PoseExpressionSolver:
         self.dL = deltas[self.observable][:, self.valid]  # (Ko, n, 3)
         self.c = confidence[self.valid]
         self.smoothing, self.damping, self.iterations = float(smoothing), float(damping), int(iterations)
+        self.sparsity = float(SPARSITY if sparsity is None else sparsity)
+        self.combination = combination_shares(self.dL, self.c)
+        # the L1 pull per observable expression: the sparsity, and more for an expression that
+        # others explain together (it takes only what they cannot)
+        ramp = np.clip((self.combination - COMBINATION_SHARE) / (1.0 - COMBINATION_SHARE), 0.0, 1.0)
+        self.l1 = self.sparsity + COMBINATION_PENALTY * ramp
+        self.relax = RELAX
         self.perspective = bool(perspective)
         self.pose: Pose | None = None
         self.w_obs = np.zeros(int(self.observable.sum()))
@@ -215,7 +276,7 @@ class PoseExpressionSolver:
         lam_t, lam_0 = self.smoothing * diag, self.damping * diag
         h = h + np.diag(lam_t + lam_0)
         g = g + lam_t * w_prev
-        return box_qp(h, g, w_cur)
+        return sparse_box_qp(h, g, self.l1 * diag, w_cur, relax=self.relax)
 
     def solve(self, points: np.ndarray) -> tuple[np.ndarray, Pose]:
         """Weights (K,) in rig order (unobservable ones 0) and the pose, for (N, 2) landmarks (pixels)."""
@@ -313,6 +374,9 @@ class RestBaseline:
         self.level = share * np.percentile(np.stack(self._weights), self.quantile, axis=0)
         return np.clip(w - self.level, 0.0, 1.0).astype(np.float32)
 
+
+#: Pose / weights alternations per video frame (each starts from the previous frame's solution).
+VIDEO_ITERATIONS = 3
 
 #: :class:`NeutralAdapter`'s defaults (tuned on the subject-video benchmark's tuning seeds).
 ADAPT_DEFAULT = True
@@ -414,7 +478,8 @@ class VideoPuppeteer:
             self.tracker.refine_scale = max(1, int(refine_scale))
         self.calibration = calibrate_landmarks(rig, tracker=tracker, masks=masks, progress=progress) \
             if calibrate else None
-        self.solver = PoseExpressionSolver(rig, masks=masks, smoothing=smoothing, calibration=self.calibration)
+        self.solver = PoseExpressionSolver(rig, masks=masks, smoothing=smoothing, calibration=self.calibration,
+                                           iterations=VIDEO_ITERATIONS)
         self.scheme = self.solver.scheme
         self.dense = DenseRefiner(rig, self.solver, masks=masks) if dense else None
         self.filter = OneEuroFilter(min_cutoff=min_cutoff, beta=beta)
