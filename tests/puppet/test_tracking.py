@@ -8,6 +8,7 @@ import pytest
 
 from _synthrig import make_photo_rig
 from scanrig.core import InputError
+from scanrig.landmarks import mediapipe_available
 from scanrig.puppet import (
     DLIB68,
     MEDIAPIPE478,
@@ -17,7 +18,6 @@ from scanrig.puppet import (
     eye_frame,
     face_axes,
     make_tracker,
-    mediapipe_available,
     render_rig,
 )
 from scanrig.rig import Rig

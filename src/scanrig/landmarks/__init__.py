@@ -7,6 +7,7 @@ the eye corners' distance then gives the scan's unit in millimetres.
 * :mod:`.detect`: the stage: :class:`Landmarks`, :func:`detect_landmarks`, the
   manual ``<scan>.landmarks.json`` (always wins), :func:`estimate_mm_per_unit`;
 * :mod:`.detectors`: the :class:`LandmarkDetector` protocol, :class:`DlibDetector`,
+  :class:`MeshDetector` (MediaPipe's Face Mesh, the fallback when dlib finds no face),
   :func:`shape_plausibility`, :func:`draw_landmarks`;
 * :mod:`.frontal`: :class:`FrontalView` and its camera convention, :func:`render_frontal`,
   :func:`lift_to_surface`;
@@ -30,7 +31,18 @@ from .detect import (
     manual_landmarks_path,
     unit_name,
 )
-from .detectors import DlibDetector, LandmarkDetector, draw_landmarks, predictor_model_path, shape_plausibility
+from .detectors import (
+    MESH_TO_IBUG68,
+    DlibDetector,
+    LandmarkDetector,
+    MeshDetector,
+    draw_landmarks,
+    face_mesh_module,
+    mediapipe_available,
+    predictor_model_path,
+    quiet_native_stderr,
+    shape_plausibility,
+)
 from .frontal import (
     FACE_FILL,
     FACE_FILL_RANGE,
@@ -46,7 +58,8 @@ from .search import MIN_VALID, NOSE_POINTS, REFINE_ANGLE_DEG, detect_in_view
 
 __all__ = [
     "MAX_NEIGHBOUR_DEVIATION_MM", "MAX_RIGID_DISPLACEMENT_MM", "landmark_outliers",
-    "COMMON_UNITS", "DlibDetector", "FACE_FILL", "FACE_FILL_RANGE", "FrontalView", "INNER_EYE_DISTANCE_MM",
+    "COMMON_UNITS", "DlibDetector", "MESH_TO_IBUG68", "MeshDetector", "face_mesh_module", "mediapipe_available",
+    "quiet_native_stderr", "FACE_FILL", "FACE_FILL_RANGE", "FrontalView", "INNER_EYE_DISTANCE_MM",
     "LandmarkDetector", "Landmarks", "MESH_FILL", "MIN_VALID", "NOSE_POINTS", "OUTER_EYE_DISTANCE_MM", "REFINE_ANGLE_DEG",
     "UNIT_SNAP_FACTOR", "detect_in_view", "detect_landmarks", "draw_landmarks", "landmarks_to_json",
     "lift_to_surface", "load_manual_landmarks", "look_rotation", "manual_landmarks_path", "mean_normal",

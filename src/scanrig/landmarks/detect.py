@@ -43,7 +43,7 @@ import numpy as np
 
 from ..core import INNER_EYE_CORNERS, N_LANDMARKS, OUTER_EYE_CORNERS, InputError, StageError
 from ..scans import Scan
-from .detectors import DlibDetector, LandmarkDetector
+from .detectors import DlibDetector, LandmarkDetector, MeshDetector, mediapipe_available
 from .frontal import FACE_FILL_RANGE, FrontalView, _up_candidates, look_rotation, mean_normal, render_frontal
 from .search import REFINE_ANGLE_DEG, _face_frame, _search, detect_in_view
 
@@ -197,6 +197,13 @@ def landmarks_to_json(landmarks: Landmarks) -> str:
     return json.dumps({"points": pts}, indent=1) + "\n"
 
 
+#: The MediaPipe fallback's detections must have their nose this many inter-ocular distances
+#: in front of the eye corners (:func:`scanrig.landmarks.detect_in_view`): MediaPipe's detector
+#: takes a ball painted with blobs for a face (0.10-0.12 there; 0.42-0.80 on the tuning
+#: subjects' scans).
+MESH_MIN_NOSE_DEPTH = 0.25
+
+
 def detect_landmarks(scan: Scan, *, detector: LandmarkDetector | None = None, size: int = 512) -> Landmarks:
     """68 landmarks of a scan: from ``<stem>.landmarks.json`` when present, else detected.
 
@@ -204,7 +211,8 @@ def detect_landmarks(scan: Scan, *, detector: LandmarkDetector | None = None, si
     ----------
     scan : Scan
     detector : LandmarkDetector, optional
-        Default :class:`DlibDetector`.
+        Default :class:`DlibDetector`, and :class:`MeshDetector` (MediaPipe) when it finds no face
+        in any view.
     size : int
         Render size, px (square).
 
@@ -226,10 +234,22 @@ def detect_landmarks(scan: Scan, *, detector: LandmarkDetector | None = None, si
     manual = manual_landmarks_path(scan.path)
     if manual.is_file():
         return _use_manual(scan, manual, size)
-    detector = DlibDetector() if detector is None else detector
+    default = detector is None
+    detector = DlibDetector() if default else detector
     name = str(getattr(detector, "name", type(detector).__name__))
 
     found, tried, rejected = _search(scan, detector, size)
+    nose_check = None
+    if found is None and default and mediapipe_available():
+        # dlib's HOG detector misses some faces (a holed, noisy scan of a dark face) that
+        # MediaPipe's finds; its points are mapped onto dlib's 68 (MESH_TO_IBUG68)
+        fallback = MeshDetector()
+        found, tried_mesh, rejected_mesh = _search(scan, fallback, size, min_nose_depth=MESH_MIN_NOSE_DEPTH)
+        tried, rejected = tried + tried_mesh, rejected + rejected_mesh
+        if found is not None:
+            detector, name, nose_check = fallback, f"{fallback.name} (dlib found no face)", MESH_MIN_NOSE_DEPTH
+        else:
+            name = "dlib and mediapipe"
     if found is None:
         why = f"; {rejected} detection(s) rejected (seen from behind or off the surface)" if rejected else ""
         raise StageError(scan.path, f"no face found in the frontal render ({tried} views tried with the "
@@ -247,7 +267,7 @@ def detect_landmarks(scan: Scan, *, detector: LandmarkDetector | None = None, si
             break
         new_view = render_frontal(scan, size=size, view_rotation=look_rotation(direction, up),
                                   frame_points=points[valid])
-        new = detect_in_view(scan, new_view, detector.detect)
+        new = detect_in_view(scan, new_view, detector.detect, min_nose_depth=nose_check)
         if new is None or isinstance(new, str):
             break
         view, xy, points, valid = (new_view, *new)

@@ -24,7 +24,9 @@ image.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import os
 import threading
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -48,10 +50,15 @@ from ..core import (
 )
 
 __all__ = [
+    "MESH_TO_IBUG68",
     "DlibDetector",
     "LandmarkDetector",
+    "MeshDetector",
     "draw_landmarks",
+    "face_mesh_module",
+    "mediapipe_available",
     "predictor_model_path",
+    "quiet_native_stderr",
     "shape_plausibility",
 ]
 
@@ -232,6 +239,108 @@ class DlibDetector:
 
             return sorted(found, key=rank, reverse=True)
         return []
+
+
+# --------------------------------------------------------------------------------------
+# MediaPipe's Face Mesh
+# --------------------------------------------------------------------------------------
+
+#: The Face Mesh point closest, on average, to each of dlib's 68 (iBUG order), measured on the
+#: frontal views of the 27 scans of the population's tuning subjects 100, 101 and 103 (dlib
+#: and Face Mesh on the same images; mean distance 0.03 inter-ocular distances at the eyes,
+#: 0.04-0.06 at the nose, 0.04-0.09 at the lips and brows, 0.10-0.17 along the jaw, where dlib's
+#: contour is a silhouette of its own).
+MESH_TO_IBUG68 = np.array([
+    127, 234, 177, 58, 172, 136, 149, 148, 152, 377, 378, 379, 397, 435, 401, 447, 356,  # jaw
+    70, 63, 105, 66, 107, 336, 296, 334, 293, 300,  # brows
+    168, 197, 195, 4, 240, 97, 164, 326, 460,  # nose
+    33, 160, 158, 133, 153, 144, 382, 385, 387, 263, 390, 380,  # eyes
+    43, 74, 72, 11, 302, 304, 291, 406, 313, 18, 83, 182,  # outer lips
+    62, 82, 13, 312, 307, 316, 15, 86,  # inner lips
+])
+
+
+def mediapipe_available() -> bool:
+    """Whether MediaPipe's Face Mesh (``mediapipe.solutions.face_mesh``) can be imported."""
+    try:
+        face_mesh_module()
+    except ImportError:
+        return False
+    return True
+
+
+def face_mesh_module():
+    """``mediapipe.solutions.face_mesh``, imported with MediaPipe's C++ logging turned down.
+
+    Raises
+    ------
+    ImportError
+        mediapipe is not installed (``make setup`` installs it).
+    """
+    os.environ.setdefault("GLOG_minloglevel", "2")
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    from mediapipe.python.solutions import face_mesh  # heavy: loads the TF Lite runtime
+
+    return face_mesh
+
+
+@contextlib.contextmanager
+def quiet_native_stderr():
+    """File descriptor 2 to /dev/null for the duration: MediaPipe's C++ side (TF Lite, absl)
+    prints a few warnings when a graph starts that no logging setting silences."""
+    try:
+        saved = os.dup(2)
+    except OSError:  # no stderr to silence
+        yield
+        return
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+class MeshDetector:
+    """MediaPipe's Face Mesh on single images, its points reduced to the 68 of iBUG (:data:`MESH_TO_IBUG68`).
+
+    :func:`scanrig.landmarks.detect_landmarks` falls back on it when dlib finds no face in any
+    view of a scan (a noisy, holed Kinect-v1 scan of a dark face, for one): its detector
+    (BlazeFace) and mesh model find faces that dlib's HOG detector misses.  dlib stays the
+    first choice because the later stages were tuned on its points.  One graph per detector,
+    used under a lock (a graph is not thread-safe).
+    """
+
+    name = "mediapipe"
+
+    def __init__(self, *, min_detection_confidence: float = 0.5):
+        self.min_detection_confidence = float(min_detection_confidence)
+        self._mesh = None
+        self._lock = threading.Lock()
+
+    def detect(self, image: np.ndarray) -> np.ndarray | None:
+        """68 landmarks of the face in ``image`` ((H, W, 3) uint8 RGB), see :class:`LandmarkDetector`."""
+        rgb = np.ascontiguousarray(_as_rgb_uint8(image))
+        with self._lock:
+            with quiet_native_stderr():
+                if self._mesh is None:
+                    self._mesh = face_mesh_module().FaceMesh(
+                        static_image_mode=True, max_num_faces=1, refine_landmarks=True,
+                        min_detection_confidence=self.min_detection_confidence)
+                result = self._mesh.process(rgb)
+        if not result.multi_face_landmarks:
+            return None
+        h, w = rgb.shape[:2]
+        marks = result.multi_face_landmarks[0].landmark
+        pts = np.array([(m.x, m.y) for m in marks], np.float64) * [w, h] - 0.5  # normalised edges -> centres
+        return pts[MESH_TO_IBUG68]
+
+    def close(self) -> None:
+        with self._lock:
+            if self._mesh is not None:
+                self._mesh.close()
+                self._mesh = None
 
 
 def shape_plausibility(points2d: np.ndarray) -> float:

@@ -51,8 +51,10 @@ REFINE_ANGLE_DEG = 3.0
 MIN_VALID = 34
 
 
-def _search(scan: Scan, detector: LandmarkDetector, size: int):
-    """Try views until a face is accepted: ((view, xy, points, valid), tries, rejected)."""
+def _search(scan: Scan, detector: LandmarkDetector, size: int, *, min_nose_depth: float | None = None):
+    """Try views until a face is accepted: ((view, xy, points, valid), tries, rejected).
+
+    ``min_nose_depth``: see :func:`detect_in_view`."""
     direction, strength = mean_normal(scan)
     directions = [direction, -direction]
     if strength < 0.25:  # closed or nearly symmetric surface: also try the frame's axes
@@ -86,7 +88,7 @@ def _search(scan: Scan, detector: LandmarkDetector, size: int):
                 if ui < 4:
                     views[ui] = view
             tried += 1
-            result = detect_in_view(scan, view, fn)
+            result = detect_in_view(scan, view, fn, min_nose_depth=min_nose_depth)
             if isinstance(result, str):
                 rejected += 1
             elif result is not None:
@@ -94,8 +96,14 @@ def _search(scan: Scan, detector: LandmarkDetector, size: int):
     return None, tried, rejected
 
 
-def detect_in_view(scan: Scan, view: FrontalView, detect):
-    """Detect in one view: (xy, points, valid), None (no face) or "rejected"."""
+def detect_in_view(scan: Scan, view: FrontalView, detect, *, min_nose_depth: float | None = None):
+    """Detect in one view: (xy, points, valid), None (no face) or "rejected".
+
+    ``min_nose_depth``: also reject a detection whose nose tip (lifted onto the surface) is
+    less than this many inter-ocular distances in front of its eye corners, towards the camera
+    (faces: 0.4-0.8; a ball painted with blobs, which MediaPipe's detector may take for a face:
+    0.1).  None: no such test (dlib's detections are ranked by :func:`shape_plausibility`).
+    """
     xy = detect(view.image)
     if xy is None:
         return None
@@ -110,7 +118,22 @@ def detect_in_view(scan: Scan, view: FrontalView, detect):
         return "rejected"
     if not _seen_from_front(scan, view, points, face_ids, nose):
         return "rejected"
+    if min_nose_depth is not None and not _nose_depth(view, points, valid, nose) >= min_nose_depth:
+        return "rejected"
     return xy, points, valid
+
+
+def _nose_depth(view: FrontalView, points: np.ndarray, valid: np.ndarray, nose: int) -> float:
+    """How far the nose point is in front of the eye corners, towards the camera, in
+    inter-ocular distances (NaN without an eye corner on each side)."""
+    right = [i for i in (36, 39) if valid[i]]
+    left = [i for i in (42, 45) if valid[i]]
+    if not right or not left:
+        return float("nan")
+    iod = float(np.linalg.norm(points[left].mean(0) - points[right].mean(0)))
+    eyes = points[right + left].mean(0)
+    towards_camera = np.asarray(view.direction, np.float64) / np.linalg.norm(view.direction)  # out of the face
+    return float((points[nose] - eyes) @ towards_camera / max(iod, 1e-12))
 
 
 def _seen_from_front(scan: Scan, view: FrontalView, points: np.ndarray, face_ids: np.ndarray, nose: int) -> bool:

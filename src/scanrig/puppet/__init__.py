@@ -26,7 +26,7 @@ from .livelink import (
     parse_json_message,
     parse_live_link,
 )
-from .pose import Pose, box_qp, pose_jacobian
+from .pose import Pose, box_qp, pose_jacobian, sparse_box_qp
 from .render import face_axes, head_rotation, inter_ocular_distance, render_rig
 from .run import PuppetResult, puppet, recording_glb, run_puppet, sys_stdin_interactive
 from .solver import (
@@ -35,6 +35,7 @@ from .solver import (
     NeutralAdapter,
     PoseExpressionSolver,
     RestBaseline,
+    combination_shares,
     VideoPuppeteer,
 )
 from .sources import FrameSource, LiveSource, SourceFrame, VideoSource, WeightFileSource
@@ -48,7 +49,6 @@ from .tracking import (
     OneEuroFilter,
     eye_frame,
     make_tracker,
-    mediapipe_available,
 )
 from .weight_files import WeightTrack, read_weights
 from .weights import NameMap, Recorder, add_weights_animation, arkit_matrix, load_mapping, map_dict
@@ -58,7 +58,7 @@ __all__ = [
     "LandmarkCalibration", "LandmarkScheme", "LandmarkTracker", "MeshTracker", "LiveFrame", "LiveListener", "LiveSource", "NameMap", "NeutralAdapter",
     "OneEuroFilter", "Pose", "PoseExpressionSolver", "PuppetResult", "Recorder", "RestBaseline", "SourceFrame",
     "VideoPuppeteer", "VideoSource", "WeightFileSource", "WeightTrack", "add_weights_animation", "arkit_matrix",
-    "box_qp", "calibrate_landmarks", "calibration_weights", "check_live_link", "eye_frame", "face_axes", "head_rotation", "inter_ocular_distance",
-    "live_link_packet", "load_mapping", "make_tracker", "map_dict", "mediapipe_available", "parse_json_message", "parse_live_link", "pose_jacobian",
-    "puppet", "read_weights", "recording_glb", "render_rig", "run_puppet", "sys_stdin_interactive",
+    "box_qp", "calibrate_landmarks", "combination_shares", "calibration_weights", "check_live_link", "eye_frame", "face_axes", "head_rotation", "inter_ocular_distance",
+    "live_link_packet", "load_mapping", "make_tracker", "map_dict", "parse_json_message", "parse_live_link", "pose_jacobian",
+    "puppet", "read_weights", "recording_glb", "render_rig", "run_puppet", "sparse_box_qp", "sys_stdin_interactive",
 ]

@@ -2,17 +2,16 @@
 
 From video (method paper, section 6: real-time facial performance capture)
 -------------------------------------------------------------------------
-Per frame: 68 landmarks (:class:`LandmarkTracker`: dlib's HOG face detector
-only when tracking is lost, otherwise the 68-point predictor on a box placed
-from the previous frame's landmarks), a One-Euro filter on the landmarks
+Per frame: landmarks (:class:`MeshTracker`: MediaPipe's Face Mesh, 478 points; or
+:class:`LandmarkTracker`: dlib's 68), a One-Euro filter on the landmarks
 (temporal smoothing without lag on fast motion), then head pose and expression
-weights by bounded least squares against the rig's own landmark vertices
-(:class:`PoseExpressionSolver`):
+weights by bounded least squares against the rig's landmark model as the tracker
+sees it (:class:`PoseExpressionSolver`, :func:`calibrate_landmarks`):
 
     x_i = s * (R (L0_i + sum_k w_k dL_k,i))[:2] + t,   0 <= w_k <= 1
 
 with a weak-perspective camera (scale ``s``, rotation ``R``, image translation
-``t``), ``L0`` the neutral's landmark vertices and ``dL_k`` each expression's
+``t``), ``L0`` the neutral's landmarks and ``dL_k`` each expression's
 (masked) offsets there.  Pose (Gauss-Newton from the previous frame) and
 weights (a box-constrained quadratic program, solved exactly by an active set,
 with a pull towards the previous frame's weights) alternate a few times per

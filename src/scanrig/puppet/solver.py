@@ -1,16 +1,18 @@
 """Retargeting for ``scanrig puppet``: head pose and expression weights from 2D landmarks.
 
-:class:`PoseExpressionSolver` fits the rig's own landmark vertices, moved by
-the expressions, to a frame's 68 landmarks through a camera of unknown focal
-length (:class:`Pose`), alternating Gauss-Newton pose steps with an exact
-box-constrained quadratic program for the weights (:func:`box_qp`); the model
-is in :mod:`scanrig.puppet`, which re-exports these names.
-:func:`scanrig.calibration.calibrate_landmarks` renders the rig and detects
-its landmarks first, so the solve runs against the rig as the landmark
-detector sees it; :class:`scanrig.retarget_dense.DenseRefiner` then refines
-each frame by the optical flow between the rig's render and the frame.
-:class:`VideoPuppeteer` chains the landmark tracking of :mod:`scanrig.tracking`,
-its smoothing and the solve: video frames in, weights out.
+:class:`PoseExpressionSolver` fits the rig's landmark model, moved by the expressions, to a
+frame's landmarks (MediaPipe's 478 or dlib's 68, :mod:`scanrig.puppet.tracking`) through a
+camera of unknown focal length (:class:`Pose`), alternating Gauss-Newton pose steps with an
+exact box-constrained quadratic program for the weights, with a sparsity prior
+(:func:`scanrig.puppet.pose.sparse_box_qp`) that is stronger for expressions that others
+explain together (:func:`combination_shares`).  :func:`scanrig.puppet.calibrate_landmarks`
+renders the rig and tracks its landmarks first, so the solve runs against the rig as the
+tracker sees it; :class:`scanrig.puppet.DenseRefiner` then refines each frame by the optical
+flow between the rig's render and the frame.  Two corrections follow the person rather than
+the rig: :class:`NeutralAdapter` (the landmark model's neutral moves onto the face at rest)
+and :class:`RestBaseline` (each expression's level at rest is removed from the output).
+:class:`VideoPuppeteer` chains tracking, smoothing, the solve and the corrections: video
+frames in, weights out.
 """
 
 from __future__ import annotations
@@ -113,6 +115,9 @@ class PoseExpressionSolver:
         Estimate the perspective strength (``Pose.kappa``) along with the pose.
     iterations : int
         Pose / weights alternations per frame.
+    pose_steps : int
+        Gauss-Newton steps of the pose per alternation when the previous frame's pose is the
+        start (3 on a first frame).
     landmark_weights : (N,) array, optional
         Per-landmark confidence (default: the scheme's, :attr:`LandmarkScheme.confidence`).
     calibration : LandmarkCalibration, optional
@@ -137,8 +142,9 @@ class PoseExpressionSolver:
     def __init__(self, rig: Rig, *, masks: bool = True, smoothing: float = 0.05, damping: float = 0.01,
                  min_motion: float = 0.02, perspective: bool = True, iterations: int = 3,
                  landmark_weights: np.ndarray | None = None, calibration: LandmarkCalibration | None = None,
-                 sparsity: float | None = None):
+                 sparsity: float | None = None, pose_steps: int = 3):
         self.names = list(rig.names)
+        self.pose_steps = max(1, int(pose_steps))
         self.calibrated = calibration is not None
         if calibration is None:
             if rig.landmark_vertices is None:
@@ -285,12 +291,13 @@ class PoseExpressionSolver:
         self.w_prev = w_prev
         w = w_prev.copy()
         kappa_prev = None if self.pose is None else self.pose.kappa
+        steps = 3 if self.pose is None else self.pose_steps  # from scratch, or from the previous frame's pose
         if self.pose is None:
             self.pose = self._init_pose(self._shape(w), x)
         pose = self.pose
         for _ in range(self.iterations):
             X = self._shape(w)
-            pose = self._refine_pose(pose, X, x, kappa_prev=kappa_prev)
+            pose = self._refine_pose(pose, X, x, iters=steps, kappa_prev=kappa_prev)
             w = self._solve_weights(pose, X, x, w, w_prev)
         pose = self._refine_pose(pose, self._shape(w), x, iters=1, kappa_prev=kappa_prev)
         self.pose, self.w_obs = pose, w
@@ -377,6 +384,8 @@ class RestBaseline:
 
 #: Pose / weights alternations per video frame (each starts from the previous frame's solution).
 VIDEO_ITERATIONS = 3
+#: Pose Gauss-Newton steps per alternation in a video, after its first frame.
+VIDEO_POSE_STEPS = 3
 
 #: :class:`NeutralAdapter`'s defaults (tuned on the subject-video benchmark's tuning seeds).
 ADAPT_DEFAULT = True
@@ -479,7 +488,7 @@ class VideoPuppeteer:
         self.calibration = calibrate_landmarks(rig, tracker=tracker, masks=masks, progress=progress) \
             if calibrate else None
         self.solver = PoseExpressionSolver(rig, masks=masks, smoothing=smoothing, calibration=self.calibration,
-                                           iterations=VIDEO_ITERATIONS)
+                                           iterations=VIDEO_ITERATIONS, pose_steps=VIDEO_POSE_STEPS)
         self.scheme = self.solver.scheme
         self.dense = DenseRefiner(rig, self.solver, masks=masks) if dense else None
         self.filter = OneEuroFilter(min_cutoff=min_cutoff, beta=beta)

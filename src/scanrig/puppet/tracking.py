@@ -23,17 +23,22 @@ Convention: pixel coordinates ``(x, y) = (column, row)``, pixel centres at integ
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from ..core import InputError
-from ..landmarks import predictor_model_path, shape_plausibility
+from ..landmarks import (
+    face_mesh_module,
+    mediapipe_available,
+    predictor_model_path,
+    quiet_native_stderr,
+    shape_plausibility,
+)
 
 __all__ = ["DLIB68", "MEDIAPIPE478", "TRACKERS", "LandmarkScheme", "LandmarkTracker", "MeshTracker",
-           "OneEuroFilter", "eye_frame", "make_tracker", "mediapipe_available"]
+           "OneEuroFilter", "eye_frame", "make_tracker"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -100,24 +105,6 @@ def eye_frame(points: np.ndarray, scheme: LandmarkScheme) -> tuple[np.ndarray, f
     return 0.5 * (right + left), max(float(np.linalg.norm(left - right)), 1.0)
 
 
-def mediapipe_available() -> bool:
-    """Whether MediaPipe's Face Mesh (``mediapipe.solutions.face_mesh``) can be imported."""
-    try:
-        _import_face_mesh()
-    except ImportError:
-        return False
-    return True
-
-
-def _import_face_mesh():
-    # before the import: mediapipe's C++ logging (TF Lite's delegate, absl) goes to stderr otherwise
-    os.environ.setdefault("GLOG_minloglevel", "2")
-    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-    from mediapipe.python.solutions import face_mesh  # heavy: loads the TF Lite runtime
-
-    return face_mesh
-
-
 def make_tracker(kind: str = "auto", *, static: bool = False):
     """A landmark tracker: ``"mediapipe"`` (:class:`MeshTracker`), ``"dlib"`` (:class:`LandmarkTracker`)
     or ``"auto"`` (MediaPipe when it imports, else dlib).
@@ -136,7 +123,7 @@ def make_tracker(kind: str = "auto", *, static: bool = False):
     if kind == "dlib" or (kind == "auto" and not mediapipe_available()):
         return LandmarkTracker()
     try:
-        _import_face_mesh()
+        face_mesh_module()
     except ImportError as exc:
         raise InputError(None, f"the MediaPipe tracker cannot be imported ({exc}): `make setup` installs it "
                          "(mediapipe 0.10.21 without its declared dependencies), or pass --tracker dlib") from exc
@@ -175,10 +162,11 @@ class MeshTracker:
 
     def _load(self):
         if self._mesh is None:
-            self._mesh = _import_face_mesh().FaceMesh(
-                static_image_mode=self.static, max_num_faces=1, refine_landmarks=True,
-                min_detection_confidence=self.min_detection_confidence,
-                min_tracking_confidence=self.min_tracking_confidence)
+            with quiet_native_stderr():
+                self._mesh = face_mesh_module().FaceMesh(
+                    static_image_mode=self.static, max_num_faces=1, refine_landmarks=True,
+                    min_detection_confidence=self.min_detection_confidence,
+                    min_tracking_confidence=self.min_tracking_confidence)
         return self._mesh
 
     def __call__(self, image: np.ndarray, anchor: np.ndarray | None = None) -> tuple[np.ndarray | None, bool]:
@@ -196,7 +184,11 @@ class MeshTracker:
         rgb = np.ascontiguousarray(rgb, np.uint8)
         detected = self.static or self.previous is None
         self.detections += int(detected)
-        result = self._load().process(rgb)
+        if self.frames == 1:
+            with quiet_native_stderr():  # the models load on the first image
+                result = self._load().process(rgb)
+        else:
+            result = self._load().process(rgb)
         if not result.multi_face_landmarks:
             self.previous = None
             return None, detected
