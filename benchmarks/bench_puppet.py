@@ -10,7 +10,9 @@ truth on the expressions that move landmarks (``observable``):
   (``scanrig synth --subject builtin``, every expression but ``smileBlink``, which is ``smile``
   plus ``blink`` and so cannot be told apart from them).
 
-Each is measured with the dense optical-flow refinement (the default) and with landmarks only.
+Each is measured with the dense optical-flow refinement (the default), the same without the
+neutral's adaptation (`--no-neutral-adaptation`: this take never rests, see ``MODES``) and with
+landmarks only.
 
 Run: .venv/bin/python benchmarks/bench_puppet.py [--frames 300] [--subject photo|builtin|both]
 (prints one JSON object)
@@ -47,6 +49,13 @@ def make_builtin_rig(out: Path) -> None:
     build(out / "scans", out / "rig", jobs=2)
 
 
+#: mode -> run_puppet options.  The take never rests (every expression rises and falls six times
+#: in 10 s), so the neutral's adaptation, which learns the face at rest from the calmest frames,
+#: takes mild expressions for the rest: ``dense_no_adaptation`` is the solver's regression check.
+MODES = {"dense": {"dense": True}, "dense_no_adaptation": {"dense": True, "adapt_neutral": False},
+         "landmarks_only": {"dense": False}}
+
+
 def virtual_take(rig: Rig, frames: int, fps: float, seed: int = 1) -> np.ndarray:
     """(frames, K) weights in [0, 1]: every expression rises and falls a few times, often together."""
     rng = np.random.default_rng(seed)
@@ -73,9 +82,9 @@ def measure(rig_dir: Path, work: Path, frames: int, fps: float) -> dict:
         out.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     out.release()
     result = {"frames": frames, "video": "640x480 mp4v", "render_s": round(time.perf_counter() - t0, 1)}
-    for mode, dense in (("dense", True), ("landmarks_only", False)):
+    for mode, options in MODES.items():
         t0 = time.perf_counter()
-        res = run_puppet(rig_dir, video=video, dense=dense)
+        res = run_puppet(rig_dir, video=video, **options)
         total_s = time.perf_counter() - t0
         obs = [rig.names.index(n) for n in res.observable]
         err = np.abs(res.weights[:, obs] - truth[:, obs])

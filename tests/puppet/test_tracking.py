@@ -182,3 +182,10 @@ def test_a_combination_expression_does_not_steal_its_parts_weight(photo_rig, pen
         assert abs(got[k_brow] - 0.7) < 0.12 and abs(got[k_jaw] - 0.7) < 0.12
     else:  # the test's own check: without the penalty surprise takes a share of the parts' weight
         assert got[k_surprise] > 0.1
+
+
+def test_the_adaptation_can_be_turned_off(photo_rig):
+    from scanrig.puppet import VideoPuppeteer
+
+    assert VideoPuppeteer(photo_rig, dense=False).adapter is not None
+    assert VideoPuppeteer(photo_rig, dense=False, adapt_neutral=False).adapter is None

@@ -205,6 +205,7 @@ def puppet_command(
     duration: Annotated[float | None, typer.Option(min=0.0, help="End the session after S seconds (a live stream: from its first message, or of listening while none came).")] = None,
     frames: Annotated[int | None, typer.Option(min=1, help="End the session after N frames.")] = None,
     record_names: Annotated[str, typer.Option(help="Columns of OUT.csv, scan or arkit: the rig's expressions (scan) or Apple's 52 ARKit shapes (arkit).")] = "scan",
+    no_neutral_adaptation: Annotated[bool, typer.Option("--no-neutral-adaptation", help="Video/webcam: keep the rig's own neutral (by default the landmark model's neutral moves onto the calmest 15 % of the last 20 s, from 1 s into the video: the face at rest as the tracker sees it). For a performance that never rests.")] = False,
     no_rest_baseline: Annotated[bool, typer.Option("--no-rest-baseline", help="Video/webcam: keep each expression's level at rest (by default the 10th percentile of its weight over the last 20 s is removed from 2 s into the video, so a rig/face mismatch does not hold an expression on).")] = False,
 ) -> None:
     """Drive a rig live from video, a webcam or streamed weights; optionally record it.
@@ -219,7 +220,7 @@ def puppet_command(
                mapping=mapping, record=record, no_masks=no_masks, view=not no_view,
                open_browser=not no_browser, port=port, viewer_url=viewer, fps=fps, dense=not landmarks_only,
                duration=duration, frames=frames, record_names=record_names, rest_baseline=not no_rest_baseline,
-               tracker=tracker)
+               tracker=tracker, adapt_neutral=not no_neutral_adaptation)
     except (ScanrigError, RuntimeError, ConnectionError) as exc:  # no camera, viewer unreachable
         fail(exc)
 

@@ -118,7 +118,7 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
                viewer=None, realtime: bool | None = None, max_frames: int | None = None,
                duration: float | None = None, fps: float | None = None, calibrate: bool = True,
                dense: bool = True, rest_baseline: bool = True, tracker: str = "auto",
-               calibration_progress: Callable[[int, int], None] | None = None,
+               adapt_neutral: bool = True, calibration_progress: Callable[[int, int], None] | None = None,
                on_frame: Callable[[int, float, np.ndarray], None] | None = None,
                stop: Callable[[], bool] | None = None, record_names: str = "scan",
                log: Callable[[str], None] | None = None) -> PuppetResult:
@@ -168,6 +168,10 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
         (:class:`RestBaseline`), so that a mismatch between the rig and the
         face (glasses, lids) does not hold an expression on; an expression
         held for most of 20 s fades.
+    adapt_neutral : bool
+        Video sources: move the landmark model's neutral onto the face at rest, learned from
+        the calmest frames (:class:`scanrig.puppet.NeutralAdapter`).  Off for a performance
+        that never rests (it would take the mildest expression for the rest).
     tracker : {"auto", "mediapipe", "dlib"}
         Video sources: the landmark tracker (:func:`scanrig.puppet.make_tracker`; ``auto`` is
         MediaPipe's Face Mesh when it imports, else dlib).
@@ -219,7 +223,7 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
     interrupted = False
     with _open_source(rig, video=video, camera=camera, weights=weights, listen=listen, listen_host=listen_host,
                       mapping=map_table, fps=fps, masks=masks, calibrate=calibrate, dense=dense,
-                      rest_baseline=rest_baseline, tracker=tracker,
+                      rest_baseline=rest_baseline, tracker=tracker, adapt_neutral=adapt_neutral,
                       calibration_progress=calibration_progress, say=say) as source:
         if record is not None:
             recorder = Recorder(names, record, arkit=record_names == "arkit")
@@ -292,6 +296,7 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
 
 def _open_source(rig: Rig, *, video, camera, weights, listen, listen_host: str, mapping: dict | None,
                  fps: float | None, masks: bool, calibrate: bool, dense: bool, rest_baseline: bool, tracker: str,
+                 adapt_neutral: bool,
                  calibration_progress: Callable[[int, int], None] | None,
                  say: Callable[[str], None]) -> FrameSource:
     """The one source of :func:`run_puppet`'s arguments, opened (a live source says where it
@@ -299,7 +304,8 @@ def _open_source(rig: Rig, *, video, camera, weights, listen, listen_host: str, 
 
     if video is not None or camera is not None:
         return VideoSource(rig, video=video, camera=camera, masks=masks, calibrate=calibrate, dense=dense,
-                           rest_baseline=rest_baseline, tracker=tracker, progress=calibration_progress)
+                           rest_baseline=rest_baseline, tracker=tracker, adapt_neutral=adapt_neutral,
+                           progress=calibration_progress)
     if weights is not None:
         source = WeightFileSource(weights, list(rig.names), mapping=mapping, fps=fps)
         say(source.name_map.summary())
@@ -335,7 +341,8 @@ def puppet(rig_dir: Path, *, video: Path | None = None, camera: int | None = Non
            record: Path | None = None, no_masks: bool = False, view: bool = True, open_browser: bool = True,
            port: int = 0, viewer_url: str | None = None, fps: float | None = None,
            dense: bool = True, duration: float | None = None, frames: int | None = None,
-           record_names: str = "scan", rest_baseline: bool = True, tracker: str = "auto") -> PuppetResult | None:
+           record_names: str = "scan", rest_baseline: bool = True, tracker: str = "auto",
+           adapt_neutral: bool = True) -> PuppetResult | None:
     """What ``scanrig puppet`` runs (see :func:`register`): a viewer (own, or ``viewer_url``), then
     :func:`run_puppet`, then a one-line summary.
 
@@ -369,7 +376,7 @@ def puppet(rig_dir: Path, *, video: Path | None = None, camera: int | None = Non
             res = run_puppet(rig_dir, video=video, camera=camera, weights=weights, listen=listen,
                              listen_host=listen_host, mapping=mapping, record=record, masks=not no_masks,
                              viewer=server or remote, fps=fps, dense=dense, rest_baseline=rest_baseline,
-                             tracker=tracker, calibration_progress=calibrating,
+                             tracker=tracker, adapt_neutral=adapt_neutral, calibration_progress=calibrating,
                              duration=duration, max_frames=frames, record_names=record_names, stop=stop,
                              log=lambda text: print(text, flush=True))
         except KeyboardInterrupt:

@@ -388,7 +388,6 @@ VIDEO_ITERATIONS = 3
 VIDEO_POSE_STEPS = 3
 
 #: :class:`NeutralAdapter`'s defaults (tuned on the subject-video benchmark's tuning seeds).
-ADAPT_DEFAULT = True
 ADAPT_QUANTILE = 15.0
 ADAPT_SECONDS = 20.0
 ADAPT_WARMUP = 1.0
@@ -478,7 +477,7 @@ class VideoPuppeteer:
 
     def __init__(self, rig: Rig, *, masks: bool = True, smoothing: float = 0.05, min_cutoff: float = 2.0,
                  beta: float = 1.0, refine_scale: int = 2, calibrate: bool = True, dense: bool = True,
-                 rest_baseline: bool = True, tracker: str = "auto", adapt_neutral: bool | None = None,
+                 rest_baseline: bool = True, tracker: str = "auto", adapt_neutral: bool = True,
                  progress: Callable[[int, int], None] | None = None):
         if not calibrate:
             tracker = "dlib"
@@ -493,8 +492,6 @@ class VideoPuppeteer:
         self.dense = DenseRefiner(rig, self.solver, masks=masks) if dense else None
         self.filter = OneEuroFilter(min_cutoff=min_cutoff, beta=beta)
         self.rest = RestBaseline(len(rig.names)) if rest_baseline else None
-        if adapt_neutral is None:
-            adapt_neutral = ADAPT_DEFAULT
         self.adapter = NeutralAdapter(self.solver, quantile=ADAPT_QUANTILE, seconds=ADAPT_SECONDS,
                                        warmup=ADAPT_WARMUP) if adapt_neutral else None
         self.last = np.zeros(len(rig.names), np.float32)

@@ -132,7 +132,7 @@ class VideoSource(FrameSource):
         The rig to drive (loaded with textures if ``calibrate`` or ``dense``).
     video, camera :
         Exactly one: a video file, or a camera index.
-    masks, calibrate, dense, rest_baseline, tracker, progress :
+    masks, calibrate, dense, rest_baseline, tracker, adapt_neutral, progress :
         Passed to :class:`VideoPuppeteer` (``progress`` is its calibration
         progress, ``(done, total)`` after each render).
 
@@ -149,7 +149,8 @@ class VideoSource(FrameSource):
 
     def __init__(self, rig: Rig, *, video: str | Path | None = None, camera: int | None = None,
                  masks: bool = True, calibrate: bool = True, dense: bool = True, rest_baseline: bool = True,
-                 tracker: str = "auto", progress: Callable[[int, int], None] | None = None):
+                 tracker: str = "auto", adapt_neutral: bool = True,
+                 progress: Callable[[int, int], None] | None = None):
 
         if (video is None) == (camera is None):
             raise ValueError("give exactly one of video and camera")
@@ -167,7 +168,8 @@ class VideoSource(FrameSource):
         self.fps = fps if 1.0 <= fps <= 240.0 else 30.0
         try:
             self.puppeteer = VideoPuppeteer(rig, masks=masks, calibrate=calibrate, dense=dense,
-                                            rest_baseline=rest_baseline, tracker=tracker, progress=progress)
+                                            rest_baseline=rest_baseline, tracker=tracker,
+                                            adapt_neutral=adapt_neutral, progress=progress)
         except BaseException:
             self.capture.release()
             raise
