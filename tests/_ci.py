@@ -28,3 +28,15 @@ def require_module(name: str):
     except ImportError:
         message = f"{name} is not installed (pip install -e '.[test]')"
         unavailable(message)
+
+
+def default_sigint() -> None:
+    """``preexec_fn`` for a child that a test stops with SIGINT (Ctrl-C): SIGINT at its default.
+
+    A process started in the background by a shell without job control (``nohup cmd &`` in a
+    script, some CI runners) ignores SIGINT, and its children inherit that: Python then installs
+    no KeyboardInterrupt handler in them, and a Ctrl-C test would wait for nothing.
+    """
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

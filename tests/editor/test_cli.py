@@ -12,6 +12,7 @@ import urllib.request
 import typer
 from typer.testing import CliRunner
 
+from _ci import default_sigint
 from scanrig.cli.edit import edit_command
 
 app = typer.Typer()
@@ -31,7 +32,7 @@ def test_the_command_serves_and_names_a_bad_edits_file(scans, tmp_path):
     code = ("import sys, typer; from scanrig.cli.edit import edit_command; app = typer.Typer(); "
             "app.command('edit')(edit_command); app.command('x')(lambda: None); app()")
     proc = subprocess.Popen([sys.executable, "-c", code, "edit", str(scans), "--no-browser", "--resolution", "256"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, preexec_fn=default_sigint)
     try:
         lines = []
         deadline = time.monotonic() + 120

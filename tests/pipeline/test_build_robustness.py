@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from _ci import default_sigint
 from scanrig.cli import app
 from scanrig.core import InputError
 from scanrig.pipeline import OPTION_RANGES, build, plan_build, BuildOptions, suggest_name
@@ -141,7 +142,8 @@ def test_progress_counts_each_step_once(reference):
 
 def _run_cli(scans, out):
     return subprocess.Popen([sys.executable, "-c", "from scanrig.cli import app; app()", "build", str(scans),
-                             "-o", str(out), *BUILD_ARGS], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "-o", str(out), *BUILD_ARGS], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=default_sigint)
 
 
 def _wait_for_first_expression(proc, out):
