@@ -38,6 +38,7 @@ from .detectors import (
     MeshDetector,
     draw_landmarks,
     face_mesh_module,
+    face_mesh_points,
     mediapipe_available,
     predictor_model_path,
     quiet_native_stderr,
@@ -58,7 +59,8 @@ from .search import MIN_VALID, NOSE_POINTS, REFINE_ANGLE_DEG, detect_in_view
 
 __all__ = [
     "MAX_NEIGHBOUR_DEVIATION_MM", "MAX_RIGID_DISPLACEMENT_MM", "landmark_outliers",
-    "COMMON_UNITS", "DlibDetector", "MESH_TO_IBUG68", "MeshDetector", "face_mesh_module", "mediapipe_available",
+    "COMMON_UNITS", "DlibDetector", "MESH_TO_IBUG68", "MeshDetector", "face_mesh_module", "face_mesh_points",
+    "mediapipe_available",
     "quiet_native_stderr", "FACE_FILL", "FACE_FILL_RANGE", "FrontalView", "INNER_EYE_DISTANCE_MM",
     "LandmarkDetector", "Landmarks", "MESH_FILL", "MIN_VALID", "NOSE_POINTS", "OUTER_EYE_DISTANCE_MM", "REFINE_ANGLE_DEG",
     "UNIT_SNAP_FACTOR", "detect_in_view", "detect_landmarks", "draw_landmarks", "landmarks_to_json",

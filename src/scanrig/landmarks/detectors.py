@@ -56,6 +56,7 @@ __all__ = [
     "MeshDetector",
     "draw_landmarks",
     "face_mesh_module",
+    "face_mesh_points",
     "mediapipe_available",
     "predictor_model_path",
     "quiet_native_stderr",
@@ -284,6 +285,19 @@ def face_mesh_module():
     return face_mesh
 
 
+def face_mesh_points(result, image_shape: tuple[int, ...]) -> np.ndarray | None:
+    """The first face of a Face Mesh ``process`` result as (478, 2) float64 pixels, or None.
+
+    MediaPipe gives coordinates normalised to the image's edges; these are pixel centres at
+    integers (the module's convention).
+    """
+    if not result.multi_face_landmarks:
+        return None
+    h, w = image_shape[:2]
+    marks = result.multi_face_landmarks[0].landmark
+    return np.array([(m.x, m.y) for m in marks], np.float64) * [w, h] - 0.5
+
+
 @contextlib.contextmanager
 def quiet_native_stderr():
     """File descriptor 2 to /dev/null for the duration: MediaPipe's C++ side (TF Lite, absl)
@@ -329,12 +343,8 @@ class MeshDetector:
                         static_image_mode=True, max_num_faces=1, refine_landmarks=True,
                         min_detection_confidence=self.min_detection_confidence)
                 result = self._mesh.process(rgb)
-        if not result.multi_face_landmarks:
-            return None
-        h, w = rgb.shape[:2]
-        marks = result.multi_face_landmarks[0].landmark
-        pts = np.array([(m.x, m.y) for m in marks], np.float64) * [w, h] - 0.5  # normalised edges -> centres
-        return pts[MESH_TO_IBUG68]
+        pts = face_mesh_points(result, rgb.shape)
+        return None if pts is None else pts[MESH_TO_IBUG68]
 
     def close(self) -> None:
         with self._lock:

@@ -40,8 +40,6 @@ __all__ = ["LANDMARK_WEIGHTS", "REST_QUANTILE", "REST_SECONDS", "REST_WARMUP", "
 
 #: dlib's per-landmark confidence (:data:`scanrig.puppet.DLIB68`'s): the jaw contour counts 1/50.
 LANDMARK_WEIGHTS = DLIB68.confidence
-#: Weight each calibrated landmark by the inverse of its model misfit (:attr:`LandmarkCalibration.spread`).
-SPREAD_WEIGHTING = True
 #: The solves' sparsity prior (``sparsity`` of :class:`PoseExpressionSolver`).  Chosen on the
 #: subject-video benchmark's tuning seeds 100, 101, 103 (mean weight error over the three, with
 #: the MediaPipe tracker and the neutral adaptation): 0 gave 0.084, 0.05 0.064, 0.075 0.064,
@@ -115,9 +113,6 @@ class PoseExpressionSolver:
         Estimate the perspective strength (``Pose.kappa``) along with the pose.
     iterations : int
         Pose / weights alternations per frame.
-    pose_steps : int
-        Gauss-Newton steps of the pose per alternation when the previous frame's pose is the
-        start (3 on a first frame).
     landmark_weights : (N,) array, optional
         Per-landmark confidence (default: the scheme's, :attr:`LandmarkScheme.confidence`).
     calibration : LandmarkCalibration, optional
@@ -142,9 +137,8 @@ class PoseExpressionSolver:
     def __init__(self, rig: Rig, *, masks: bool = True, smoothing: float = 0.05, damping: float = 0.01,
                  min_motion: float = 0.02, perspective: bool = True, iterations: int = 3,
                  landmark_weights: np.ndarray | None = None, calibration: LandmarkCalibration | None = None,
-                 sparsity: float | None = None, pose_steps: int = 3):
+                 sparsity: float | None = None):
         self.names = list(rig.names)
-        self.pose_steps = max(1, int(pose_steps))
         self.calibrated = calibration is not None
         if calibration is None:
             if rig.landmark_vertices is None:
@@ -165,7 +159,7 @@ class PoseExpressionSolver:
             # moving ones (its shape prior couples the eyes, the lips and the jaw)
             deltas = np.where(calibration.detected[:, None, None], calibration.deltas, prior)
         confidence = self.scheme.confidence if landmark_weights is None else np.asarray(landmark_weights, np.float64)
-        if calibration is not None and calibration.spread is not None and SPREAD_WEIGHTING and landmark_weights is None:
+        if calibration is not None and calibration.spread is not None and landmark_weights is None:
             # each landmark weighted by how well the linear model holds it (inverse variance, the
             # median landmark's spread as the floor)
             spread = calibration.spread
@@ -291,13 +285,12 @@ class PoseExpressionSolver:
         self.w_prev = w_prev
         w = w_prev.copy()
         kappa_prev = None if self.pose is None else self.pose.kappa
-        steps = 3 if self.pose is None else self.pose_steps  # from scratch, or from the previous frame's pose
         if self.pose is None:
             self.pose = self._init_pose(self._shape(w), x)
         pose = self.pose
         for _ in range(self.iterations):
             X = self._shape(w)
-            pose = self._refine_pose(pose, X, x, iters=steps, kappa_prev=kappa_prev)
+            pose = self._refine_pose(pose, X, x, kappa_prev=kappa_prev)
             w = self._solve_weights(pose, X, x, w, w_prev)
         pose = self._refine_pose(pose, self._shape(w), x, iters=1, kappa_prev=kappa_prev)
         self.pose, self.w_obs = pose, w
@@ -381,11 +374,6 @@ class RestBaseline:
         self.level = share * np.percentile(np.stack(self._weights), self.quantile, axis=0)
         return np.clip(w - self.level, 0.0, 1.0).astype(np.float32)
 
-
-#: Pose / weights alternations per video frame (each starts from the previous frame's solution).
-VIDEO_ITERATIONS = 3
-#: Pose Gauss-Newton steps per alternation in a video, after its first frame.
-VIDEO_POSE_STEPS = 3
 
 #: :class:`NeutralAdapter`'s defaults (tuned on the subject-video benchmark's tuning seeds).
 ADAPT_QUANTILE = 15.0
@@ -486,8 +474,7 @@ class VideoPuppeteer:
             self.tracker.refine_scale = max(1, int(refine_scale))
         self.calibration = calibrate_landmarks(rig, tracker=tracker, masks=masks, progress=progress) \
             if calibrate else None
-        self.solver = PoseExpressionSolver(rig, masks=masks, smoothing=smoothing, calibration=self.calibration,
-                                           iterations=VIDEO_ITERATIONS, pose_steps=VIDEO_POSE_STEPS)
+        self.solver = PoseExpressionSolver(rig, masks=masks, smoothing=smoothing, calibration=self.calibration)
         self.scheme = self.solver.scheme
         self.dense = DenseRefiner(rig, self.solver, masks=masks) if dense else None
         self.filter = OneEuroFilter(min_cutoff=min_cutoff, beta=beta)

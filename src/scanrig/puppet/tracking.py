@@ -31,6 +31,7 @@ import numpy as np
 from ..core import InputError
 from ..landmarks import (
     face_mesh_module,
+    face_mesh_points,
     mediapipe_available,
     predictor_model_path,
     quiet_native_stderr,
@@ -189,12 +190,7 @@ class MeshTracker:
                 result = self._load().process(rgb)
         else:
             result = self._load().process(rgb)
-        if not result.multi_face_landmarks:
-            self.previous = None
-            return None, detected
-        h, w = rgb.shape[:2]
-        marks = result.multi_face_landmarks[0].landmark
-        pts = np.array([(m.x, m.y) for m in marks], np.float64) * [w, h] - 0.5  # normalised edges -> centres
+        pts = face_mesh_points(result, rgb.shape)
         self.previous = pts
         return pts, detected
 
