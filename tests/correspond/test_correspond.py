@@ -583,9 +583,16 @@ def test_eye_closure_weight_covers_a_closing_eye_and_its_lid_only():
     w = eye_closure_weight(src, tgt, usable, shape=(512, 512))
     assert w is not None and w.dtype == np.float32
     left, right = tgt[42:48].mean(0), tgt[36:42].mean(0)
-    lid = 0.5 * (tgt[43] + tgt[44]) + [0.0, -0.3 * (tgt[43, 1] - tgt[23, 1])]  # on the upper lid, below the brow
+    from scanrig.correspond import DETECTED_LID_BAND, LID_BAND
+
+    up = lambda share: 0.5 * (tgt[43] + tgt[44]) + [0.0, -share * (tgt[43, 1] - tgt[23, 1])]  # noqa: E731
     at = lambda p: float(w[int(round(p[1])), int(round(p[0]))])  # noqa: E731
-    assert at(left) == 1.0 and at(lid) == 1.0
+    assert at(left) == 1.0 and at(up(0.8 * DETECTED_LID_BAND)) == 1.0  # the eye, most of its lid
+    # lids refined on the maps: the pre-warp only just above the eye; higher up, the flow's
+    refined = eye_closure_weight(src, tgt, usable, shape=(512, 512), refined_eyes=(False, True))
+    at_refined = lambda p: float(refined[int(round(p[1])), int(round(p[0]))])  # noqa: E731
+    assert at_refined(left) == 1.0 and at_refined(up(0.5 * LID_BAND)) == 1.0
+    assert at_refined(up(0.8 * DETECTED_LID_BAND)) < 0.5
     assert at(right) == 0.0 and at(tgt[57]) == 0.0 and at(tgt[24]) < 0.5  # other eye, mouth, brow
     # a lid landmark lost on a hole of the neutral is replaced by its partner, mirrored
     usable[44] = usable[46] = False

@@ -156,16 +156,47 @@ def test_winding_and_vertex_colours_do_not_matter(base, base_landmarks, folder):
 
 
 def test_a_hole_under_the_nose_tip_does_not_hide_the_face(base, base_landmarks, folder):
-    """The nose tip off the surface (a scan hole, as in ICT's noseSneer_L): another nose point tells front."""
+    """The nose tip on a hole (as in ICT's noseSneer_L): the face is found, the tip is bridged
+    across the hole (a little behind the true tip: the plane of the rim), or, without bridging,
+    another nose point tells the front."""
     tip = base_landmarks.points[L.NOSE_POINTS[0]]
     centres = base.vertices[base.faces].mean(axis=1)
     kept = np.linalg.norm(centres - tip, axis=1) > 4.0
     holed = Scan(name="holed", path=folder / "holed.obj", vertices=base.vertices, faces=base.faces[kept],
                  uv=base.uv, texture=base.texture, vertex_colors=base.vertex_colors)
     lm = L.detect_landmarks(holed)
-    assert not lm.valid[L.NOSE_POINTS[0]] and lm.valid.sum() >= 60
+    assert lm.valid[L.NOSE_POINTS[0]] and lm.valid.sum() >= 66
     err = np.linalg.norm(lm.points - base_landmarks.points, axis=1)[lm.valid & base_landmarks.valid]
-    assert np.median(err) < 1.0, err
+    assert np.median(err) < 1.0 and err.max() < 3.0, err
+    view = lm.view
+    points, valid, face_ids = L.lift_to_surface(holed, view, lm.image_points)
+    assert not valid[L.NOSE_POINTS[0]] and valid[list(L.NOSE_POINTS[1:])].any()
+    assert L.detect_in_view(holed, view, lambda image: lm.image_points) not in (None, "rejected")
+
+
+def test_eye_corners_on_holes_are_bridged(base, base_landmarks, folder):
+    """An RGB-D scan's holes at two eye corners (dark, shiny): without bridging the face would be
+    refused (three of the four corners are needed); bridged, the corners land within 2 mm of
+    where the whole scan has them (dlib itself moves them by about 1 mm when the image has a
+    hole), and the unit is still found."""
+    centres = base.vertices[base.faces].mean(axis=1)
+    kept = np.ones(len(centres), dtype=bool)
+    for i in (36, 42):
+        kept &= np.linalg.norm(centres - base_landmarks.points[i], axis=1) > 3.0
+    holed = Scan(name="eyeholes", path=folder / "eyeholes.obj", vertices=base.vertices, faces=base.faces[kept],
+                 uv=base.uv, texture=base.texture, vertex_colors=base.vertex_colors)
+    view = L.render_frontal(holed, view_rotation=base_landmarks.view.rotation,
+                            frame_points=base_landmarks.points[base_landmarks.valid])
+    xy = L.DlibDetector().detect(view.image)
+    _, unbridged, _ = L.lift_to_surface(holed, view, xy)
+    assert not unbridged[36] and not unbridged[42]
+    points, valid, face_ids = L.lift_to_surface(holed, view, xy, bridge=[36, 42])
+    assert valid[[36, 42]].all() and (face_ids[[36, 42]] == -1).all()
+    lm = L.detect_landmarks(holed)
+    assert lm.valid[[36, 39, 42, 45]].all()
+    err = np.linalg.norm(lm.points[[36, 42]] - base_landmarks.points[[36, 42]], axis=1)
+    assert err.max() < 2.0, err
+    assert L.estimate_mm_per_unit(lm) == 1.0
 
 
 def test_view_from_behind_is_rejected(base):

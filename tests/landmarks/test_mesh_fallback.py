@@ -1,5 +1,10 @@
 """The MediaPipe fallback of stage 2: a scan on which dlib finds no face in any view still gets
-its 68 landmarks, good enough to give the scan's unit."""
+its 68 landmarks, good enough to give the scan's unit.
+
+Population tuning seed 102 (a holed Kinect-v1-like scan of a dark face) was such a scan until
+the eye corners were bridged across the scan's holes (:func:`scanrig.landmarks.lift_to_surface`):
+dlib's detections there were refused for want of eye corners on the surface.  dlib now finds it;
+the fallback is tested on the same scan with dlib made to find nothing."""
 
 from __future__ import annotations
 
@@ -36,12 +41,22 @@ def test_the_mapping_names_68_distinct_mesh_points():
     assert MESH_TO_IBUG68.min() >= 0 and MESH_TO_IBUG68.max() < 468  # face points, no iris
 
 
-def test_dlib_alone_finds_no_face_on_this_scan(hard_scan):
+def test_dlib_finds_this_holed_scan_now_that_eye_corners_bridge_its_holes(hard_scan):
+    lm = detect_landmarks(hard_scan, detector=DlibDetector())
+    assert lm.source == "dlib" and lm.valid[[36, 39, 42, 45]].all()
+    assert unit_name(estimate_mm_per_unit(lm)) == "m"
+
+
+@pytest.fixture
+def dlib_blind(monkeypatch):
+    """dlib finds no face anywhere (as on a scan its HOG detector misses)."""
+    monkeypatch.setattr(DlibDetector, "detect", lambda self, image: None)
+    monkeypatch.setattr(DlibDetector, "detect_fast", lambda self, image: None)
+
+
+def test_mediapipe_finds_it_when_dlib_does_not_and_the_unit_follows(hard_scan, dlib_blind):
     with pytest.raises(StageError, match="no face found"):
         detect_landmarks(hard_scan, detector=DlibDetector())
-
-
-def test_mediapipe_finds_it_and_the_unit_follows(hard_scan):
     t0 = time.perf_counter()
     lm = detect_landmarks(hard_scan)
     print(f"fallback detection: {time.perf_counter() - t0:.1f} s")

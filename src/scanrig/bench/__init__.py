@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from .machine import machine_info
 from .nricp import template_fit
-from .population import SEALED_SEEDS, TUNING_SEEDS, lid_closure, population_seeds, summarize_population
+from .population import SEALED_SEEDS, TUNING_SEEDS, lid_closure, lid_closures, population_seeds, summarize_population
 from .report import markdown
 from .run import run_bench, run_population_bench
 from .runners import timing_summary
@@ -28,7 +28,7 @@ from .score import score_rig, score_rig_dir, texture_drift
 from .verdict import QUICK_FLOOR, TARGETS, accuracy_check, verdict
 
 __all__ = [
-    "QUICK_FLOOR", "SEALED_SEEDS", "TARGETS", "TUNING_SEEDS", "lid_closure", "population_seeds", "run_population_bench",
+    "QUICK_FLOOR", "SEALED_SEEDS", "TARGETS", "TUNING_SEEDS", "lid_closure", "lid_closures", "population_seeds", "run_population_bench",
     "summarize_population", "accuracy_check", "machine_info", "markdown", "run_bench", "score_rig",
     "score_rig_dir", "template_fit", "texture_drift", "timing_summary", "verdict",
 ]

@@ -26,8 +26,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from ..core import ScanrigError
+from ..core import ScanrigError, transform_points
 from ..rig import Rig
 from ..synth import draw_variation, synthesize_variation
 from .peer import run_peer
@@ -48,6 +49,8 @@ LID_PAIRS = {"right": ((37, 41), (38, 40)), "left": ((43, 47), (44, 46))}
 #: An eye whose true closure in an expression is at least this is a closing eye (the figure is
 #: taken over those; the other eye of a one-eyed blink stays open).
 CLOSING_EYE = 0.5
+#: The rig's vertex standing for a true lid vertex must be within this (mm, in the neutral).
+LID_VERTEX_MM = 3.0
 
 #: The issue's targets for the population (name -> (threshold, description)).
 TARGETS = {
@@ -119,7 +122,7 @@ def bench_member(seed: int, work: Path, *, quick: bool, peer: bool, log: Log) ->
     start = time.perf_counter()
     log(f"seed {seed}: scoring")
     res["score"] = score_rig_dir(folder / "rig", gt)
-    res["lid_closure"], res["true_lid_closure"] = _lid_closures(rig, gt, neutral_name)
+    res["lid_closure"], res["true_lid_closure"] = lid_closures(rig, gt, neutral_name)
     res["phase_s"]["score"] = time.perf_counter() - start
     if peer:
         start = time.perf_counter()
@@ -129,16 +132,27 @@ def bench_member(seed: int, work: Path, *, quick: bool, peer: bool, log: Log) ->
     return res
 
 
-def _lid_closures(rig: Rig, gt: GroundTruth, neutral_name: str) -> tuple[dict, dict]:
-    """Per expression and closing eye (``"<name> <eye>"``): the rig's lid closure and the truth's."""
+def lid_closures(rig: Rig, gt: GroundTruth, neutral_name: str) -> tuple[dict, dict]:
+    """Per expression and closing eye (``"<name> <eye>"``): the rig's lid closure and the truth's.
+
+    The rig's is measured on its vertices nearest the truth's lid vertices (in the neutral), not
+    on the rig's own landmark vertices: where the build's detector put the lids must not decide
+    where the figure is taken.  An eye whose nearest rig vertex is more than
+    :data:`LID_VERTEX_MM` off (a hole of the rig there) gets None.
+    """
     ours, truth = {}, {}
+    rig_neutral = transform_points(np.linalg.inv(gt.poses[neutral_name]), rig.neutral)  # canonical mm
+    lid_points = sorted({i for pairs in LID_PAIRS.values() for pair in pairs for i in pair})
+    nearest = np.full(len(gt.landmarks), -1, np.int64)
+    dist, idx = cKDTree(rig_neutral).query(gt.vertices[gt.landmarks[lid_points]])
+    nearest[lid_points] = np.where(dist <= LID_VERTEX_MM, idx, -1)
     for n in rig.names:
+        shape = transform_points(np.linalg.inv(gt.poses[neutral_name]), rig.shapes[rig.names.index(n)])
         for eye in LID_PAIRS:
             t = lid_closure(gt.vertices, gt.positions(n, neutral_name), gt.landmarks, eye)
             if t is not None and t >= CLOSING_EYE:
                 truth[f"{n} {eye}"] = t
-                ours[f"{n} {eye}"] = lid_closure(rig.neutral, rig.shapes[rig.names.index(n)],
-                                                 rig.landmark_vertices, eye)
+                ours[f"{n} {eye}"] = lid_closure(rig_neutral, shape, nearest, eye)
     return ours, truth
 
 

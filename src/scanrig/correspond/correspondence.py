@@ -150,7 +150,7 @@ class Correspondence:
 def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_landmarks, valid, *,
                edits: Edits | None = None, method: str = "both", anchors=8, finest_scale: int | None = None,
                passes: int = 1, min_confidence: float = 0.2, sigma: float | None = None,
-               jaw_contour: bool | None = None) -> Correspondence:
+               jaw_contour: bool | None = None, refined_eyes=(False, False)) -> Correspondence:
     """Dense correspondence of an expression (source) to the neutral (target).
 
     Parameters
@@ -180,6 +180,10 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
         ``warped.valid`` needs at least this confidence.
     sigma : float, optional
         Local-normalisation width of the flow images (:func:`flow_image`).
+    refined_eyes : (bool, bool)
+        Eyes (subject's right, left) whose lid landmarks were refined on both
+        maps (:func:`scanrig.landmarks.paired_lids`): a closing one follows the
+        pre-warp over less of its lid (:func:`eye_closure_weight`).
     jaw_contour : bool, optional
         Pre-warp on the jaw contour landmarks (0-16) too.  By default only when
         the jaw opens and the detected chin follows the lower lip: they are
@@ -272,7 +276,7 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
         # landmarks' pre-warp can (see eye_closure_weight)
         usable = np.zeros(len(lm_ok), bool)
         usable[lm_idx] = True
-        eyes = eye_closure_weight(src_lm, tgt_lm, usable, shape=(h, w))
+        eyes = eye_closure_weight(src_lm, tgt_lm, usable, shape=(h, w), refined_eyes=tuple(refined_eyes))
         if eyes is not None:
             a = eyes[..., None]
             xy = np.where(np.isfinite(pre), (1.0 - a) * xy + a * pre, xy).astype(xy.dtype)

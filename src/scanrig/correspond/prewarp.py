@@ -26,7 +26,7 @@ from scipy.spatial import Delaunay
 from ..core import LEFT_BROW, LEFT_EYE, RIGHT_BROW, RIGHT_EYE, lazy_kernels, sample_texture
 from .flow import dense_flow
 
-__all__ = ["eye_closure_weight", "prewarp_field"]
+__all__ = ["DETECTED_LID_BAND", "LID_BAND", "eye_closure_weight", "prewarp_field"]
 
 #: Two map points closer than this (pixels) are one point for the triangulation.
 _MIN_POINT_SEPARATION = 1.0
@@ -296,10 +296,22 @@ def _vet_landmarks(src_img: np.ndarray, tgt_img: np.ndarray, src_pts: np.ndarray
 #: dlib 68 indices of each eye's contour (outer corner, two upper-lid points, inner corner, two
 #: lower-lid points) and of the brow above it, on the subject's right and left.
 _EYES = ((np.array(RIGHT_EYE), np.array(RIGHT_BROW)), (np.array(LEFT_EYE), np.array(LEFT_BROW)))
+#: How far up the upper lid towards the brow a closing eye follows the pre-warp (the rest of the
+#: lid skin is the flow's: the lid folds as it closes, which the pre-warp's linear stretch between
+#: lid and brow overstates).  Measured on the population's tuning subjects with the lid points
+#: refined on the maps (:func:`scanrig.landmarks.refine_lids`): blink error mean / p95 0.25:
+#: 0.18-0.46 / 0.61-1.40 mm, 2/3 (before the refinement): 0.21-0.50 / 0.93-1.62 mm, the lids
+#: closing alike.
+LID_BAND = 0.25
+#: The same for an eye whose lid points are the detector's (not refined on the maps): they stop
+#: short of the closed lid, and the pre-warp over more of the lid makes up part of that (the
+#: built-in subject's smileBlink: 46 % of the truth's closure with 2/3, 6 % with LID_BAND).
+DETECTED_LID_BAND = 2.0 / 3.0
 
 
 def eye_closure_weight(source_pts: np.ndarray, target_pts: np.ndarray, usable: np.ndarray, *,
-                       shape: tuple[int, int], max_ratio: float = 0.6) -> np.ndarray | None:
+                       shape: tuple[int, int], max_ratio: float = 0.6,
+                       refined_eyes: tuple[bool, bool] = (False, False)) -> np.ndarray | None:
     """Where a closing eye's lids should follow the landmarks' pre-warp rather than the flow.
 
     When an eye closes, the upper lid stretches down over the eyeball: the
@@ -309,8 +321,10 @@ def eye_closure_weight(source_pts: np.ndarray, target_pts: np.ndarray, usable: n
     open eye), but the pre-warp does: the lid landmarks move with the lid.  For
     every eye whose opening in the expression is under ``max_ratio`` of the
     neutral's, this returns a weight that is 1 over the neutral's eye and its
-    upper lid (up to two thirds of the way to the brow) and fades out over
-    about a fifth of the eye's width, else None.
+    upper lid (up to :data:`LID_BAND` of the way to the brow for an eye in
+    ``refined_eyes``, :data:`DETECTED_LID_BAND` for one whose lid points are
+    the detector's) and fades out over about a fifth of the eye's width, else
+    None.
 
     Parameters
     ----------
@@ -321,6 +335,9 @@ def eye_closure_weight(source_pts: np.ndarray, target_pts: np.ndarray, usable: n
         upper/lower lid pair; a lid point missing (on a hole of the neutral,
         as eyes often are) takes its partner's place mirrored across the eye.
     shape : (H, W)
+    refined_eyes : (bool, bool)
+        Subject's right and left eye: lid points refined on the maps
+        (:func:`scanrig.landmarks.paired_lids`).
 
     Returns
     -------
@@ -332,7 +349,8 @@ def eye_closure_weight(source_pts: np.ndarray, target_pts: np.ndarray, usable: n
     usable = np.asarray(usable, bool)
     weight = np.zeros(shape, np.float32)
     closing = False
-    for eye, brow in _EYES:
+    for (eye, brow), refined in zip(_EYES, refined_eyes):
+        band = LID_BAND if refined else DETECTED_LID_BAND
         corners, upper, lower = eye[[0, 3]], eye[[1, 2]], eye[[5, 4]]  # lower[i] is below upper[i]
         pairs = [(u, d) for u, d in zip(upper, lower) if usable[u] and usable[d]]
         if not usable[corners].all() or not pairs:
@@ -355,9 +373,9 @@ def eye_closure_weight(source_pts: np.ndarray, target_pts: np.ndarray, usable: n
             continue
         width = float(np.linalg.norm(c1 - c0))
         if usable[brow].all():
-            contour[1:3] += (2.0 / 3.0) * (tgt[brow].mean(0) - contour[1:3]) * [0.0, 1.0]
+            contour[1:3] += band * (tgt[brow].mean(0) - contour[1:3]) * [0.0, 1.0]
         else:
-            contour[1:3] -= [0.0, 0.4 * width]
+            contour[1:3] -= [0.0, band * 0.6 * width]  # a brow sits about 0.6 eye widths above
         mask = np.zeros(shape, np.uint8)
         cv2.fillPoly(mask, [np.rint(contour * 16).astype(np.int32)], 255, cv2.LINE_AA, shift=4)
         soft = cv2.GaussianBlur(mask.astype(np.float32) / 255.0, (0, 0), max(1.0, width / 9.0))

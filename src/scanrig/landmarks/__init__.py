@@ -13,7 +13,9 @@ the eye corners' distance then gives the scan's unit in millimetres.
   :func:`lift_to_surface`;
 * :mod:`.search`: which way is frontal, the search over views (:func:`detect_in_view`);
 * :mod:`.outliers`: which of an expression's landmarks disagree with the others once aligned
-  (:func:`landmark_outliers`).
+  (:func:`landmark_outliers`);
+* :mod:`.lids`: the lid points refined on the unwrapped colour map from the sclera that shows
+  (:func:`refine_lids`, :func:`paired_lids`), so that a closing eye's pre-warp closes it.
 
 The 68-point layout itself is :mod:`scanrig.core.face68`.
 """
@@ -47,6 +49,7 @@ from .detectors import (
 from .frontal import (
     FACE_FILL,
     FACE_FILL_RANGE,
+    HOLE_BRIDGE_FRACTION,
     MESH_FILL,
     FrontalView,
     lift_to_surface,
@@ -54,11 +57,13 @@ from .frontal import (
     mean_normal,
     render_frontal,
 )
+from .lids import CLOSED_GAP_PX, MAX_HOLE_FRACTION, MIN_SEPARATION, Lids, paired_lids, refine_lids
 from .outliers import MAX_NEIGHBOUR_DEVIATION_MM, MAX_RIGID_DISPLACEMENT_MM, landmark_outliers
 from .search import MIN_VALID, NOSE_POINTS, REFINE_ANGLE_DEG, detect_in_view
 
 __all__ = [
     "MAX_NEIGHBOUR_DEVIATION_MM", "MAX_RIGID_DISPLACEMENT_MM", "landmark_outliers",
+    "CLOSED_GAP_PX", "HOLE_BRIDGE_FRACTION", "Lids", "MAX_HOLE_FRACTION", "MIN_SEPARATION", "paired_lids", "refine_lids",
     "COMMON_UNITS", "DlibDetector", "MESH_TO_IBUG68", "MeshDetector", "face_mesh_module", "face_mesh_points",
     "mediapipe_available",
     "quiet_native_stderr", "FACE_FILL", "FACE_FILL_RANGE", "FrontalView", "INNER_EYE_DISTANCE_MM",

@@ -44,7 +44,8 @@ import numpy as np
 from ..core import INNER_EYE_CORNERS, N_LANDMARKS, OUTER_EYE_CORNERS, InputError, StageError
 from ..scans import Scan
 from .detectors import DlibDetector, LandmarkDetector, MeshDetector, mediapipe_available
-from .frontal import FACE_FILL_RANGE, FrontalView, _up_candidates, look_rotation, mean_normal, render_frontal
+from .frontal import (FACE_FILL_RANGE, FrontalView, _up_candidates, lift_to_surface, look_rotation, mean_normal,
+                     render_frontal)
 from .search import REFINE_ANGLE_DEG, _face_frame, _search, detect_in_view
 
 __all__ = [
@@ -83,7 +84,8 @@ class Landmarks:
     points : (68, 3) float64
         Scan frame and unit; NaN rows where not valid.
     valid : (68,) bool
-        Landmarks found and on the surface (or given by hand).
+        Landmarks found and on the surface, or across a small hole of it
+        (:func:`lift_to_surface`), or given by hand.
     image_points : (68, 2) float64
         ``(x, y)`` px in ``view``: every detected point, including those that
         fell on a hole of the scan (``valid`` False); NaN where unknown (manual
@@ -197,6 +199,9 @@ def landmarks_to_json(landmarks: Landmarks) -> str:
     return json.dumps({"points": pts}, indent=1) + "\n"
 
 
+#: A refined view whose "up" is this far (degrees) from the face's is re-rendered upright.
+REFINE_ROLL_DEG = 5.0
+
 #: The MediaPipe fallback's detections must have their nose this many inter-ocular distances
 #: in front of the eye corners (:func:`scanrig.landmarks.detect_in_view`): MediaPipe's detector
 #: takes a ball painted with blobs for a face (0.10-0.12 there; 0.42-0.80 on the tuning
@@ -257,13 +262,17 @@ def detect_landmarks(scan: Scan, *, detector: LandmarkDetector | None = None, si
                          f"several image rotations each{why}). {_manual_hint(scan.path)}")
     view, xy, points, valid = found
     for _ in range(2):  # refine: view along the face plane, framed on the face
-        frame = _face_frame(points, valid, view.direction)
+        # from the points on the mesh where there are enough: a corner bridged across a hole has
+        # only the hole's plane for its depth, which tilts the face's frame
+        _, on_mesh, _ = lift_to_surface(scan, view, xy)
+        frame = _face_frame(points, valid & on_mesh, view.direction) or _face_frame(points, valid, view.direction)
         if frame is None:
             break
         direction, up = frame
         angle = math.degrees(math.acos(float(np.clip(direction @ view.direction, -1.0, 1.0))))
+        roll = math.degrees(math.acos(float(np.clip(up @ view.up, -1.0, 1.0))))  # a face found in a turned view
         fill = float(np.ptp(xy[valid], axis=0).max()) / size
-        if angle <= REFINE_ANGLE_DEG and FACE_FILL_RANGE[0] <= fill <= FACE_FILL_RANGE[1]:
+        if angle <= REFINE_ANGLE_DEG and roll <= REFINE_ROLL_DEG and FACE_FILL_RANGE[0] <= fill <= FACE_FILL_RANGE[1]:
             break
         new_view = render_frontal(scan, size=size, view_rotation=look_rotation(direction, up),
                                   frame_points=points[valid])
@@ -361,3 +370,4 @@ def unit_name(mm_per_unit: float) -> str:
         if math.isclose(mm_per_unit, value, rel_tol=1e-9):
             return name
     return "unit"
+

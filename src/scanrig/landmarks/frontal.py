@@ -33,6 +33,7 @@ from ..scans import Scan, uv_to_pixels
 __all__ = [
     "FACE_FILL",
     "FACE_FILL_RANGE",
+    "HOLE_BRIDGE_FRACTION",
     "MESH_FILL",
     "FrontalView",
     "lift_to_surface",
@@ -47,6 +48,10 @@ FACE_FILL = 0.6
 FACE_FILL_RANGE = (0.4, 0.8)
 #: Fraction of the image the whole mesh fills in a search render.
 MESH_FILL = 0.95
+#: A landmark on an empty pixel is lifted across the hole (onto the plane of the surface around
+#: it) when the surface surrounds it within this fraction of the image width (16 px at 512: an
+#: RGB-D scan's hole at a dark, shiny eye corner or nostril), on every side.
+HOLE_BRIDGE_FRACTION = 1.0 / 32.0
 
 
 # --------------------------------------------------------------------------------------
@@ -258,12 +263,18 @@ def mean_normal(scan: Scan, *, max_faces: int = 30000) -> tuple[np.ndarray, floa
     return s / norm, norm / total
 
 
-def lift_to_surface(scan: Scan, view: FrontalView, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def lift_to_surface(scan: Scan, view: FrontalView, xy: np.ndarray, *, bridge=(),
+                    bridge_px: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Lift image points onto the rendered surface.
 
     Each point is intersected (along the orthographic view ray) with the
     visible triangle containing it among those seen at the nearest pixel and
-    its 2x2 neighbourhood, so the result lies exactly on the mesh.
+    its 2x2 neighbourhood, so the result lies exactly on the mesh.  A point
+    of ``bridge`` on an empty pixel inside a small hole of the scan (surface
+    within ``bridge_px`` on all four sides: an RGB-D sensor's hole at a dark
+    eye corner) is put on the plane fitted to the depth of the surface
+    around it, with ``face_ids`` -1: the detector saw a face there, and the
+    eye corners are what the face's acceptance and the unit need.
 
     Parameters
     ----------
@@ -272,15 +283,21 @@ def lift_to_surface(scan: Scan, view: FrontalView, xy: np.ndarray) -> tuple[np.n
         A render of ``scan``.
     xy : (N, 2) float
         Image coordinates, px (sub-pixel).
+    bridge : sequence of int
+        Indices of the points that may be bridged across a hole (default none).
+    bridge_px : float, optional
+        Largest distance, px, to the surface around a hole bridged (default
+        :data:`HOLE_BRIDGE_FRACTION` of the image width).
 
     Returns
     -------
     points : (N, 3) float64
         Scan frame; NaN where invalid.
     valid : (N,) bool
-        False where the point is outside the image or its nearest pixel is empty.
+        False where the point is outside the image, or its nearest pixel is
+        empty and the point not bridged across a hole.
     face_ids : (N,) int64
-        Triangle hit, ``-1`` where invalid.
+        Triangle hit, ``-1`` where invalid or bridged.
     """
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     n = len(xy)
@@ -289,11 +306,19 @@ def lift_to_surface(scan: Scan, view: FrontalView, xy: np.ndarray) -> tuple[np.n
     face_ids = np.full(n, -1, dtype=np.int64)
     fb = view.gbuffer.face
     h, w = fb.shape
+    radius = w * HOLE_BRIDGE_FRACTION if bridge_px is None else float(bridge_px)
+    bridged = set(int(i) for i in bridge)
     for i, (x, y) in enumerate(xy):
         if not (np.isfinite(x) and np.isfinite(y)):
             continue
         c, r = int(np.floor(x + 0.5)), int(np.floor(y + 0.5))
-        if not (0 <= r < h and 0 <= c < w) or fb[r, c] < 0:
+        if not (0 <= r < h and 0 <= c < w):
+            continue
+        if fb[r, c] < 0:
+            depth = _across_hole(view.gbuffer, x, y, radius) if i in bridged and radius > 0 else None
+            if depth is not None:
+                points[i] = view.unproject(np.array([[x, y]]), np.array([depth]))[0]
+                valid[i] = True
             continue
         cands = [int(fb[r, c])]
         x0, y0 = int(np.floor(x)), int(np.floor(y))
@@ -325,6 +350,25 @@ def lift_to_surface(scan: Scan, view: FrontalView, xy: np.ndarray) -> tuple[np.n
         valid[i] = True
         face_ids[i] = cands[best]
     return points, valid, face_ids
+
+
+def _across_hole(gbuffer: GBuffer, x: float, y: float, radius: float) -> float | None:
+    """Depth at empty pixel ``(x, y)`` on the plane fitted to the surface within ``radius`` px,
+    or None unless that surface surrounds it (pixels in each of the four quadrants around it)."""
+    h, w = gbuffer.face.shape
+    r = int(math.ceil(radius))
+    c0, r0 = int(round(x)), int(round(y))
+    rows, cols = np.mgrid[max(r0 - r, 0):min(r0 + r + 1, h), max(c0 - r, 0):min(c0 + r + 1, w)]
+    dx, dy = cols - x, rows - y
+    near = (dx ** 2 + dy ** 2 <= radius ** 2) & (gbuffer.face[rows, cols] >= 0)
+    if near.sum() < 12:
+        return None
+    dx, dy = dx[near], dy[near]
+    if not all(q.any() for q in ((dx > 0) & (dy > 0), (dx < 0) & (dy > 0), (dx > 0) & (dy < 0), (dx < 0) & (dy < 0))):
+        return None  # not a hole: beyond the scan's edge
+    z = gbuffer.depth[rows, cols][near].astype(np.float64)
+    coef, *_ = np.linalg.lstsq(np.column_stack([dx, dy, np.ones_like(dx)]), z, rcond=None)
+    return float(coef[2])
 
 
 def _barycentric(tri: np.ndarray, p: np.ndarray) -> np.ndarray | None:

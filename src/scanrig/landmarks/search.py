@@ -49,6 +49,11 @@ __all__ = ["MIN_VALID", "REFINE_ANGLE_DEG"]
 REFINE_ANGLE_DEG = 3.0
 #: A detection needs at least this many landmarks on the surface to be accepted.
 MIN_VALID = 34
+#: The landmarks lifted across a small hole of the scan when they fall on one
+#: (:func:`scanrig.landmarks.lift_to_surface`): the eye corners and nose points that decide
+#: whether a face is accepted and give the unit (an RGB-D scan's holes are at dark, shiny eyes).
+#: The others stay invalid on a hole, as the later stages expect.
+BRIDGED = OUTER_EYE_CORNERS + INNER_EYE_CORNERS + NOSE_POINTS
 
 
 def _search(scan: Scan, detector: LandmarkDetector, size: int, *, min_nose_depth: float | None = None):
@@ -110,7 +115,7 @@ def detect_in_view(scan: Scan, view: FrontalView, detect, *, min_nose_depth: flo
     xy = np.asarray(xy, dtype=np.float64)
     if xy.shape != (N_LANDMARKS, 2):
         raise ValueError(f"landmark detector returned shape {xy.shape}, expected ({N_LANDMARKS}, 2)")
-    points, valid, face_ids = lift_to_surface(scan, view, xy)
+    points, valid, face_ids = lift_to_surface(scan, view, xy, bridge=BRIDGED)
     # Scans often have holes at the eyes (dark, shiny): one eye corner may miss the surface.
     corners = list(OUTER_EYE_CORNERS + INNER_EYE_CORNERS)
     nose = next((i for i in NOSE_POINTS if valid[i]), None)
@@ -152,7 +157,10 @@ def _seen_from_front(scan: Scan, view: FrontalView, points: np.ndarray, face_ids
     relief = (eyes - depth[nose]) / max(width, 1e-12)
     if abs(relief) > 0.05:
         return relief > 0
-    a, b, c = scan.vertices[scan.faces[face_ids[nose]]]
+    on_mesh = [i for i in (nose, *NOSE_POINTS) if face_ids[i] >= 0]  # not bridged across a hole
+    if not on_mesh:
+        return relief > 0
+    a, b, c = scan.vertices[scan.faces[face_ids[on_mesh[0]]]]
     return float(np.cross(b - a, c - a) @ view.direction) >= 0
 
 

@@ -392,6 +392,9 @@ def run_neutral(plan: BuildPlan, *, scan: Scan | None = None) -> NeutralStage:
     stage.reference = align.prepare_neutral(stage.maps.position[stage.maps.valid], None, stage.landmarks_mm,
                                             stage.landmarks_valid, path=plan.paths[plan.neutral])
     stage.regions = align.correspondence_regions(stage.maps, stage.landmarks_mm, stage.landmarks_valid)
+    if stage.landmarks_source != "manual":  # a person's lid points are theirs
+        stage.lids = landmarks.refine_lids(stage.maps.color, stage.maps.valid, stage.landmarks_xy,
+                                           stage.landmarks_valid)
     return stage
 
 
@@ -709,6 +712,9 @@ class PreparedExpression:
     maps: unwrap.FaceMaps  # the expression unwrapped into the neutral's cylinder (its own UV), head frame, mm
     landmarks_xy: np.ndarray  # (68, 2) map pixels of the aligned landmarks (meaningless where not usable)
     usable: np.ndarray  # (68,) bool: found in both scans and not an alignment outlier (the pre-warp's)
+    # the pre-warp's pairs ((68, 2) expression and neutral map pixels) and the eyes whose lids were
+    # refined on both maps (landmarks.paired_lids); landmarks_xy and the neutral's when not given
+    prewarp_xy: tuple[np.ndarray, np.ndarray, tuple[bool, bool]] | None = None
     timings: dict = field(default_factory=dict)
 
 
@@ -756,10 +762,14 @@ def prepare_expression(scan: Scan, neutral: NeutralStage, *, detector: landmarks
     t = time.perf_counter()
     maps = unwrap.unwrap(scan, aligned, neutral.cylinder)
     lm_xy, _ = neutral.cylinder.to_map(aligned_points)
-    timings["unwrap_s"] = time.perf_counter() - t
     usable = lm.valid & neutral.landmarks_valid & ~alignment.landmark_outliers  # never pre-warp on an outlier
+    lids = None
+    if points is None and lm.source != "manual" and neutral.lids is not None:
+        lids = landmarks.refine_lids(maps.color, maps.valid, lm_xy, usable, neutral=neutral.lids)
+    timings["unwrap_s"] = time.perf_counter() - t
     return PreparedExpression(scan=scan, landmarks=lm, mm_per_unit=float(s), alignment=alignment, maps=maps,
-                              landmarks_xy=lm_xy, usable=usable, timings=timings)
+                              landmarks_xy=lm_xy, usable=usable, timings=timings,
+                              prewarp_xy=landmarks.paired_lids(lids, neutral.lids, lm_xy, neutral.landmarks_xy))
 
 
 def solve_expression(prepared: PreparedExpression, neutral: NeutralStage, *, edits: correspond.Edits | None = None,
@@ -777,8 +787,10 @@ def solve_expression(prepared: PreparedExpression, neutral: NeutralStage, *, edi
     cyl = neutral.cylinder
     stage[0] = "correspond"
     t = time.perf_counter()
-    corr = correspond.correspond(maps, neutral.maps, prepared.landmarks_xy, neutral.landmarks_xy, prepared.usable,
-                                 edits=edits, method=opts.correspondence)
+    src_xy, tgt_xy, refined_eyes = prepared.prewarp_xy or (prepared.landmarks_xy, neutral.landmarks_xy,
+                                                           (False, False))
+    corr = correspond.correspond(maps, neutral.maps, src_xy, tgt_xy, prepared.usable, edits=edits,
+                                 method=opts.correspondence, refined_eyes=refined_eyes)
     timings["correspond_s"] = time.perf_counter() - t
 
     # rigid refinement from the texture correspondence (ICP on the forehead is blind to yaw, roll, slide)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import align, mesh, unwrap
+from .. import align, landmarks, mesh, unwrap
 from .cache import Cache
 
 
@@ -37,6 +37,7 @@ class NeutralStage:
     # prepared for the expressions by pipeline.run_neutral (not cached: derived in well under a second)
     reference: align.NeutralReference | None = None  # the neutral's side of the rigid alignment
     regions: tuple[np.ndarray, np.ndarray] | None = None  # align.correspondence_regions: refinement masks
+    lids: landmarks.Lids | None = None  # landmarks.refine_lids on the neutral map (None: manual landmarks)
 
 
 @dataclass

@@ -1,0 +1,232 @@
+"""Eyelid landmarks refined on the unwrapped colour map, from the eyeball that shows.
+
+dlib's lid points follow the eye's outline loosely: on a closed eye they stay
+about where an open eye's lids would be (the population's blinks: 20-55 % of
+the true closure), and on an open one they sit on the lid crease above the
+margin.  The pre-warp then neither closes a closing eye nor opens it again.
+What a colour map does show is the eyeball: the sclera is brighter and less
+saturated than the skin around it, and an eye is as open as the sclera (and
+the iris between) is tall.
+
+:func:`refine_lids` scores each pixel around an eye by how sclera-like it is
+against the skin ring around that eye (lightness up, chroma down, each in
+units of the ring's own spread), separates sclera from lid on the neutral by
+Otsu's threshold, and moves the four lid points onto the top and bottom of the
+convex hull of the sclera found, in their own columns; where no sclera shows
+in a column the upper lid meets the lower.  An expression is read with the
+neutral's threshold (same subject, same skin), so a blink whose eyeball is
+hidden scores as closed instead of re-thresholding its skin; where its lids
+meet, they meet on the neutral's lower lid (a closing eye's lower lid hardly
+moves, and the detector's, on an eye it takes for open, is too high).
+:func:`paired_lids` hands the pre-warp refined lids only for the eyes refined
+in both scans, so a point never pairs dlib's definition of a lid with this
+one's.
+
+An eye is left as detected when its six points are not all usable, when more
+than :data:`MAX_HOLE_FRACTION` of it is a hole of the scan (a sensor's miss on
+the wet eyeball: nothing to see there), or, on the neutral, when the sclera
+does not stand out from the lid (:data:`MIN_SEPARATION`, :data:`MIN_THRESHOLD`).
+
+Convention: map pixels ``(x, y) = (column, row)``, pixel centres at integers
+(:mod:`scanrig.unwrap`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..core import LEFT_EYE, RIGHT_EYE
+
+__all__ = ["CLOSED_GAP_PX", "Lids", "MAX_HOLE_FRACTION", "MIN_SEPARATION", "MIN_THRESHOLD", "paired_lids", "refine_lids"]
+
+#: The eyes (subject's right, then left), each as dlib's six points: outer corner, upper lid
+#: (two), inner corner, lower lid (two; ``eye[5]`` below ``eye[1]``, ``eye[4]`` below ``eye[2]``).
+EYES = (tuple(RIGHT_EYE), tuple(LEFT_EYE))
+#: An eye more than this share of a hole (inside its grown outline) is left as detected.
+MAX_HOLE_FRACTION = 0.15
+#: On the neutral, the sclera class must stand this far (in ring spreads) above the lid class,
+#: and its threshold at least :data:`MIN_THRESHOLD` above the skin ring's median: a lower one
+#: takes lit skin for sclera (the population's tuning subjects: 1.0-4.2 where the refined lids
+#: land within 1-3 px of the truth; 0.46 on the built-in head's greyish sclera, 0.76 on one
+#: light-skinned eye whose lids it put 15-30 % of the eye's width off).
+MIN_SEPARATION = 2.0
+MIN_THRESHOLD = 1.0
+#: The eye's outline grown by this share of its width: the lids' search area.
+GROW = 0.2
+#: A closed eye's upper lid point stays this far (map pixels) above the lower one.
+CLOSED_GAP_PX = 1.5
+
+
+@dataclass
+class Lids:
+    """One scan's lid points refined on its map (:func:`refine_lids`).
+
+    Attributes
+    ----------
+    points : (68, 2) float64
+        The landmarks given, with the lid points (37, 38, 40, 41 and 43, 44, 46, 47) of each
+        refined eye moved onto the sclera's edge; map pixels.
+    refined : (2,) bool
+        Per eye (subject's right, left): refined.
+    thresholds : (2,) float64
+        Per eye, the sclera threshold used (NaN where not refined), for the expressions.
+    """
+
+    points: np.ndarray
+    refined: np.ndarray
+    thresholds: np.ndarray
+
+
+def refine_lids(color: np.ndarray, valid: np.ndarray, points_xy: np.ndarray, usable: np.ndarray, *,
+                neutral: Lids | None = None) -> Lids:
+    """Move each eye's lid points onto the edge of the sclera seen in ``color`` (see the module).
+
+    Parameters
+    ----------
+    color : (H, W, 3) float
+        Linear-ish RGB in [0, 1], the scan's colour map.
+    valid : (H, W) bool
+        The map's validity (False on holes of the scan).
+    points_xy : (68, 2) float
+        The scan's landmarks in map pixels.
+    usable : (68,) bool
+        Landmarks that may be used (found, not outliers).
+    neutral : Lids, optional
+        The neutral's: an expression is read with its thresholds, and its closed lids meet on
+        the neutral's lower lid (both scans' maps share the neutral's UV).  None: this is the
+        neutral, whose thresholds are found here.
+
+    Returns
+    -------
+    Lids
+    """
+    pts = np.asarray(points_xy, np.float64).copy()
+    usable = np.asarray(usable, bool)
+    valid = np.asarray(valid, bool)
+    h, w = valid.shape
+    lab = cv2.cvtColor(np.clip(np.asarray(color, np.float32), 0.0, 1.0), cv2.COLOR_RGB2LAB)
+    lightness, chroma = lab[..., 0], np.hypot(lab[..., 1], lab[..., 2])
+    refined = np.zeros(2, bool)
+    used = np.full(2, np.nan)
+    for e, eye in enumerate(EYES):
+        idx = list(eye)
+        if not usable[idx].all() or not np.isfinite(pts[idx]).all():
+            continue
+        if neutral is not None and not neutral.refined[e]:
+            continue
+        outline = pts[idx]
+        width = float(np.linalg.norm(outline[3] - outline[0]))
+        lo = np.maximum(np.floor(outline.min(0) - 2.0 * width).astype(int), 0)
+        hi = np.minimum(np.ceil(outline.max(0) + 2.0 * width).astype(int), [w - 1, h - 1])
+        if width < 6.0 or (hi - lo < 2.0 * width).any():
+            continue
+        win = (slice(lo[1], hi[1] + 1), slice(lo[0], hi[0] + 1))
+        local = outline - lo
+        shape = (hi[1] - lo[1] + 1, hi[0] - lo[0] + 1)
+        poly = np.zeros(shape, np.uint8)
+        cv2.fillPoly(poly, [np.rint(local).astype(np.int32)], 1)
+        k = max(3, int(GROW * width)) | 1
+        inner = cv2.dilate(poly, np.ones((k, k), np.uint8)).astype(bool)
+        ok = valid[win]
+        ring = cv2.dilate(poly, np.ones((3 * k, 3 * k), np.uint8)).astype(bool) & ~inner & ok
+        if ring.sum() < 30 or (~ok & inner).sum() > MAX_HOLE_FRACTION * inner.sum():
+            continue
+        score = _sclera_score(lightness[win], chroma[win], ring)
+        inside = inner & ok
+        if neutral is None:
+            t = _otsu(score[inside])
+            if t is None:
+                continue
+            above, below = score[inside & (score > t)], score[inside & (score <= t)]
+            if t < MIN_THRESHOLD or len(above) < 5 or above.mean() - below.mean() < MIN_SEPARATION:
+                continue
+        else:
+            t = float(neutral.thresholds[e])
+        hull = _sclera_hull((score > t) & inside, poly.astype(bool))
+        for up, down in ((1, 5), (2, 4)):
+            top = _column_extent(hull, local[up, 0])
+            bottom = _column_extent(hull, local[down, 0])
+            if top is not None and bottom is not None:
+                pts[idx[up], 1] = top[0] - 0.5 + lo[1]  # the hull's pixel centres; the edge is half a pixel out
+                pts[idx[down], 1] = bottom[1] + 0.5 + lo[1]
+            else:  # no sclera in this column: the lids meet, on the neutral's lower lid if known
+                if neutral is not None:
+                    pts[idx[down]] = neutral.points[idx[down]]
+                pts[idx[up], 1] = pts[idx[down], 1]
+            # a closed lid keeps the upper point a margin's thickness above its partner (the
+            # pre-warp's triangles between them must not collapse or flip)
+            pts[idx[up], 1] = min(pts[idx[up], 1], pts[idx[down], 1] - CLOSED_GAP_PX)
+        refined[e] = True
+        used[e] = t
+    return Lids(points=pts, refined=refined, thresholds=used)
+
+
+def paired_lids(expression: Lids | None, neutral: Lids | None, expression_xy: np.ndarray,
+                neutral_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[bool, bool]]:
+    """(expression, neutral) landmarks for the pre-warp, each (68, 2) map pixels: refined lids
+    for the eyes refined in both, the landmarks as given for the others; and which eyes
+    (subject's right, left) are refined."""
+    src = np.asarray(expression_xy, np.float64).copy()
+    tgt = np.asarray(neutral_xy, np.float64).copy()
+    paired = [False, False]
+    if expression is None or neutral is None:
+        return src, tgt, (False, False)
+    for e, eye in enumerate(EYES):
+        if expression.refined[e] and neutral.refined[e]:
+            lids = [eye[1], eye[2], eye[4], eye[5]]
+            src[lids] = expression.points[lids]
+            tgt[lids] = neutral.points[lids]
+            paired[e] = True
+    return src, tgt, (paired[0], paired[1])
+
+
+def _sclera_score(lightness: np.ndarray, chroma: np.ndarray, ring: np.ndarray) -> np.ndarray:
+    """How much lighter and less saturated than the skin ring each pixel is, in the ring's
+    spreads (median absolute deviations, floored at half a Lab unit against a flat ring)."""
+    l_skin, c_skin = np.median(lightness[ring]), np.median(chroma[ring])
+    l_spread = 1.4826 * np.median(np.abs(lightness[ring] - l_skin)) + 0.5
+    c_spread = 1.4826 * np.median(np.abs(chroma[ring] - c_skin)) + 0.5
+    return (lightness - l_skin) / l_spread + (c_skin - chroma) / c_spread
+
+
+def _otsu(values: np.ndarray) -> float | None:
+    """Otsu's threshold of 1-D values (None with fewer than 20)."""
+    v = np.sort(np.asarray(values, np.float64).ravel())
+    n = len(v)
+    if n < 20:
+        return None
+    i = np.arange(1, n)
+    cum = np.cumsum(v)[:-1]
+    m0, m1 = cum / i, (v.sum() - cum) / (n - i)
+    between = (i / n) * (1 - i / n) * (m0 - m1) ** 2
+    best = int(np.argmax(between))
+    return float(0.5 * (v[best] + v[best + 1]))
+
+
+def _sclera_hull(mask: np.ndarray, outline: np.ndarray) -> np.ndarray | None:
+    """Convex hull ((M, 2) x, y) of the sclera components touching the eye's outline: the
+    opening, the iris between the two whites included.  None when none shows."""
+    mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, np.ones((2, 2), np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    touching = np.unique(labels[outline & (labels > 0)])
+    keep = [j for j in touching if stats[j, cv2.CC_STAT_AREA] >= 3]
+    if not keep:
+        return None
+    ys, xs = np.nonzero(np.isin(labels, keep))
+    if len(xs) < 3:
+        return None
+    return cv2.convexHull(np.column_stack([xs, ys]).astype(np.int32)).reshape(-1, 2).astype(np.float64)
+
+
+def _column_extent(hull: np.ndarray | None, x: float) -> tuple[float, float] | None:
+    """(top, bottom) of the hull polygon in column ``x``, or None where it does not reach."""
+    if hull is None:
+        return None
+    ys = []
+    for (xa, ya), (xb, yb) in zip(hull, np.roll(hull, -1, axis=0)):
+        if xa != xb and (xa - x) * (xb - x) <= 0:
+            ys.append(ya + (x - xa) / (xb - xa) * (yb - ya))
+    return (min(ys), max(ys)) if ys else None

@@ -1,0 +1,140 @@
+"""Lid points refined on the colour map (:func:`scanrig.landmarks.refine_lids`), on eyes of known shape.
+
+A map of skin with one eye drawn in: an elliptical opening of sclera with an iris in it.  The
+detector's lid points are put where dlib puts them on the scans (the upper ones on the crease,
+above the lid), and the refinement must bring them onto the ellipse, to 1.5 px (the hull of
+the sclera pixels, whose edge is half a pixel out, and a noisy skin pixel beside it).  Expressions are the same
+eye half closed, closed but for a sliver, and closed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scanrig.core import LEFT_EYE, RIGHT_EYE
+from scanrig.landmarks import CLOSED_GAP_PX, paired_lids, refine_lids
+
+SKIN = (0.72, 0.52, 0.42)
+SCLERA = (0.90, 0.88, 0.86)
+IRIS = (0.35, 0.22, 0.12)
+CENTRE = (150.0, 100.0)  # (x, y) map pixels
+HALF_WIDTH = 30.0
+UPPER, LOWER = (37, 38), (41, 40)  # right eye: lower[i] is below upper[i]
+
+
+def eye_map(half_height: float, *, seed: int = 0, centre_y: float = CENTRE[1]):
+    """(color, valid, lid truth) for an opening of ``half_height`` px (0: closed)."""
+    rng = np.random.default_rng(seed)
+    h, w = 200, 300
+    color = np.empty((h, w, 3), np.float32)
+    color[:] = SKIN
+    color += rng.normal(0.0, 0.015, color.shape).astype(np.float32)  # skin texture
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    if half_height > 0:
+        inside = ((xx - CENTRE[0]) / HALF_WIDTH) ** 2 + ((yy - centre_y) / half_height) ** 2 <= 1.0
+        color[inside] = SCLERA
+        color[inside & ((xx - CENTRE[0]) ** 2 + (yy - centre_y) ** 2 <= 9.0 ** 2)] = IRIS
+    valid = np.ones((h, w), bool)
+
+    def lid(x, sign):  # the ellipse's edge at column x
+        return centre_y + sign * half_height * np.sqrt(max(0.0, 1.0 - ((x - CENTRE[0]) / HALF_WIDTH) ** 2))
+
+    return np.clip(color, 0, 1), valid, lid
+
+
+def detected(*, upper_y: float = CENTRE[1] - 14.0, lower_y: float = CENTRE[1] + 12.0):
+    """dlib-like right-eye points (corners on the ellipse, lids off it); the rest unusable."""
+    pts = np.zeros((68, 2))
+    cx, cy = CENTRE
+    pts[36], pts[39] = (cx - HALF_WIDTH, cy), (cx + HALF_WIDTH, cy)
+    pts[37], pts[38] = (cx - 10.0, upper_y), (cx + 10.0, upper_y)
+    pts[41], pts[40] = (cx - 10.0, lower_y), (cx + 10.0, lower_y)
+    usable = np.zeros(68, bool)
+    usable[list(RIGHT_EYE)] = True
+    return pts, usable
+
+
+def opening(points):
+    return float(np.mean([points[d, 1] - points[u, 1] for u, d in zip(UPPER, LOWER)]))
+
+
+@pytest.fixture(scope="module")
+def neutral():
+    color, valid, lid = eye_map(10.0)
+    pts, usable = detected()
+    return refine_lids(color, valid, pts, usable), lid
+
+
+def test_neutral_lids_land_on_the_opening(neutral):
+    lids, lid = neutral
+    assert lids.refined.tolist() == [True, False]
+    assert np.isfinite(lids.thresholds[0]) and np.isnan(lids.thresholds[1])
+    for u, d in zip(UPPER, LOWER):
+        x = lids.points[u, 0]
+        assert abs(lids.points[u, 1] - lid(x, -1)) < 1.5, (u, lids.points[u], lid(x, -1))
+        assert abs(lids.points[d, 1] - lid(x, +1)) < 1.5, (d, lids.points[d], lid(x, +1))
+    untouched = np.setdiff1d(np.arange(68), list(UPPER + LOWER))
+    pts, _ = detected()
+    np.testing.assert_array_equal(lids.points[untouched], pts[untouched])
+
+
+@pytest.mark.parametrize("half_height, expected", [(10.0, 1.0), (5.0, 0.5), (1.5, 0.15)])
+def test_an_expression_opening_is_measured_against_the_neutral(neutral, half_height, expected):
+    """The dlib-like points stay where an open eye's would be; the refined opening follows the eye."""
+    lids, _ = neutral
+    color, valid, _ = eye_map(half_height, seed=1)
+    pts, usable = detected()
+    expr = refine_lids(color, valid, pts, usable, neutral=lids)
+    assert expr.refined[0]
+    assert abs(opening(expr.points) / opening(lids.points) - expected) < 0.12
+
+
+def test_a_closed_eye_closes_on_the_neutral_lower_lid(neutral):
+    lids, _ = neutral
+    color, valid, _ = eye_map(0.0, seed=2)
+    pts, usable = detected(upper_y=CENTRE[1] - 9.0, lower_y=CENTRE[1] + 7.0)  # the detector: "half open"
+    expr = refine_lids(color, valid, pts, usable, neutral=lids)
+    assert expr.refined[0]
+    for u, d in zip(UPPER, LOWER):
+        np.testing.assert_allclose(expr.points[d], lids.points[d])
+        assert expr.points[u, 1] == pytest.approx(expr.points[d, 1] - CLOSED_GAP_PX)
+
+
+def test_eyes_left_as_detected_when_nothing_can_be_seen(neutral):
+    lids, _ = neutral
+    pts, usable = detected()
+    color, valid, _ = eye_map(10.0)
+    holed = valid.copy()
+    holed[85:115, 115:185] = False  # a sensor's hole over the eye
+    for args in ((color, holed, pts, usable), (eye_map(0.0)[0], valid, pts, usable)):  # hole; a neutral with no sclera
+        out = refine_lids(*args)
+        assert not out.refined.any()
+        np.testing.assert_array_equal(out.points, pts)
+    missing = usable.copy()
+    missing[38] = False
+    assert not refine_lids(color, valid, pts, missing).refined.any()
+    # an expression eye the neutral could not refine is not refined either
+    blind = refine_lids(color, valid, pts, usable, neutral=type(lids)(lids.points, np.zeros(2, bool), lids.thresholds))
+    assert not blind.refined.any()
+
+
+def test_pairs_use_refined_lids_only_where_both_scans_have_them(neutral):
+    lids, _ = neutral
+    color, valid, _ = eye_map(5.0, seed=3)
+    pts, usable = detected()
+    expr = refine_lids(color, valid, pts, usable, neutral=lids)
+    src, tgt, paired = paired_lids(expr, lids, pts, pts)
+    assert paired == (True, False)
+    lid_idx = list(UPPER + LOWER)
+    np.testing.assert_array_equal(src[lid_idx], expr.points[lid_idx])
+    np.testing.assert_array_equal(tgt[lid_idx], lids.points[lid_idx])
+    left = [LEFT_EYE[i] for i in (1, 2, 4, 5)]
+    np.testing.assert_array_equal(src[left], pts[left])
+    unrefined = type(expr)(expr.points, np.array([False, False]), expr.thresholds)
+    src, tgt, paired = paired_lids(unrefined, lids, pts, pts)
+    assert paired == (False, False)
+    np.testing.assert_array_equal(src, pts)
+    np.testing.assert_array_equal(tgt, pts)
+    src, tgt, _ = paired_lids(None, lids, pts, pts)
+    np.testing.assert_array_equal(tgt, pts)

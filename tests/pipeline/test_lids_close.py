@@ -1,0 +1,48 @@
+"""Closing eyes close (issue 10, item 5), scored against the virtual subject's ground truth.
+
+Population tuning subject 101 (an ICT-FaceKit identity, RealSense-like scans in metres, baked
+light, a fringe) is scanned neutral and blinking and built at 512x512.  The lids' closure is
+measured on the rig's vertices nearest the truth's lid vertices
+(:func:`scanrig.bench.lid_closures`).  With the detector's lid points alone the rig's lids
+closed 4-6 % of the way on this subject (the truth: 77 %); with the lids refined on the maps
+(:func:`scanrig.landmarks.refine_lids`) 50-58 %.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scanrig.bench import lid_closures
+from scanrig.bench.score import load_groundtruth, score_rig_object
+from scanrig.pipeline import build
+from scanrig.synth import draw_variation, synthesize_variation
+
+pytestmark = pytest.mark.slow
+
+SEED = 101
+#: Each closing eye closes at least this share of the truth's closure (today 0.64-0.76).
+MIN_SHARE = 0.55
+
+
+@pytest.fixture(scope="module")
+def blink_rig(tmp_path_factory, ict_dir):
+    root = tmp_path_factory.mktemp("lids")
+    synthesize_variation(root / "scans", draw_variation(SEED), expressions=["neutral", "blink"], ict_dir=ict_dir)
+    rig = build(root / "scans", root / "rig", resolution=512, use_cache=False)
+    return rig, load_groundtruth(root / "scans" / "groundtruth")
+
+
+def test_the_blink_closes_the_lids(blink_rig):
+    rig, gt = blink_rig
+    ours, truth = lid_closures(rig, gt, "neutral")
+    assert {"blink right", "blink left"} <= set(truth), truth
+    for eye, t in truth.items():
+        assert ours[eye] is not None and ours[eye] >= MIN_SHARE * t, (eye, ours[eye], t)
+
+
+def test_and_the_face_around_them_stays_accurate(blink_rig):
+    rig, gt = blink_rig
+    score = score_rig_object(rig, gt)["expressions"]["blink"]["error_mm"]
+    assert score["mean"] < 0.6 and score["p95"] < 1.6, score
+    assert np.isfinite(score["max"])
