@@ -282,6 +282,38 @@ def test_retargeting_a_video_of_the_rig_itself(photo_dir, tmp_path):
     assert err.mean() < 0.8 * err_alone
 
 
+def test_tracking_ahead_on_a_worker_gives_the_same_weights(photo_dir, tmp_path, monkeypatch):
+    """A video source tracks the next frame on a worker thread while this one is solved
+    (MediaPipe needs nothing from the solve); the weights are those of tracking in turn."""
+    rig = Rig.load(photo_dir)
+    _, frames = _virtual_take(rig, 24, 30.0, seed=4, rest=6)
+    video = _write_video(tmp_path / "ahead.mp4", frames, 30.0)
+
+    def weights(ahead: bool):
+        with puppet.VideoSource(rig, video=video) as source:
+            assert source.puppeteer.tracks_ahead
+            if not ahead:
+                monkeypatch.setattr(type(source.puppeteer), "tracks_ahead", property(lambda self: False))
+            track, threads = source.puppeteer.track, []
+
+            def spied(image):
+                threads.append(threading.current_thread().name)
+                return track(image)
+
+            source.puppeteer.track = spied
+            rows = [source.weights(frame) for frame in source]
+            monkeypatch.undo()
+            return np.stack(rows), source.puppeteer.tracker.frames, threads
+
+    ahead, tracked_ahead, threads = weights(True)
+    assert len(threads) == 30 and all(t.startswith("scanrig-track") for t in threads), threads[:3]
+    in_turn, tracked_in_turn, threads = weights(False)
+    assert threads == []  # tracked inside process(), in turn
+    assert len(ahead) == len(in_turn) == 30 and tracked_ahead == tracked_in_turn == 30
+    np.testing.assert_array_equal(ahead, in_turn)
+    assert np.abs(ahead).max() > 0.1  # the take acts: the comparison is not of zeros
+
+
 def _landmarks_as_rendered(rig: Rig, weights, *, yaw, pitch, roll, face_width=0.35, size=(640, 480)):
     """Pixel positions of the rig's landmark vertices in :func:`render_rig`'s orthographic image."""
     from scanrig.puppet import face_axes, head_rotation

@@ -88,9 +88,10 @@ class PuppetResult:
         Wall time from opening the source (including a video's landmark
         calibration) to closing it.
     fps : float
-        Frames per second of the sources' own work per frame (the video solve,
-        the name mapping), excluding reading, waiting, streaming, recording and
-        real-time pacing.
+        Frames per second the loop gets through: one over the median time
+        between two frames' weights (reading, tracking, solving, streaming,
+        recording), real-time pacing and a live source's waiting left out.
+        With a single frame, the source's own work on it.
     detections, frames_without_face : int
         Video sources: frames on which the face detector ran, and frames on
         which no face was found.
@@ -218,6 +219,7 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
 
     times, rows = [], []
     weights_seconds = 0.0
+    intervals, last_done = [], None  # wall time between two frames' weights, pacing left out
     start = time.perf_counter()
     recorder = None
     interrupted = False
@@ -247,6 +249,7 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
                 if frame.idle:
                     if recorder is not None:
                         recorder.tick()
+                    last_done = None  # waiting for a live source is not work
                     continue
                 started = True
                 weights_start = time.perf_counter()
@@ -260,10 +263,15 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
                     viewer.publish_weights(rig_weights, time=frame.time, frame=frame.index)
                 if on_frame is not None:
                     on_frame(frame.index, frame.time, rig_weights)
+                done = time.perf_counter()
+                if last_done is not None:
+                    intervals.append(done - last_done)
+                last_done = done
                 if realtime and source.recorded:
                     ahead = wall_start + frame.time - time.perf_counter()
                     if ahead > 0:
                         time.sleep(ahead)
+                        last_done = time.perf_counter()
         except KeyboardInterrupt:
             interrupted = True  # finish the recording below, then re-raise
         except BaseException:
@@ -280,7 +288,8 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
         names=names, times=np.asarray(times, np.float64),
         weights=np.stack(rows) if rows else np.zeros((0, len(names)), np.float32),
         frames=len(times), seconds=time.perf_counter() - start,
-        fps=len(times) / weights_seconds if weights_seconds > 0 else float("inf"),
+        fps=(1.0 / float(np.median(intervals)) if intervals and np.median(intervals) > 0 else
+             len(times) / weights_seconds if weights_seconds > 0 else float("inf")),
         detections=source.detections, frames_without_face=source.frames_without_face,
         observable=source.observable)
     if recorder is not None:

@@ -484,19 +484,40 @@ class VideoPuppeteer:
         self.last = np.zeros(len(rig.names), np.float32)
         self.lost = 0
 
-    def process(self, image: np.ndarray, index: int, t: float) -> FrameResult:
-        """Weights of one frame ((H, W, 3) RGB or (H, W) grey uint8) at time ``t`` (s)."""
-        t0 = time.perf_counter()
-        anchor = None
-        if self.tracker.uses_anchor and self.solver.pose is not None:
-            anchor = np.full((self.scheme.count, 2), np.nan)
-            anchor[self.solver.valid] = self.solver.pose.project(self.solver.L0)
-            eyes = np.concatenate([self.scheme.right_eye, self.scheme.left_eye])
-            if not np.isfinite(anchor[eyes]).all():
-                anchor = None
+    @property
+    def tracks_ahead(self) -> bool:
+        """Whether :meth:`track` needs nothing from the previous frame's solve (MediaPipe's tracker
+        follows the face itself; dlib's is anchored on the solved pose), so that a source may
+        run it for the next frame while this one is solved."""
+        return not self.tracker.uses_anchor
 
+    def track(self, image: np.ndarray) -> tuple[np.ndarray | None, bool]:
+        """The tracker alone on one frame: (landmarks or None, detected afresh).  Only for a
+        tracker that :attr:`tracks_ahead`; called in frame order, from one thread at a time."""
+        if not self.tracks_ahead:
+            raise RuntimeError("this tracker is anchored on the previous frame's solve: use process()")
+        return self.tracker(image, None)
+
+    def process(self, image: np.ndarray, index: int, t: float, *,
+                tracked: tuple[np.ndarray | None, bool] | None = None) -> FrameResult:
+        """Weights of one frame ((H, W, 3) RGB or (H, W) grey uint8) at time ``t`` (s).
+
+        ``tracked``: the frame's :meth:`track` result when a source ran it ahead (see
+        :attr:`tracks_ahead`); None: the tracker runs here.
+        """
+        t0 = time.perf_counter()
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-        pts, detected = self.tracker(image, anchor)
+        if tracked is not None:
+            pts, detected = tracked
+        else:
+            anchor = None
+            if self.tracker.uses_anchor and self.solver.pose is not None:
+                anchor = np.full((self.scheme.count, 2), np.nan)
+                anchor[self.solver.valid] = self.solver.pose.project(self.solver.L0)
+                eyes = np.concatenate([self.scheme.right_eye, self.scheme.left_eye])
+                if not np.isfinite(anchor[eyes]).all():
+                    anchor = None
+            pts, detected = self.tracker(image, anchor)
         if pts is None:
             self.lost += 1
             self.filter.reset()

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -174,20 +175,46 @@ class VideoSource(FrameSource):
             self.capture.release()
             raise
         self.rig_names = list(rig.names)
+        self._tracked: dict[int, tuple] = {}  # frame index -> its track(), run ahead
 
     def __iter__(self) -> Iterator[SourceFrame]:
+        """Decoded frames.  With a tracker that needs nothing from the solve
+        (:attr:`VideoPuppeteer.tracks_ahead`), the next frame is decoded and tracked on a worker
+        thread while the caller solves this one: decoding, MediaPipe and the solve's OpenCV
+        and numpy work release the GIL, so on two cores a frame costs the longer of the two
+        instead of their sum."""
+        if not self.puppeteer.tracks_ahead:
+            index = 0
+            while True:
+                frame = self._read(index)
+                if frame is None:
+                    return
+                yield frame
+                index += 1
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="scanrig-track") as pool:
+            ahead = pool.submit(self._read_and_track, 0)
+            while True:
+                item = ahead.result()
+                if item is None:
+                    return
+                frame, tracked = item
+                ahead = pool.submit(self._read_and_track, frame.index + 1)
+                self._tracked[frame.index] = tracked
+                yield frame
 
-        index = 0
-        while True:
-            ok, bgr = self.capture.read()
-            if not ok:
-                return
-            yield SourceFrame(index, index / self.fps, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-            index += 1
+    def _read(self, index: int) -> SourceFrame | None:
+        ok, bgr = self.capture.read()
+        if not ok:
+            return None
+        return SourceFrame(index, index / self.fps, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+
+    def _read_and_track(self, index: int):
+        frame = self._read(index)
+        return None if frame is None else (frame, self.puppeteer.track(frame.data))
 
     def weights(self, frame: SourceFrame) -> np.ndarray:
         """Landmarks, pose and expression solve of the frame; without a face, the previous weights."""
-        result = self.puppeteer.process(frame.data, frame.index, frame.time)
+        result = self.puppeteer.process(frame.data, frame.index, frame.time, tracked=self._tracked.pop(frame.index, None))
         return result.weights if result.weights is not None else self.puppeteer.last
 
     @property
