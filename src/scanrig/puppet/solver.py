@@ -451,6 +451,14 @@ class FrameResult:
     seconds: float  # processing time of the frame (landmarks + solve)
 
 
+#: Pose / weight alternations of the landmark solve per video frame (the solver's default is 3
+#: for landmarks alone): the flow refinement's Gauss-Newton step follows it.  On the
+#: subject-video benchmark's tuning seeds 100, 101, 103, weight MAE 0.060 / 0.039 / 0.073 with 2,
+#: 0.061 / 0.041 / 0.074 with 3; a 300-frame run of the photo rig's take 4 % shorter (median of
+#: three, whole process).
+VIDEO_ITERATIONS = 2
+
+
 class VideoPuppeteer:
     """Frames in, weights out: a landmark tracker, One-Euro smoothing, :class:`PoseExpressionSolver`,
     :class:`DenseRefiner`.
@@ -474,7 +482,8 @@ class VideoPuppeteer:
             self.tracker.refine_scale = max(1, int(refine_scale))
         self.calibration = calibrate_landmarks(rig, tracker=tracker, masks=masks, progress=progress) \
             if calibrate else None
-        self.solver = PoseExpressionSolver(rig, masks=masks, smoothing=smoothing, calibration=self.calibration)
+        self.solver = PoseExpressionSolver(rig, masks=masks, smoothing=smoothing, calibration=self.calibration,
+                                           iterations=VIDEO_ITERATIONS)
         self.scheme = self.solver.scheme
         self.dense = DenseRefiner(rig, self.solver, masks=masks) if dense else None
         self.filter = OneEuroFilter(min_cutoff=min_cutoff, beta=beta)
