@@ -28,7 +28,8 @@ from .score import score_rig, score_rig_dir, texture_drift
 from .verdict import QUICK_FLOOR, TARGETS, accuracy_check, verdict
 
 __all__ = [
-    "QUICK_FLOOR", "SEALED_SEEDS", "TARGETS", "TUNING_SEEDS", "lid_closure", "lid_closures", "population_seeds", "run_population_bench",
+    "QUICK_FLOOR", "SEALED_SEEDS", "TARGETS", "TUNING_SEEDS", "lid_closure", "lid_closures", "population_seeds",
+    "run_population_bench",
     "summarize_population", "accuracy_check", "machine_info", "markdown", "run_bench", "score_rig",
     "score_rig_dir", "template_fit", "texture_drift", "timing_summary", "verdict",
 ]

@@ -19,7 +19,8 @@ from .prewarp import DETECTED_LID_BAND, LID_BAND, eye_closure_weight, prewarp, p
 from .warp import warp_maps
 
 __all__ = [
-    "Correspondence", "DETECTED_LID_BAND", "EDITS_SUFFIX", "Edits", "LID_BAND", "NEUTRAL_GREY", "correspond", "dense_flow", "eye_closure_weight",
+    "Correspondence", "DETECTED_LID_BAND", "EDITS_SUFFIX", "Edits", "LID_BAND", "NEUTRAL_GREY", "correspond",
+    "dense_flow", "eye_closure_weight",
     "find_edits", "flow_image", "load_edits", "parse_edits", "normalised_grey", "prewarp", "prewarp_field", "push_pull",
     "warp_maps",
 ]

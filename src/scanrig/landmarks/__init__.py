@@ -57,13 +57,14 @@ from .frontal import (
     mean_normal,
     render_frontal,
 )
-from .lids import CLOSED_GAP_PX, MAX_HOLE_FRACTION, MIN_SEPARATION, Lids, paired_lids, refine_lids
+from .lids import CLOSED_GAP_PX, MAX_HOLE_FRACTION, MIN_SEPARATION, MIN_THRESHOLD, Lids, paired_lids, refine_lids
 from .outliers import MAX_NEIGHBOUR_DEVIATION_MM, MAX_RIGID_DISPLACEMENT_MM, landmark_outliers
 from .search import MIN_VALID, NOSE_POINTS, REFINE_ANGLE_DEG, detect_in_view
 
 __all__ = [
     "MAX_NEIGHBOUR_DEVIATION_MM", "MAX_RIGID_DISPLACEMENT_MM", "landmark_outliers",
-    "CLOSED_GAP_PX", "HOLE_BRIDGE_FRACTION", "Lids", "MAX_HOLE_FRACTION", "MIN_SEPARATION", "paired_lids", "refine_lids",
+    "CLOSED_GAP_PX", "HOLE_BRIDGE_FRACTION", "Lids", "MAX_HOLE_FRACTION", "MIN_SEPARATION", "MIN_THRESHOLD",
+    "paired_lids", "refine_lids",
     "COMMON_UNITS", "DlibDetector", "MESH_TO_IBUG68", "MeshDetector", "face_mesh_module", "face_mesh_points",
     "mediapipe_available",
     "quiet_native_stderr", "FACE_FILL", "FACE_FILL_RANGE", "FrontalView", "INNER_EYE_DISTANCE_MM",

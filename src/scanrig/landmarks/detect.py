@@ -84,8 +84,9 @@ class Landmarks:
     points : (68, 3) float64
         Scan frame and unit; NaN rows where not valid.
     valid : (68,) bool
-        Landmarks found and on the surface, or across a small hole of it
-        (:func:`lift_to_surface`), or given by hand.
+        Landmarks found and on the surface (the eye corners and nose points
+        also across a small hole of it: :func:`lift_to_surface`,
+        ``search.BRIDGED``), or given by hand.
     image_points : (68, 2) float64
         ``(x, y)`` px in ``view``: every detected point, including those that
         fell on a hole of the scan (``valid`` False); NaN where unknown (manual
@@ -370,4 +371,3 @@ def unit_name(mm_per_unit: float) -> str:
         if math.isclose(mm_per_unit, value, rel_tol=1e-9):
             return name
     return "unit"
-

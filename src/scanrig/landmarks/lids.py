@@ -40,7 +40,8 @@ import numpy as np
 
 from ..core import LEFT_EYE, RIGHT_EYE
 
-__all__ = ["CLOSED_GAP_PX", "Lids", "MAX_HOLE_FRACTION", "MIN_SEPARATION", "MIN_THRESHOLD", "paired_lids", "refine_lids"]
+__all__ = ["CLOSED_GAP_PX", "Lids", "MAX_HOLE_FRACTION", "MIN_SEPARATION", "MIN_THRESHOLD", "paired_lids",
+           "refine_lids"]
 
 #: The eyes (subject's right, then left), each as dlib's six points: outer corner, upper lid
 #: (two), inner corner, lower lid (two; ``eye[5]`` below ``eye[1]``, ``eye[4]`` below ``eye[2]``).
@@ -106,9 +107,8 @@ def refine_lids(color: np.ndarray, valid: np.ndarray, points_xy: np.ndarray, usa
     pts = np.asarray(points_xy, np.float64).copy()
     usable = np.asarray(usable, bool)
     valid = np.asarray(valid, bool)
+    color = np.asarray(color)
     h, w = valid.shape
-    lab = cv2.cvtColor(np.clip(np.asarray(color, np.float32), 0.0, 1.0), cv2.COLOR_RGB2LAB)
-    lightness, chroma = lab[..., 0], np.hypot(lab[..., 1], lab[..., 2])
     refined = np.zeros(2, bool)
     used = np.full(2, np.nan)
     for e, eye in enumerate(EYES):
@@ -134,7 +134,8 @@ def refine_lids(color: np.ndarray, valid: np.ndarray, points_xy: np.ndarray, usa
         ring = cv2.dilate(poly, np.ones((3 * k, 3 * k), np.uint8)).astype(bool) & ~inner & ok
         if ring.sum() < 30 or (~ok & inner).sum() > MAX_HOLE_FRACTION * inner.sum():
             continue
-        score = _sclera_score(lightness[win], chroma[win], ring)
+        lab = cv2.cvtColor(np.clip(color[win].astype(np.float32), 0.0, 1.0), cv2.COLOR_RGB2LAB)  # L 0-100
+        score = _sclera_score(lab[..., 0], np.hypot(lab[..., 1], lab[..., 2]), ring)
         inside = inner & ok
         if neutral is None:
             t = _otsu(score[inside])

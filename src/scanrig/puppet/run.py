@@ -88,10 +88,12 @@ class PuppetResult:
         Wall time from opening the source (including a video's landmark
         calibration) to closing it.
     fps : float
-        Frames per second the loop gets through: one over the median time
-        between two frames' weights (reading, tracking, solving, streaming,
-        recording), real-time pacing and a live source's waiting left out.
-        With a single frame, the source's own work on it.
+        Video sources: frames per second the loop gets through, one over the
+        median time between two frames' weights (decoding, tracking, solving,
+        streaming, recording; real-time pacing left out; a camera's own frame
+        rate bounds it).  Weight files and live streams, whose frames cost
+        next to nothing: frames per second of the source's own work (the name
+        mapping).  With a single video frame, likewise.
     detections, frames_without_face : int
         Video sources: frames on which the face detector ran, and frames on
         which no face was found.
@@ -288,7 +290,7 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
         names=names, times=np.asarray(times, np.float64),
         weights=np.stack(rows) if rows else np.zeros((0, len(names)), np.float32),
         frames=len(times), seconds=time.perf_counter() - start,
-        fps=(1.0 / float(np.median(intervals)) if intervals and np.median(intervals) > 0 else
+        fps=(1.0 / float(np.median(intervals)) if from_video and intervals and np.median(intervals) > 0 else
              len(times) / weights_seconds if weights_seconds > 0 else float("inf")),
         detections=source.detections, frames_without_face=source.frames_without_face,
         observable=source.observable)

@@ -214,7 +214,8 @@ class VideoSource(FrameSource):
 
     def weights(self, frame: SourceFrame) -> np.ndarray:
         """Landmarks, pose and expression solve of the frame; without a face, the previous weights."""
-        result = self.puppeteer.process(frame.data, frame.index, frame.time, tracked=self._tracked.pop(frame.index, None))
+        tracked = self._tracked.pop(frame.index, None)  # run ahead on the worker, or None
+        result = self.puppeteer.process(frame.data, frame.index, frame.time, tracked=tracked)
         return result.weights if result.weights is not None else self.puppeteer.last
 
     @property
