@@ -176,6 +176,7 @@ class VideoSource(FrameSource):
             raise
         self.rig_names = list(rig.names)
         self._tracked: dict[int, tuple] = {}  # frame index -> its track(), run ahead
+        self._pool: ThreadPoolExecutor | None = None
 
     def __iter__(self) -> Iterator[SourceFrame]:
         """Decoded frames.  With a tracker that needs nothing from the solve
@@ -192,6 +193,7 @@ class VideoSource(FrameSource):
                 yield frame
                 index += 1
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="scanrig-track") as pool:
+            self._pool = pool  # close() waits for it before releasing the capture it reads
             ahead = pool.submit(self._read_and_track, 0)
             while True:
                 item = ahead.result()
@@ -231,6 +233,8 @@ class VideoSource(FrameSource):
         return self.puppeteer.lost
 
     def close(self) -> None:
+        if self._pool is not None:  # a frame still being read and tracked ahead (the loop ended early)
+            self._pool.shutdown(wait=True)
         self.capture.release()
         self.puppeteer.close()
 
