@@ -44,8 +44,7 @@ import numpy as np
 from ..core import INNER_EYE_CORNERS, N_LANDMARKS, OUTER_EYE_CORNERS, InputError, StageError
 from ..scans import Scan
 from .detectors import DlibDetector, LandmarkDetector, MeshDetector, mediapipe_available
-from .frontal import (FACE_FILL_RANGE, FrontalView, _up_candidates, lift_to_surface, look_rotation, mean_normal,
-                     render_frontal)
+from .frontal import FACE_FILL_RANGE, FrontalView, _up_candidates, look_rotation, mean_normal, render_frontal
 from .search import REFINE_ANGLE_DEG, _face_frame, _search, detect_in_view
 
 __all__ = [
@@ -261,11 +260,10 @@ def detect_landmarks(scan: Scan, *, detector: LandmarkDetector | None = None, si
         raise StageError(scan.path, f"no face found in the frontal render ({tried} views tried with the "
                          f"{name} detector, along the scan's mean surface normal and its axes, "
                          f"several image rotations each{why}). {_manual_hint(scan.path)}")
-    view, xy, points, valid = found
+    view, xy, points, valid, on_mesh = found
     for _ in range(2):  # refine: view along the face plane, framed on the face
         # from the points on the mesh where there are enough: a corner bridged across a hole has
         # only the hole's plane for its depth, which tilts the face's frame
-        _, on_mesh, _ = lift_to_surface(scan, view, xy)
         frame = _face_frame(points, valid & on_mesh, view.direction) or _face_frame(points, valid, view.direction)
         if frame is None:
             break
@@ -280,7 +278,7 @@ def detect_landmarks(scan: Scan, *, detector: LandmarkDetector | None = None, si
         new = detect_in_view(scan, new_view, detector.detect, min_nose_depth=nose_check)
         if new is None or isinstance(new, str):
             break
-        view, xy, points, valid = (new_view, *new)
+        view, xy, points, valid, on_mesh = (new_view, *new)
     # Keep every detected 2D point, also those that missed the surface (a hole
     # in the scan): later stages can still use their image position.
     return Landmarks(points=points, valid=valid, image_points=np.asarray(xy, np.float64), source=name, view=view,

@@ -194,7 +194,11 @@ def _sclera_score(lightness: np.ndarray, chroma: np.ndarray, ring: np.ndarray) -
 
 
 def _otsu(values: np.ndarray) -> float | None:
-    """Otsu's threshold of 1-D values (None with fewer than 20)."""
+    """Otsu's threshold of 1-D values (None with fewer than 20), exact over the sorted values.
+
+    Not ``skimage.filters.threshold_otsu``: its histogram (1024 bins) moves the threshold by up
+    to 0.07 ring spreads on the tuning subjects, across :data:`MIN_THRESHOLD` for one eye.
+    """
     v = np.sort(np.asarray(values, np.float64).ravel())
     n = len(v)
     if n < 20:

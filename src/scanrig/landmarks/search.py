@@ -57,7 +57,7 @@ BRIDGED = OUTER_EYE_CORNERS + INNER_EYE_CORNERS + NOSE_POINTS
 
 
 def _search(scan: Scan, detector: LandmarkDetector, size: int, *, min_nose_depth: float | None = None):
-    """Try views until a face is accepted: ((view, xy, points, valid), tries, rejected).
+    """Try views until a face is accepted: ((view, xy, points, valid, on_mesh), tries, rejected).
 
     ``min_nose_depth``: see :func:`detect_in_view`."""
     direction, strength = mean_normal(scan)
@@ -102,7 +102,10 @@ def _search(scan: Scan, detector: LandmarkDetector, size: int, *, min_nose_depth
 
 
 def detect_in_view(scan: Scan, view: FrontalView, detect, *, min_nose_depth: float | None = None):
-    """Detect in one view: (xy, points, valid), None (no face) or "rejected".
+    """Detect in one view: (xy, points, valid, on_mesh), None (no face) or "rejected".
+
+    ``on_mesh`` (68,) bool: the valid points that lie on a triangle, not bridged across a hole
+    (:data:`BRIDGED`).
 
     ``min_nose_depth``: also reject a detection whose nose tip (lifted onto the surface) is
     less than this many inter-ocular distances in front of its eye corners, towards the camera
@@ -125,7 +128,7 @@ def detect_in_view(scan: Scan, view: FrontalView, detect, *, min_nose_depth: flo
         return "rejected"
     if min_nose_depth is not None and not _nose_depth(view, points, valid, nose) >= min_nose_depth:
         return "rejected"
-    return xy, points, valid
+    return xy, points, valid, face_ids >= 0
 
 
 def _nose_depth(view: FrontalView, points: np.ndarray, valid: np.ndarray, nose: int) -> float:
