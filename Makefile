@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.scanrig-installed
 MEDIAPIPE_VERSION := 0.10.21
 DEMO   := demo
 
-.PHONY: setup blender demo view test bench bench-quick bench-population bench-population-quick bench-capture bench-play bench-puppet-subject bench-deltas bench-batch bench-editor clean
+.PHONY: setup blender demo view test bench bench-quick bench-population bench-population-quick bench-capture bench-play bench-puppet-subject bench-deltas bench-batch bench-build-scale bench-editor clean
 
 setup: $(STAMP)
 
@@ -85,6 +85,10 @@ bench-deltas: setup
 # scanrig batch: 3 ICT subjects x 12 expressions on 1 and 2 Dask workers, and a projection.
 bench-batch: setup
 	$(PY) benchmarks/bench_batch.py --subjects 3 --out bench-results
+
+# scanrig build on the ICT subject with all 62 expressions (--jobs 2): wall time, peak memory, failures.
+bench-build-scale: setup
+	$(PY) benchmarks/bench_build_scale.py --out bench-results
 
 # The correspondence editor: a damaged jawOpen fixed with pins and a mask; re-solve and page-update times.
 bench-editor: setup

@@ -35,6 +35,7 @@ A hole region touching no known vertex at all gets zero displacement.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -223,9 +224,14 @@ def flipped_faces(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray) 
     (zero area in either) do not count.
     """
     f = np.asarray(faces, dtype=np.int64)
-    n0 = _face_normals(np.asarray(neutral, dtype=np.float64), f)
+    return _folded(_face_normals(np.asarray(neutral, dtype=np.float64), f), f, vertices)
+
+
+def _folded(neutral_normals: np.ndarray, f: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    """:func:`flipped_faces` with the neutral's (unnormalised) face normals given: the fold repair
+    tests one shape against the same neutral up to a hundred times."""
     n1 = _face_normals(np.asarray(vertices, dtype=np.float64), f)
-    return np.einsum("ij,ij->i", n0, n1) < 0.0
+    return np.einsum("ij,ij->i", neutral_normals, n1) < 0.0
 
 
 def _face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -393,8 +399,9 @@ def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *
     if keep is not None:
         np.logical_or.at(kept, node, np.asarray(keep, dtype=bool))
     region = np.zeros(m, bool)  # nodes changed so far
+    n0 = _face_normals(neutral, faces)
     for rnd in range(max_rounds):
-        bad = flipped_faces(neutral, faces, neutral + delta[node])
+        bad = _folded(n0, faces, neutral + delta[node])
         if not bad.any():
             break
         tri = node[faces[bad]]  # (B, 3)
@@ -419,11 +426,11 @@ def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *
         delta[hit] = total[hit] / count[hit, None]
         region |= hit
     patch = np.zeros(m, bool)
-    best = (int(flipped_faces(neutral, faces, neutral + delta[node]).sum()), delta.copy(), region.copy())
+    best = (int(_folded(n0, faces, neutral + delta[node]).sum()), delta.copy(), region.copy())
     for _ in range(patch_rounds):  # the last resort: patches moved as one piece, grown until no fold is left
         if best[0] == 0:
             break
-        bad = flipped_faces(neutral, faces, neutral + delta[node])
+        bad = _folded(n0, faces, neutral + delta[node])
         patch[node[faces[bad]].ravel()] = True
         patch |= (adj @ patch.astype(np.float64)) > 0
         _, label = connected_components(adj[patch][:, patch], directed=False)
@@ -432,7 +439,7 @@ def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *
         np.add.at(mean, label, delta[inside])
         delta[inside] = (mean / np.bincount(label)[:, None])[label]  # the neutral's patch, translated: no fold inside
         region |= patch
-        folds = int(flipped_faces(neutral, faces, neutral + delta[node]).sum())
+        folds = int(_folded(n0, faces, neutral + delta[node]).sum())
         if folds < best[0]:
             best = (folds, delta.copy(), region.copy())
     _, delta, region = best  # never worse than before the last resort
@@ -443,7 +450,8 @@ def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *
 
 def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
                  source_index: np.ndarray | None = None, low: float = NOISE_LOW, high: float = NOISE_HIGH,
-                 min_noise: float = MIN_NOISE_MM, radius: float = 3.0, max_rounds: int = 60) -> CleanShapes:
+                 min_noise: float = MIN_NOISE_MM, radius: float = 3.0, max_rounds: int = 60,
+                 jobs: int = 1) -> CleanShapes:
     """Clean deltas: each shape exactly zero where its skin does not move, and free of folds.
 
     The deltas are multiplied by :func:`noise_weights` (zero below the
@@ -463,6 +471,8 @@ def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
         Each expression's vertices, same frame and unit.
     source_index : (V,) int, optional
         :attr:`ArtistMesh.source_index`: copies of one vertex are one node.
+    jobs : int
+        Shapes repaired at once (threads: the repair is sparse and array work).
 
     Returns
     -------
@@ -481,7 +491,8 @@ def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
     repaired = np.zeros((k, len(neutral)), bool)
     before = np.zeros(k, np.int64)
     after = np.zeros(k, np.int64)
-    for i in range(k):
+
+    def clean(i: int) -> None:
         before[i] = int(flipped_faces(neutral, faces, shapes[i]).sum())
         w = weight[i][:, None]
         cleaned = np.where(w == 1.0, shapes[i], neutral + w * (shapes[i] - neutral))  # motion kept exactly
@@ -494,6 +505,13 @@ def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
             out[i], again = repair_folds(neutral, faces, out[i], source_index=source_index, max_rounds=max_rounds)
             repaired[i] |= again
         after[i] = int(flipped_faces(neutral, faces, out[i]).sum())
+
+    if jobs > 1 and k > 1:
+        with ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="scanrig-clean") as pool:
+            list(pool.map(clean, range(k)))
+    else:
+        for i in range(k):
+            clean(i)
     return CleanShapes(out, weight, noise, before, after, repaired)
 
 

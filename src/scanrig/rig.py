@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .core import InputError, canonical_name, read_image, read_obj
+from .core import InputError, as_unit_float, canonical_name, read_image, read_obj
 from .masks import load_masks
 
 
@@ -50,9 +50,11 @@ class Rig:
         Triangles, shared by every shape.
     uv : (V, 2) float32
         Artist UVs, shared by every shape.
-    neutral_texture : (S, S, 3) float32
-        Neutral texture in [0, 1] (sRGB values).
-    textures : (K, S, S, 3) float32
+    neutral_texture : (S, S, 3) float32 in [0, 1], or uint8
+        Neutral texture (sRGB values); 8-bit as the build keeps it (what its
+        PNG holds, a quarter of the memory), float32 as :meth:`load` reads it.
+        Every method reads either (:func:`scanrig.core.as_unit_float`).
+    textures : (K, S, S, 3), same dtype as ``neutral_texture``
         Each expression's texture in the same UV layout.
     unit : str
         Unit of the positions ("mm", "cm", "m", "in", or "unit" when unknown).
@@ -276,10 +278,10 @@ class Rig:
         if self.neutral_texture.size == 0:
             raise ValueError("this rig was loaded without textures (Rig.load(..., textures=True))")
         w = self.weight_vector(weights)
-        t0 = np.asarray(self.neutral_texture, np.float32)
+        t0 = as_unit_float(self.neutral_texture)
         out = t0.copy()
         for k in np.flatnonzero(w > 0):
-            d = np.subtract(self.textures[k], t0, dtype=np.float32)
+            d = as_unit_float(self.textures[k]) - t0
             if masks and self.masks is not None:
                 d *= (w[k] * self.texture_mask(int(k)))[..., None]
             else:
@@ -298,24 +300,44 @@ class Rig:
         out[idx >= 0] = verts[idx[idx >= 0]]
         return out
 
-    def baked(self, *, masks: bool = True) -> Rig:
+    def baked(self, *, masks: bool = True, textures: bool = True) -> Rig:
         """The equivalent rig without masks: ``b_k' = b0 + m_k (b_k - b0)`` and
         ``T_k' = T0 + M_k (T_k - T0)``, so equation 1 on it equals equation 3 on
         this rig (what a glTF player, which knows no masks, should be given).
-        A rig without masks (or ``masks=False``) is returned as a copy."""
+        A rig without masks (or ``masks=False``) is returned as a copy.
+
+        ``textures=False`` bakes the shapes only and leaves ``textures`` this
+        rig's (unmasked): for a caller that bakes them one at a time with
+        :meth:`baked_texture` (K baked copies at 1024x1024 weigh 12.6 MB each).
+        """
         meta = dict(self.metadata)
         if not masks or self.masks is None:
             return replace(self, metadata=meta)
         m = self.vertex_masks()
         shapes = (self.neutral[None] + m[..., None] * self.deltas).astype(np.float32)
         texs = self.textures
-        if self.neutral_texture.size:
-            t0 = np.asarray(self.neutral_texture, np.float32)
+        if textures and self.neutral_texture.size:
             texs = np.empty_like(self.textures, dtype=np.float32)
             for k in range(len(self.names)):
-                texs[k] = t0 + self.texture_mask(k)[..., None] * (self.textures[k] - t0)
+                texs[k] = self.baked_texture(k)
         meta["masks_baked"] = True
         return replace(self, shapes=shapes, textures=texs, masks=None, metadata=meta)
+
+    def baked_texture(self, k: int) -> np.ndarray:
+        """Expression ``k``'s texture with its mask baked in, ``T0 + M_k (T_k - T0)``,
+        (S, S, 3) float32 (a float copy of ``textures[k]`` for a rig without masks).
+
+        Unlike :meth:`texture_mask`, keeps no mask image: an exporter bakes every
+        expression once, and K kept masks would weigh as much as the textures.
+        """
+        tex = as_unit_float(self.textures[k])
+        if self.masks is None or not self.neutral_texture.size:
+            return tex.copy()
+        t0 = as_unit_float(self.neutral_texture)
+        mask = self._runtime()["tmask"].get(k)
+        if mask is None:
+            mask = self.masks.texture_mask(k, t0.shape[0])
+        return t0 + mask[..., None] * (tex - t0)
 
     def _runtime(self) -> dict:
         """Precomputed arrays for :meth:`evaluate` (rebuilt when the arrays are replaced)."""

@@ -559,11 +559,14 @@ def write_maps(path: str | Path, maps: FaceMaps) -> None:
     (colour, 0-1) and ``N.X N.Y N.Z`` (unit normal) are half float: their
     rounding (at most 2.4e-4, a sixteenth of an 8-bit level, 0.014 degrees)
     is below anything a texture or a shading can show.  ``A`` (validity,
-    0/1) is half float.  ZIP compression (lossless, read by every OpenEXR
-    reader, unlike the newer ZSTD), and the data window cropped to the
+    0/1) is half float.  RLE compression (lossless, in every OpenEXR reader
+    since the format's first version), and the data window cropped to the
     pixels that hold anything (the display window is the full map): a
-    1024x1024 face map takes 12.5-14 MB instead of 37 MB uncompressed in
-    32 bits, written in about 0.3 s.  A header attribute
+    1024x1024 face map takes 14-16 MB instead of 37 MB uncompressed in 32
+    bits, written in 0.12 s and read in 0.16 s.  ZIP saves 9 % of the bytes
+    (the float32 positions hardly compress) for 2.5 times the writing time
+    (0.30 s, which a 62-expression build pays 62 times) and twice the
+    reading.  A header attribute
     ``scanrigMaps = "facemaps/1"`` tags the file.  Round trips through
     :func:`read_maps` are bit-exact for position and validity, and exact to
     float16 rounding for colour and normal.
@@ -584,7 +587,7 @@ def write_maps(path: str | Path, maps: FaceMaps) -> None:
         for k, name in enumerate(names):
             channels[name] = np.ascontiguousarray(arr[crop + (k,)], dtype=dtype)
     channels[VALID_CHANNEL] = np.ascontiguousarray(valid[crop]).astype(np.float16)
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
+    header = {"compression": OpenEXR.RLE_COMPRESSION, "type": OpenEXR.scanlineimage,
               "dataWindow": (np.array([x0, y0], dtype=np.int32), np.array([x1, y1], dtype=np.int32)),
               "displayWindow": (np.array([0, 0], dtype=np.int32), np.array([w - 1, h - 1], dtype=np.int32)),
               MAP_TAG_KEY: MAP_TAG}

@@ -328,6 +328,23 @@ def test_fbx_has_its_textures_beside_it(blender_dump):
     assert b"textures/neutral.png" in res.out.read_bytes()  # the material's relative texture path
 
 
+def test_prepared_textures_are_baked_one_at_a_time_as_read(rig):
+    from scanrig.export import prepared_rig
+
+    assert rig.masks is not None
+    out, _ = prepared_rig(rig, masked=True)
+    baked = rig.baked()
+    assert not isinstance(out.textures, np.ndarray) and len(out.textures) == len(rig.names)
+    for k in range(len(rig.names)):
+        np.testing.assert_allclose(out.textures[k], baked.textures[k], atol=1e-6)
+    np.testing.assert_allclose(out.textures[-1], baked.textures[-1], atol=1e-6)
+    assert len(list(out.textures)) == len(rig.names) and len(out.textures[1:]) == len(rig.names) - 1
+    with pytest.raises(IndexError):
+        out.textures[len(rig.names)]
+    raw, _ = prepared_rig(rig, masked=False)
+    assert raw.textures is rig.textures
+
+
 def test_deltas_label_says_what_evaluate_plays(rig):
     from scanrig.export import glb_bytes, prepared_rig
     from scanrig.core import ScanrigError

@@ -175,6 +175,18 @@ def test_repair_folds_unfolds_a_cluster_of_slivers():
     assert np.linalg.norm(out - shape, axis=1).max() < 4.0  # mm: within the motion's own size
 
 
+def test_clean_shapes_on_threads_gives_the_same_shapes(noisy_set):
+    v, f, _, shapes = noisy_set
+    folded = shapes.copy()
+    folded[1, 61 * 30 + 30] += (2.5 * SPACING, 0.0, 0.0)  # pulled past its neighbour: its triangles fold
+    one, two = clean_shapes(v, f, folded), clean_shapes(v, f, folded, jobs=2)
+    assert one.flips_before[1] > 0
+    np.testing.assert_array_equal(one.vertices, two.vertices)
+    np.testing.assert_array_equal(one.flips_before, two.flips_before)
+    np.testing.assert_array_equal(one.flips_after, two.flips_after)
+    np.testing.assert_array_equal(one.repaired, two.repaired)
+
+
 def test_clean_shapes_of_no_expressions():
     v, f = grid(5)
     res = clean_shapes(v, f, np.zeros((0, len(v), 3)))

@@ -90,6 +90,24 @@ def test_texture_blends_with_masks_in_uv(rig):
     np.testing.assert_array_equal(rig.texture({}), t0)
 
 
+def test_eight_bit_textures_blend_like_their_float_values(rig):
+    """The build keeps textures as their PNGs hold them (uint8): every method reads them as the
+    float rig with the same 8-bit values."""
+    from dataclasses import replace
+
+    from scanrig.core import to_uint8
+    t8, n8 = to_uint8(rig.textures), to_uint8(rig.neutral_texture)
+    eight = replace(rig, neutral_texture=n8, textures=t8)
+    floats = replace(rig, neutral_texture=n8 / np.float32(255), textures=t8 / np.float32(255))
+    w = {"leaky": 0.8, "mouthSmile": 0.3}
+    for masks in (True, False):
+        np.testing.assert_allclose(eight.texture(w, masks=masks), floats.texture(w, masks=masks), atol=1e-6)
+    for k in range(len(rig.names)):
+        np.testing.assert_allclose(eight.baked_texture(k), floats.baked().textures[k], atol=1e-6)
+    assert np.abs(eight.texture(w) - eight.texture({})).max() > 0.02  # not read as 255 times too dark or bright
+    assert eight.texture({}).max() <= 1.0
+
+
 def test_baked_rig_is_equation_1_of_the_masked_rig(rig):
     b = rig.baked()
     assert b.masks is None

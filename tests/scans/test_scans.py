@@ -114,3 +114,14 @@ def test_faces_beyond_the_vertices_are_an_error(tmp_path):
     mesh.export(tmp_path / "smile.ply")
     with pytest.raises(InputError, match=r"smile.ply: damaged: has faces referring to vertices that do not exist \(it has 4 vertices\)"):
         load_scan(tmp_path / "smile.ply")
+
+
+def test_material_libraries_are_found_by_line(tmp_path):
+    """``mtllib`` records, the whole rest of the line one name; comments and look-alikes are not."""
+    from scanrig.scans import mtl_texture_names, obj_material_libraries
+
+    text = ("# mtllib commented.mtl\nmtllib a.mtl\nv 1 2 3\n  mtllib  my scan.mtl  \r\nmtllibx.mtl\n"
+            "mtllib   \nxmtllib b.mtl\n\tmtllib\tlast.mtl")
+    assert obj_material_libraries(text) == ["a.mtl", "my scan.mtl", "last.mtl"]
+    assert obj_material_libraries("v 1 2 3\n") == []
+    assert mtl_texture_names("newmtl m\nmap_Kd -bm 0.5 skin.png\n map_Kd b.png\n") == ["skin.png", "b.png"]

@@ -355,7 +355,7 @@ def test_exr_round_trip_of_real_maps(unwrapped, tmp_path):
     assert np.abs(back.color - maps.color).max() <= 2.5e-4  # far below an 8-bit level (3.9e-3)
     assert np.abs(back.normal - maps.normal).max() <= 2.5e-4
     f = OpenEXR.File(str(path))
-    assert f.header()["compression"] == OpenEXR.ZIP_COMPRESSION
+    assert f.header()["compression"] == OpenEXR.RLE_COMPRESSION
     raw = sum(a.nbytes for a in (maps.position, maps.color, maps.normal)) + maps.valid.size * 2
     assert path.stat().st_size < 0.5 * raw  # half-float colour and normal, lossless compression
 

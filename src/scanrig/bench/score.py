@@ -44,6 +44,7 @@ from scipy.spatial import cKDTree
 
 from ..core import (
     InputError,
+    as_unit_float,
     lazy_kernels,
     rasterize,
     read_image,
@@ -341,7 +342,7 @@ def texture_drift(neutral_texture: np.ndarray, expr_texture: np.ndarray, mask: n
     where the skin has features; with unchanged skin colour a perfect rig
     scores a very high PSNR.
     """
-    a, b = _as_unit_float(neutral_texture), _as_unit_float(expr_texture)
+    a, b = as_unit_float(neutral_texture), as_unit_float(expr_texture)
     if a.shape != b.shape:
         raise ValueError(f"texture_drift: texture shapes differ ({a.shape} vs {b.shape})")
     mask = np.asarray(mask, dtype=bool)
@@ -353,15 +354,6 @@ def texture_drift(neutral_texture: np.ndarray, expr_texture: np.ndarray, mask: n
     mse = float(np.mean(diff ** 2))
     psnr = float(10.0 * np.log10(1.0 / max(mse, 1e-10)))
     return psnr, float(np.mean(np.abs(diff)))
-
-
-def _as_unit_float(image: np.ndarray) -> np.ndarray:
-    image = np.asarray(image)
-    if image.dtype == np.uint8:
-        return image.astype(np.float32) / 255.0
-    if image.dtype == np.uint16:
-        return image.astype(np.float32) / 65535.0
-    return image.astype(np.float32, copy=False)
 
 
 def face_texture_mask(uv: np.ndarray, faces: np.ndarray, vertex_mask: np.ndarray, size: int | tuple[int, int],

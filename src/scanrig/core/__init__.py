@@ -48,7 +48,17 @@ from .face68 import (
     RIGHT_BROW,
     RIGHT_EYE,
 )
-from .fileio import atomic_path, jsonable, png_bytes, read_image, to_uint8, write_bytes, write_png, write_text
+from .fileio import (
+    as_unit_float,
+    atomic_path,
+    jsonable,
+    png_bytes,
+    read_image,
+    to_uint8,
+    write_bytes,
+    write_png,
+    write_text,
+)
 from .geometry import (
     cross_rows,
     rigid_from_points,
@@ -93,6 +103,7 @@ __all__ = [
     "StageError",
     "arkit_name",
     "arkit_sources",
+    "as_unit_float",
     "atomic_path",
     "canonical_name",
     "cross_rows",

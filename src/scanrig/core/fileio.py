@@ -77,8 +77,21 @@ def write_text(path: str | Path, text: str) -> None:
 
 
 def to_uint8(image: np.ndarray) -> np.ndarray:
-    """Float image in [0, 1] (any shape) to uint8, rounding and clipping."""
+    """Float image in [0, 1] (any shape) to uint8, rounding and clipping; a uint8 image as it is."""
+    image = np.asarray(image)
+    if image.dtype == np.uint8:
+        return image
     return np.clip(np.rint(np.asarray(image, dtype=np.float32) * 255.0), 0, 255).astype(np.uint8)
+
+
+def as_unit_float(image: np.ndarray) -> np.ndarray:
+    """An image as float32 in [0, 1]: uint8 / 255, uint16 / 65535, a float image as it is (no copy)."""
+    image = np.asarray(image)
+    if image.dtype == np.uint8:
+        return image.astype(np.float32) / np.float32(255.0)
+    if image.dtype == np.uint16:
+        return image.astype(np.float32) / np.float32(65535.0)
+    return image.astype(np.float32, copy=False)
 
 
 def png_bytes(image: np.ndarray) -> bytes:

@@ -3,6 +3,8 @@ not), name the targets, and give unit normals."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from ..core import vertex_normals
@@ -59,7 +61,9 @@ def prepared_rig(rig: Rig, *, masked: bool, names: str = "scan") -> tuple[Rig, d
     Returns
     -------
     rig : Rig
-        Masks baked in (or not), expressions renamed; ``masks`` is None.
+        Masks baked in (or not), expressions renamed; ``masks`` is None.  Baked textures
+        are a sequence that bakes each one when it is read (:meth:`Rig.baked_texture`):
+        an exporter writing them one after the other holds one, not K.
     info : dict
         ``{"deltas": "masked" | "raw", "names": names, "sourceNames": [...]}``
         (``sourceNames``: the rig's own name of each target, same order).
@@ -69,10 +73,29 @@ def prepared_rig(rig: Rig, *, masked: bool, names: str = "scan") -> tuple[Rig, d
     """
     check_rig(rig)
     table = name_table(rig.names, names)
-    out = rig.baked(masks=masked)
+    out = rig.baked(masks=masked, textures=False)
+    if masked and rig.masks is not None and rig.neutral_texture.size:
+        out.textures = _BakedTextures(rig)
     out.masks = None
     out.names = list(table.exported)
     # "masked" means "equal to Rig.evaluate with masks on": also true of a rig without masks (or baked already).
     info = {"deltas": "raw" if (not masked and rig.masks is not None) else "masked", "names": names,
             "sourceNames": list(table.source)}
     return out, info
+
+
+class _BakedTextures(Sequence):
+    """``rig``'s K textures with the masks baked in, each computed when read (not kept)."""
+
+    def __init__(self, rig: Rig):
+        self._rig = rig
+
+    def __len__(self) -> int:
+        return len(self._rig.names)
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return [self[i] for i in range(*k.indices(len(self)))]
+        if not -len(self) <= k < len(self):
+            raise IndexError(k)
+        return self._rig.baked_texture(k % len(self))

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..core import ARKIT_BILATERAL, ARKIT_CENTRAL, interpolate, rasterize
+from ..core import ARKIT_BILATERAL, ARKIT_CENTRAL, as_unit_float, interpolate, rasterize
 from ..extract import fill_invalid
 from ..scans import uv_to_pixels
 from .regions import MIDLINE_LANDMARKS, _smoothstep
@@ -114,8 +114,8 @@ def split_texture(neutral_texture: np.ndarray, texture: np.ndarray, left: np.nda
 
     ``left`` is :func:`side_weight_image` at the texture's size.
     """
-    t0 = np.asarray(neutral_texture, np.float32)
-    d = np.asarray(texture, np.float32) - t0
+    t0 = as_unit_float(neutral_texture)
+    d = as_unit_float(texture) - t0
     s = np.asarray(left, np.float32)[..., None]
     return t0 + s * d, t0 + (1.0 - s) * d
 
@@ -223,7 +223,7 @@ def auto_split(names: list[str], neutral: np.ndarray, shapes: np.ndarray, midlin
             out_names.append(name)
             out_shapes.append(np.asarray(shapes[k], np.float32))
             if textures is not None:
-                out_tex.append(np.asarray(textures[k], np.float32))
+                out_tex.append(as_unit_float(textures[k]))
             origin[name] = name
             continue
         sl, sr = split_left_right(neutral, shapes[k], midline)

@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 
 from .. import align, correspond, extract, landmarks, masks, mesh, unwrap
 from .._version import __version__
-from ..core import InputError, ScanrigError, StageError, transform_points
+from ..core import InputError, ScanrigError, StageError, to_uint8, transform_points
 from ..rig import SAFE_NAME_PATTERN, Rig
 from ..scans import Scan, find_scans, load_scan
 from . import results
@@ -373,7 +373,7 @@ def run_neutral(plan: BuildPlan, *, scan: Scan | None = None) -> NeutralStage:
     Returns
     -------
     NeutralStage
-        With ``reference`` and ``regions`` prepared for the expressions' alignment.
+        With ``reference``, ``regions``, ``lids`` and ``mm_per_pixel`` prepared for the expressions.
 
     Raises
     ------
@@ -395,6 +395,7 @@ def run_neutral(plan: BuildPlan, *, scan: Scan | None = None) -> NeutralStage:
     if stage.landmarks_source != "manual":  # a person's lid points are theirs
         stage.lids = landmarks.refine_lids(stage.maps.color, stage.maps.valid, stage.landmarks_xy,
                                            stage.landmarks_valid)
+    stage.mm_per_pixel = _mm_per_pixel(stage)
     return stage
 
 
@@ -502,7 +503,8 @@ def write_rig(plan: BuildPlan, neutral: NeutralStage, built: list[ExpressionResu
     for name, entry in cleaning.items():
         rig.metadata["quality"][name].update(entry)
     rig.metadata["failed"] = {n: failed[n].to_dict() for n in plan.paths if n in failed}
-    write_outputs(plan.out_dir, rig, neutral, ordered, failed=[failed[n] for n in plan.paths if n in failed])
+    write_outputs(plan.out_dir, rig, neutral, ordered, failed=[failed[n] for n in plan.paths if n in failed],
+                  jobs=plan.options.jobs)
     shutil.rmtree(_spill_dir(plan.out_dir), ignore_errors=True)
     return rig
 
@@ -596,7 +598,8 @@ def _assemble(neutral: NeutralStage, results: list[ExpressionResult], opts: Buil
     shapes_mm = np.stack([r.vertices_mm for r in results]).astype(np.float64)
     cleaning = {}
     if opts.clean_deltas:
-        clean = extract.clean_shapes(art.vertices, art.faces, shapes_mm, source_index=art.source_index)
+        clean = extract.clean_shapes(art.vertices, art.faces, shapes_mm, source_index=art.source_index,
+                                     jobs=opts.jobs)
         shapes_mm = clean.vertices
         for k, name in enumerate(names):
             cleaning[name] = {"folds_before_cleaning": int(clean.flips_before[k]),
@@ -606,7 +609,7 @@ def _assemble(neutral: NeutralStage, results: list[ExpressionResult], opts: Buil
     for k, name in enumerate(names):  # on the rig's mesh as written (not the maps)
         cleaning.setdefault(name, {})["max_displacement_mm"] = float(disp[k].max()) if disp.size else 0.0
     shapes = (shapes_mm / s).astype(np.float32)
-    textures = np.stack([r.texture for r in results])
+    textures = np.stack([r.texture for r in results])  # 8-bit, as in their PNGs (0.2 GB for 62, not 0.8)
     lm_vertices = _landmark_vertices(art.map_xy, neutral.landmarks_xy, neutral.landmarks_valid)
     known = lm_vertices >= 0
     lm_points = np.full((68, 3), np.nan)
@@ -615,12 +618,13 @@ def _assemble(neutral: NeutralStage, results: list[ExpressionResult], opts: Buil
         midline = masks.Midline.from_landmarks(lm_points, known)
         names, shapes, textures, _ = masks.auto_split(names, rig_neutral, shapes, midline, textures=textures,
                                                       neutral_texture=neutral.texture, faces=art.faces, uv=art.uv)
+        textures = to_uint8(textures)  # the halves come back as floats
     lm_uv = np.full((68, 2), np.nan)
     lm_uv[known] = art.uv[lm_vertices[known]]
     regions = masks.make_region_masks(lm_uv, known, size=min(512, opts.texture_size or opts.resolution))
     maskset = masks.assign_masks(rig_neutral, shapes, art.uv, regions, names=names, overrides=overrides)
     return Rig(names=names, neutral=rig_neutral, shapes=shapes, faces=art.faces.astype(np.int32),
-               uv=art.uv.astype(np.float32), neutral_texture=neutral.texture, textures=textures,
+               uv=art.uv.astype(np.float32), neutral_texture=to_uint8(neutral.texture), textures=textures,
                unit=landmarks.unit_name(s), mm_per_unit=float(s), masks=maskset,
                landmark_vertices=lm_vertices), cleaning
 
@@ -817,7 +821,7 @@ def solve_expression(prepared: PreparedExpression, neutral: NeutralStage, *, edi
     region = neutral.region & trusted.valid & neutral.maps.valid
     disp = np.full(region.shape, np.nan, np.float32)
     disp[region] = np.linalg.norm(corr.warped.position[region] - neutral.maps.position[region], axis=1)
-    mm_per_px = _mm_per_pixel(neutral)
+    mm_per_px = neutral.mm_per_pixel if neutral.mm_per_pixel is not None else _mm_per_pixel(neutral)
     conf = corr.confidence[neutral.region]
     quality = {
         "unit_mm_per_unit": float(s),
@@ -839,8 +843,8 @@ def solve_expression(prepared: PreparedExpression, neutral: NeutralStage, *, edi
         "max_displacement_mm": float(np.nanmax(disp)) if np.isfinite(disp).any() else 0.0,
         "texture_psnr_db": psnr(texture, neutral.texture, neutral.texture_region),
     }
-    return ExpressionResult(name=prepared.scan.name, vertices_mm=shape_mm, filled=filled, texture=texture,
-                            warped=corr.warped, frontal=_frontal_image(lm), displacement=disp,
+    return ExpressionResult(name=prepared.scan.name, vertices_mm=shape_mm, filled=filled, texture=to_uint8(texture),
+                            warped=corr.warped, frontal=_frontal_image(lm), displacement=disp.astype(np.float16),
                             quality=quality, timings={**timings, **{
                                 f"correspond_{k}_s": v / 1000.0
                                 for k, v in corr.stats.get("timings_ms", {}).items()}},

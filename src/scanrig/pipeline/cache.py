@@ -20,6 +20,7 @@ import numpy as np
 
 from .._version import __version__
 from ..core import atomic_path
+from ..scans import mtl_texture_names, obj_material_libraries
 
 
 def scan_inputs(scan_path: Path) -> list[Path]:
@@ -27,13 +28,11 @@ def scan_inputs(scan_path: Path) -> list[Path]:
     and the optional ``.landmarks.json`` / ``.edits.json`` beside it."""
     files = [scan_path]
     if scan_path.suffix.lower() == ".obj":
-        text = scan_path.read_text(errors="replace")
-        for mtl_name in re.findall(r"^\s*mtllib\s+(.+?)\s*$", text, flags=re.M):
+        for mtl_name in obj_material_libraries(scan_path.read_text(errors="replace")):
             mtl = scan_path.parent / mtl_name
             if mtl.is_file():
                 files.append(mtl)
-                for tex in re.findall(r"^\s*map_Kd\s+(?:-\S+\s+\S+\s+)*(.+?)\s*$", mtl.read_text(errors="replace"),
-                                      flags=re.M):
+                for tex in mtl_texture_names(mtl.read_text(errors="replace")):
                     if (mtl.parent / tex).is_file():
                         files.append(mtl.parent / tex)
     for suffix in (".landmarks.json", ".edits.json"):

@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from .. import export, masks, unwrap
@@ -30,7 +31,7 @@ from ..rig import Rig
 from .report import write_report
 
 
-def write_outputs(out_dir: Path, rig: Rig, neutral, results, *, failed=()) -> None:
+def write_outputs(out_dir: Path, rig: Rig, neutral, results, *, failed=(), jobs: int = 1) -> None:
     """Write the rig, maps and report; see the module docstring for the layout.
 
     Parameters
@@ -44,6 +45,9 @@ def write_outputs(out_dir: Path, rig: Rig, neutral, results, *, failed=()) -> No
         written to ``maps_file`` as soon as computed.
     failed : sequence of pipeline.ExpressionFailure
         Expressions left out of the rig, shown at the top of the report.
+    jobs : int
+        Files written at once: the shapes, ``rig.glb`` and the report are independent, and
+        most of their time is image encoding, which runs outside the GIL.
     """
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -57,14 +61,20 @@ def write_outputs(out_dir: Path, rig: Rig, neutral, results, *, failed=()) -> No
                 unwrap.write_maps(staging / "maps" / f"{r.name}.exr", r.warped)
             elif r.maps_file is not None:
                 _place(r.maps_file, staging / "maps" / f"{r.name}.exr")
-        export.write_shapes(staging, rig)
-        # what clients load plays what the viewer and Rig.evaluate play: the masks applied
-        export.write_glb(staging / "rig.glb", rig, masked=True)
-        export.write_usd(staging / "rig.usda", rig, masked=True)
         if rig.masks is not None:
             rig.metadata["masks"] = masks.write_masks(staging, rig.names, rig.masks)
+        # what clients load plays what the viewer and Rig.evaluate play: the masks applied.  USD on
+        # this thread, before the others start: pxr's first import hung beside other working threads.
+        export.write_usd(staging / "rig.usda", rig, masked=True)
+        writers = [
+            lambda: export.write_shapes(staging, rig),
+            lambda: export.write_glb(staging / "rig.glb", rig, masked=True),
+            lambda: write_report(staging / "report.html", rig, neutral, results, failed=failed),
+        ]
+        with ThreadPoolExecutor(max_workers=max(1, jobs), thread_name_prefix="scanrig-write") as pool:
+            for written in [pool.submit(w) for w in writers]:
+                written.result()  # the first failure is raised, after every writer has ended
         write_text(staging / "rig.json", json.dumps(rig.metadata, indent=2))
-        write_report(staging / "report.html", rig, neutral, results, failed=failed)
         _commit(staging, out_dir)
     finally:
         shutil.rmtree(staging, ignore_errors=True)

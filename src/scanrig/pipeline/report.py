@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..core import to_uint8, write_text
+from ..core import as_unit_float, to_uint8, write_text
 
 
 @dataclass(frozen=True)
@@ -108,15 +108,26 @@ def flagged_checks(quality: dict) -> list[Check]:
     return [c for c in CHECKS if quality.get(c.key) is not None and c.level(quality[c.key])]
 
 
-def _img(image: np.ndarray, *, width: int = 360, title: str = "") -> str:
+#: Width of the report's figures, pixels.
+_WIDTH = 360
+
+
+def _shown(image: np.ndarray, width: int, *, nearest: bool = False) -> np.ndarray:
+    """``image`` at most ``width`` pixels wide (area-averaged; ``nearest`` for data with NaN or labels)."""
+    h, w = image.shape[:2]
+    if w <= width:
+        return image
+    size = (width, max(1, round(h * width / w)))
+    return cv2.resize(image, size, interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
+
+
+def _img(image: np.ndarray, *, width: int = _WIDTH, title: str = "") -> str:
     image = np.asarray(image)
     if image.dtype != np.uint8:
         image = to_uint8(image)
     if image.ndim == 2:
         image = np.repeat(image[..., None], 3, 2)
-    h, w = image.shape[:2]
-    if w > width:
-        image = cv2.resize(image, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_AREA)
+    image = _shown(image, width)
     ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 88])
     data = base64.b64encode(buf.tobytes()).decode() if ok else ""
     cap = f"<figcaption>{html.escape(title)}</figcaption>" if title else ""
@@ -185,6 +196,11 @@ def write_report(path: Path, rig, neutral, results, *, failed=()) -> None:
     vmax = max([float(np.nanmax(r.displacement)) for r in results if np.isfinite(r.displacement).any()] or [1.0])
     rows, sections = [], []
     bar = colour_bar(vmax, "mm")
+    # the figures are computed at the size they are shown (their full-size versions cost 5 s on 62 expressions)
+    neutral_small = _shown(neutral.texture, _WIDTH)
+    region_small = _shown(neutral.texture_region.astype(np.uint8), _WIDTH, nearest=True) > 0
+    neutral_figures = (_img(neutral_small, title="neutral texture"),
+                       _img(neutral.frontal, width=240, title="neutral: landmarks"))
     for r in results:
         level, reasons = status(r.quality)
         q = r.quality
@@ -194,13 +210,15 @@ def write_report(path: Path, rig, neutral, results, *, failed=()) -> None:
             f'<td>{q["landmark_residual_mm"]:.2f}</td><td>{q["flow_confidence"]:.2f}</td>'
             f'<td>{q["filled_fraction"]:.2f}</td><td>{q["texture_psnr_db"]:.1f}</td>'
             f'<td>{q["max_displacement_mm"]:.1f}</td><td>{html.escape("; ".join(reasons))}</td></tr>')
+        texture_small = as_unit_float(_shown(r.texture, _WIDTH))
+        displacement_small = _shown(np.asarray(r.displacement, np.float32), _WIDTH, nearest=True)
         figures = "".join([
-            _img(neutral.texture, title="neutral texture"),
-            _img(r.texture, title=f"{r.name} texture, warped to the neutral UV"),
-            _img(difference_image(r.texture, neutral.texture, neutral.texture_region),
+            neutral_figures[0],
+            _img(texture_small, title=f"{r.name} texture, warped to the neutral UV"),
+            _img(difference_image(texture_small, neutral_small, region_small),
                  title="difference (x4): bright = texture drift or a real change"),
-            _img(heatmap(r.displacement, vmax), title=f"displacement magnitude, 0 to {vmax:.1f} mm") + bar,
-            _img(neutral.frontal, width=240, title="neutral: landmarks"),
+            _img(heatmap(displacement_small, vmax), title=f"displacement magnitude, 0 to {vmax:.1f} mm") + bar,
+            neutral_figures[1],
             _img(r.frontal, width=240, title=f"{r.name}: landmarks"),
         ])
         figs = "".join(f"<li><b>{html.escape(k)}</b>: {_fmt(v)}</li>" for k, v in q.items())

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import align, landmarks, mesh, unwrap
+from ..core import to_uint8
 from .cache import Cache
 
 
@@ -38,6 +39,7 @@ class NeutralStage:
     reference: align.NeutralReference | None = None  # the neutral's side of the rigid alignment
     regions: tuple[np.ndarray, np.ndarray] | None = None  # align.correspondence_regions: refinement masks
     lids: landmarks.Lids | None = None  # landmarks.refine_lids on the neutral map (None: manual landmarks)
+    mm_per_pixel: float | None = None  # surface distance between neighbouring map pixels on the face (mm)
 
 
 @dataclass
@@ -47,10 +49,11 @@ class ExpressionResult:
     name: str
     vertices_mm: np.ndarray  # (V, 3) head frame
     filled: np.ndarray  # (V,) bool: vertices filled from the surrounding displacement
-    texture: np.ndarray  # (S, S, 3) float32
+    # 8-bit, what textures/<name>.png holds: a 62-expression build keeps 0.2 GB of them, not 0.8
+    texture: np.ndarray  # (S, S, 3) uint8 sRGB values
     warped: unwrap.FaceMaps | None  # None once on disk: served from the cache, or moved to ``maps_file``
     frontal: np.ndarray  # (h, w, 3) uint8 frontal render with landmarks drawn
-    displacement: np.ndarray  # (H, W) float32 mm, |warped - neutral| over the face region, NaN elsewhere
+    displacement: np.ndarray  # (H, W) float16 mm, |warped - neutral| over the face region, NaN elsewhere (report)
     quality: dict
     timings: dict
     cached: bool = False
@@ -126,6 +129,8 @@ def expression_to_cache(cache: Cache, name: str, key: str, r: ExpressionResult) 
 
 
 def expression_from_cache(name: str, d: dict) -> ExpressionResult:
-    return ExpressionResult(name=name, vertices_mm=d["vertices_mm"], filled=d["filled"], texture=d["texture"],
-                            warped=None, frontal=d["frontal"], displacement=d["displacement"].astype(np.float32),
+    texture = d["texture"]
+    return ExpressionResult(name=name, vertices_mm=d["vertices_mm"], filled=d["filled"],
+                            texture=texture if texture.dtype == np.uint8 else to_uint8(texture),
+                            warped=None, frontal=d["frontal"], displacement=d["displacement"].astype(np.float16),
                             quality=d["meta"]["quality"], timings=d["meta"]["timings"], cached=True)

@@ -28,7 +28,7 @@ import math
 import cv2
 import numpy as np
 
-from ..core import rasterize, rotation_from_vector, sample_texture
+from ..core import as_unit_float, rasterize, rotation_from_vector, sample_texture
 from ..correspond import dense_flow, normalised_grey
 from ..rig import Rig
 from ..scans import uv_to_pixels
@@ -70,7 +70,7 @@ class DenseRefiner:
         size = int(texture_size)
 
         def grey(t):
-            small = cv2.resize(np.asarray(t, np.float32), (size, size), interpolation=cv2.INTER_AREA)
+            small = cv2.resize(as_unit_float(t), (size, size), interpolation=cv2.INTER_AREA)
             return cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
 
         self.t0 = grey(rig.neutral_texture)

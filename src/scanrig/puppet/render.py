@@ -12,7 +12,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ..core import interpolate, rasterize, rotation_from_vector, sample_texture, to_uint8
+from ..core import as_unit_float, interpolate, rasterize, rotation_from_vector, sample_texture, to_uint8
 from ..rig import Rig, face_view
 from ..scans import uv_to_pixels
 
@@ -67,7 +67,7 @@ class RigRenderer:
         self.rig, self.masks = rig, bool(masks)
         full = rig.neutral_texture.shape[0]
         self.size = full if texture_size is None else min(int(texture_size), full)
-        self.t0 = self._reduce(np.asarray(rig.neutral_texture, np.float32))
+        self.t0 = self._reduce(as_unit_float(rig.neutral_texture))
         self._offsets: dict[int, np.ndarray] = {}
         self.uv_px = uv_to_pixels(rig.uv, self.size, self.size)
 
@@ -79,7 +79,7 @@ class RigRenderer:
     def _offset(self, k: int) -> np.ndarray:
         if k not in self._offsets:
             rig = self.rig
-            d = np.subtract(rig.textures[k], rig.neutral_texture, dtype=np.float32)
+            d = as_unit_float(rig.textures[k]) - as_unit_float(rig.neutral_texture)
             if self.masks and rig.masks is not None:
                 d *= rig.texture_mask(k)[..., None]
             self._offsets[k] = self._reduce(d)
