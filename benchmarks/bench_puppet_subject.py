@@ -41,7 +41,9 @@ Metrics, per rig expression over all frames (weights in [0, 1]):
   ``observable``), the worst expressions, processing frames/s (``PuppetResult.fps``: the per-frame
   work, excluding reading the video), and ``startup_s``: from calling ``run_puppet`` to the first
   frame's weights (loading the rig, the landmark calibration renders, opening the video, the first
-  frame's face detection and solve).  The worst subject is the one with the largest mean ``mae``.
+  frame's face detection and solve) on a first start, and ``startup_warm_s`` on a second start of the
+  same rig, whose landmark calibration ``run_puppet`` kept in ``RIG_DIR/.cache``.  The worst subject is
+  the one with the largest mean ``mae``.
 * ``lag``: the delay (frames) at which the MAE would be least, and that MAE: the smoothing's
   delay, a diagnostic only (every other figure compares frame i with frame i).
 
@@ -190,8 +192,8 @@ def best_lag(truth: np.ndarray, recovered: np.ndarray, lags=range(-3, 7)) -> dic
     return {"frames": int(lag), "mae": _r(maes[lag])}
 
 
-def run_mode(rig_dir: Path, video: Path, truth: np.ndarray, names, **options) -> dict:
-    """One ``run_puppet`` on ``video``: speed, start-up and :func:`weight_metrics`."""
+def _first_frame_s(rig_dir: Path, video: Path, **options):
+    """``run_puppet`` on ``video``: (its result, seconds to the first frame's weights, wall seconds)."""
     first = []
     t0 = time.perf_counter()
 
@@ -200,9 +202,22 @@ def run_mode(rig_dir: Path, video: Path, truth: np.ndarray, names, **options) ->
             first.append(time.perf_counter() - t0)
 
     res = run_puppet(rig_dir, video=video, on_frame=on_frame, **options)
-    wall = time.perf_counter() - t0
+    return res, (first[0] if first else None), time.perf_counter() - t0
+
+
+def run_mode(rig_dir: Path, video: Path, truth: np.ndarray, names, **options) -> dict:
+    """One ``run_puppet`` on ``video``: speed, start-up and :func:`weight_metrics`.
+
+    ``startup_s`` is a first start on this rig (its kept landmark calibration removed first);
+    ``startup_warm_s`` a second start (2 frames), with the calibration kept by the first.
+    """
+    for kept in (Path(rig_dir) / ".cache").glob("puppet-calibration-*.npz"):
+        kept.unlink()
+    res, startup, wall = _first_frame_s(rig_dir, video, **options)
+    _, warm, _ = _first_frame_s(rig_dir, video, max_frames=2, **options)
     n = min(res.frames, len(truth))
-    out = {"frames": res.frames, "processing_fps": _r(res.fps, 1), "startup_s": _r(first[0] if first else None, 2),
+    out = {"frames": res.frames, "processing_fps": _r(res.fps, 1), "startup_s": _r(startup, 2),
+           "startup_warm_s": _r(warm, 2),
            "wall_s": _r(wall, 2), "face_detections": res.detections, "frames_without_face": res.frames_without_face,
            "observable": list(res.observable)}
     if res.frames != len(truth):
@@ -264,6 +279,7 @@ def summarize(subjects: list[dict], modes) -> dict:
                                    for k in ("mae", "mae_zeros", "r", "false_firing", "gain")},
             "processing_fps": [min(s[mode]["processing_fps"] for s in ok), max(s[mode]["processing_fps"] for s in ok)],
             "startup_s": [min(s[mode]["startup_s"] for s in ok), max(s[mode]["startup_s"] for s in ok)],
+            "startup_warm_s": [min(s[mode]["startup_warm_s"] for s in ok), max(s[mode]["startup_warm_s"] for s in ok)],
         }
     return out
 
@@ -287,7 +303,7 @@ def markdown(doc: dict) -> str:
              f"rig maps {doc['settings']['resolution']}x{doc['settings']['resolution']}. "
              "MAE over every rig expression; zeros = the MAE of an all-zeros answer; lag in frames.", "",
              "| seed | subject | mode | MAE | zeros | r | false firing | gain | worst (MAE) | lag | frames/s "
-             "| start-up s |",
+             "| start-up s (first / again) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in doc["subjects"]:
         if "error" in s:
@@ -299,7 +315,7 @@ def markdown(doc: dict) -> str:
             lines.append(f"| {s['seed']} | {_traits(s['variation'])} | {mode} | {m['all']['mae']:.3f} | "
                          f"{m['all']['mae_zeros']:.3f} | {m['all']['r']} | {m['all']['false_firing']} | "
                          f"{m['all']['gain']} | {worst} | {m['lag']['frames']} | {m['processing_fps']} | "
-                         f"{m['startup_s']} |")
+                         f"{m['startup_s']} / {m['startup_warm_s']} |")
     for skip in doc.get("skipped", []):
         lines += ["", f"Skipped (no rig could be built): seed {skip['seed']}: {skip['error'][:160]}"]
     for mode, summary in doc["summary"].items():

@@ -140,3 +140,14 @@ def test_rerun_reuses_the_cache_and_recomputes_only_what_changed(built, tmp_path
     third = build(scans, out, jobs=2)
     recomputed = [n for n, q in third.metadata["quality"].items() if not q["cached"]]
     assert recomputed == ["smile"]
+
+
+def test_a_changed_scanrig_never_serves_the_old_ones_results(monkeypatch):
+    """The cache keys hash scanrig's own code: a checkout between two releases (same version)
+    recomputes what an older checkout stored."""
+    from scanrig.pipeline import cache
+
+    key = cache.make_key("expression", "scan digest", {"resolution": 512})
+    assert key == cache.make_key("expression", "scan digest", {"resolution": 512})
+    monkeypatch.setattr(cache, "code_digest", lambda: "another scanrig")
+    assert cache.make_key("expression", "scan digest", {"resolution": 512}) != key

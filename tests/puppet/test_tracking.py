@@ -35,6 +35,33 @@ def mesh_calibration(photo_rig):
     return calibrate_landmarks(photo_rig, tracker="mediapipe")
 
 
+def test_calibration_is_kept_and_reused_while_the_rig_is_the_same(photo_rig, tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from scanrig.puppet import render as render_module
+
+    first = calibrate_landmarks(photo_rig, tracker="mediapipe", cache_dir=tmp_path)
+    kept = list(tmp_path.glob("puppet-calibration-mediapipe478-*.npz"))
+    assert len(kept) == 1
+
+    def no_render(*args, **kwargs):
+        raise AssertionError("rendered: the kept calibration was not used")
+
+    monkeypatch.setattr(render_module.RigRenderer, "render", no_render)
+    again = calibrate_landmarks(photo_rig, tracker="mediapipe", cache_dir=tmp_path)
+    assert again.scheme is first.scheme
+    for name in ("neutral", "deltas", "detected", "prior", "spread"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(first, name))
+    moved = replace(photo_rig, shapes=photo_rig.shapes + np.float32(0.01))  # another rig: calibrated again
+    with pytest.raises(AssertionError, match="rendered"):
+        calibrate_landmarks(moved, tracker="mediapipe", cache_dir=tmp_path)
+    with pytest.raises(AssertionError, match="rendered"):  # other options
+        calibrate_landmarks(photo_rig, tracker="mediapipe", cache_dir=tmp_path, masks=False)
+    kept[0].write_bytes(b"damaged")  # an unreadable file is a miss, not an error
+    with pytest.raises(AssertionError, match="rendered"):
+        calibrate_landmarks(photo_rig, tracker="mediapipe", cache_dir=tmp_path)
+
+
 def _weights(rig: Rig, **named) -> np.ndarray:
     w = np.zeros(len(rig.names))
     for name, value in named.items():

@@ -2,7 +2,7 @@
 
 A result is stored under a key that hashes everything it depends on: the bytes
 of every input file involved (scan, material, texture, landmark and edits JSON),
-the build parameters and the scanrig version.  Editing one scan changes only
+the build parameters, the scanrig version and its code.  Editing one scan changes only
 the keys of the results that read it; editing the neutral changes them all.
 
 Entries are ``.npz`` files in ``RIG_DIR/.cache/``, written atomically; an
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._version import __version__
+from .._version import __version__, code_digest
 from ..core import atomic_path
 from ..scans import mtl_texture_names, obj_material_libraries
 
@@ -56,8 +56,8 @@ def digest_files(paths: list[Path]) -> str:
 
 
 def make_key(*parts) -> str:
-    """Key from JSON-able parts (digests, parameters) and the scanrig version."""
-    payload = json.dumps([__version__, *parts], sort_keys=True, default=str)
+    """Key from JSON-able parts (digests, parameters), the scanrig version and :func:`code_digest`."""
+    payload = json.dumps([__version__, code_digest(), *parts], sort_keys=True, default=str)
     return hashlib.sha256(payload.encode()).hexdigest()[:32]
 
 

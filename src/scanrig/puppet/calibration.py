@@ -28,13 +28,19 @@ uint8 RGB, pixel centres at integer coordinates.
 
 from __future__ import annotations
 
+import hashlib
+import importlib.metadata
+import json
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 
-from ..core import InputError, StageError, rasterize
+from .._version import __version__, code_digest
+from ..core import InputError, StageError, atomic_path, rasterize
 from ..rig import Rig
 from .render import RigRenderer, face_axes, inter_ocular_distance
 from .tracking import DLIB68, LandmarkScheme, make_tracker
@@ -97,7 +103,8 @@ def calibration_weights(k: int, *, random_samples: int | None = None, seed: int 
 
 def calibrate_landmarks(rig: Rig, *, tracker: str = "auto", masks: bool = True, face_width: float = 0.35,
                         size: tuple[int, int] = (640, 480), random_samples: int | None = None, seed: int = 0,
-                        progress: Callable[[int, int], None] | None = None) -> LandmarkCalibration:
+                        progress: Callable[[int, int], None] | None = None,
+                        cache_dir: str | Path | None = None) -> LandmarkCalibration:
     """Fit the rig's landmark model, as ``tracker`` sees it, to frontal renders with known weights.
 
     The neutral is rendered first, then every row of :func:`calibration_weights`.  Each
@@ -113,6 +120,11 @@ def calibrate_landmarks(rig: Rig, *, tracker: str = "auto", masks: bool = True, 
     ----------
     tracker : {"auto", "mediapipe", "dlib"}
         The landmark tracker the video will be tracked with (:func:`scanrig.puppet.make_tracker`).
+    cache_dir : path-like, optional
+        A folder (``RIG_DIR/.cache`` for ``scanrig puppet``) where the calibration is kept under
+        a key of everything it depends on (the rig's arrays, the tracker and its version, these
+        options, the scanrig version): a rig is calibrated once, not at every start (3.5 s of a
+        9-expression rig's 5.9 s start-up).  A folder that cannot be written is only not used.
 
     Raises
     ------
@@ -125,6 +137,16 @@ def calibrate_landmarks(rig: Rig, *, tracker: str = "auto", masks: bool = True, 
         raise ValueError("landmark calibration renders the rig: load it with textures")
     track = make_tracker(tracker)
     scheme = track.scheme
+    stored = None
+    if cache_dir is not None:
+        stored = Path(cache_dir) / f"{_CACHE_PREFIX}{scheme.name}-" \
+            f"{_calibration_key(rig, track, masks, face_width, size, random_samples, seed)}.npz"
+        cached = _read_calibration(stored, scheme)
+        if cached is not None:
+            track.close()
+            if progress is not None:
+                progress(1, 1)
+            return cached
     centre, right, up, fwd = face_axes(rig)
     base = np.stack([right, -up, -fwd])
     w_img, h_img = size
@@ -187,8 +209,71 @@ def calibrate_landmarks(rig: Rig, *, tracker: str = "auto", masks: bool = True, 
     spread = np.full(misfit.shape[1], np.inf)
     has = seen.any(axis=0)
     spread[has] = np.sqrt(np.where(seen, misfit, 0.0).sum(0)[has] / seen.sum(0)[has]) / iod_rig  # (N,)
-    return LandmarkCalibration(neutral=neutral, deltas=deltas, detected=detected, prior=prior, scheme=scheme,
-                               spread=spread)
+    result = LandmarkCalibration(neutral=neutral, deltas=deltas, detected=detected, prior=prior, scheme=scheme,
+                                 spread=spread)
+    if stored is not None:
+        _store_calibration(stored, result)
+    return result
+
+
+_CACHE_PREFIX = "puppet-calibration-"
+_CACHED_ARRAYS = ("neutral", "deltas", "detected", "prior", "spread")
+
+
+def _calibration_key(rig: Rig, track, masks: bool, face_width: float, size, random_samples, seed) -> str:
+    """A digest of everything :func:`calibrate_landmarks` depends on (the rig's arrays hashed as
+    they are in memory: 0.2 s for an 8-expression rig with 1024-pixel float textures)."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update(json.dumps([__version__, code_digest(), track.scheme.name, type(track).__name__, _tracker_version(track),
+                         bool(masks), float(face_width), list(size), random_samples, int(seed), list(rig.names)])
+             .encode())
+    arrays = [rig.neutral, rig.shapes, rig.faces, rig.uv, rig.neutral_texture, rig.textures]
+    if rig.landmark_vertices is not None:
+        arrays.append(rig.landmark_vertices)
+    if masks and rig.masks is not None:
+        arrays += [rig.masks.vertex, *[rig.texture_mask(k) for k in range(len(rig.names))]]
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(memoryview(a).cast("B"))
+    return h.hexdigest()
+
+
+def _tracker_version(track) -> str:
+    """The version of the library behind ``track`` (its model ships in that wheel)."""
+    module = "mediapipe" if track.scheme is not DLIB68 else "dlib"
+    try:
+        return importlib.metadata.version(module if module != "dlib" else "dlib-bin")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def _read_calibration(path: Path, scheme: LandmarkScheme) -> LandmarkCalibration | None:
+    """The calibration stored at ``path``, or None (missing, unreadable, or not of ``scheme``)."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in _CACHED_ARRAYS}
+            if str(data["scheme"]) != scheme.name:
+                return None
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+        return None
+    if arrays["neutral"].shape != (scheme.count, 3):
+        return None
+    return LandmarkCalibration(scheme=scheme, **arrays)
+
+
+def _store_calibration(path: Path, cal: LandmarkCalibration) -> None:
+    """Keep ``cal`` at ``path`` (atomically), dropping older calibrations of the same tracker there."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        for old in path.parent.glob(f"{_CACHE_PREFIX}{cal.scheme.name}-*.npz"):
+            if old != path:
+                old.unlink(missing_ok=True)
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez(f, scheme=np.array(cal.scheme.name), **{k: getattr(cal, k) for k in _CACHED_ARRAYS})
+    except OSError:
+        pass  # a read-only rig folder: calibrated again next time
 
 
 def _undrift(points: np.ndarray, neutral_points: np.ndarray, motion: np.ndarray, usable: np.ndarray,

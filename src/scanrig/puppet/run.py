@@ -160,7 +160,8 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
         Frame rate of weights files without times.
     calibrate : bool
         Video sources: solve against the rig's landmarks as the detector sees
-        them (:func:`scanrig.puppet.calibrate_landmarks`).
+        them (:func:`scanrig.puppet.calibrate_landmarks`; the calibration is kept
+        in ``RIG_DIR/.cache`` for the next start with the same rig and tracker).
     dense : bool
         Video sources: refine every frame by the optical flow between the
         rig's render and the frame (:mod:`scanrig.puppet.dense`); False:
@@ -228,7 +229,8 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
     with _open_source(rig, video=video, camera=camera, weights=weights, listen=listen, listen_host=listen_host,
                       mapping=map_table, fps=fps, masks=masks, calibrate=calibrate, dense=dense,
                       rest_baseline=rest_baseline, tracker=tracker, adapt_neutral=adapt_neutral,
-                      calibration_progress=calibration_progress, say=say) as source:
+                      calibration_progress=calibration_progress, say=say,
+                      calibration_cache=Path(rig_dir) / ".cache") as source:
         if record is not None:
             recorder = Recorder(names, record, arkit=record_names == "arkit")
             if recorder.not_recorded:
@@ -309,14 +311,14 @@ def _open_source(rig: Rig, *, video, camera, weights, listen, listen_host: str, 
                  fps: float | None, masks: bool, calibrate: bool, dense: bool, rest_baseline: bool, tracker: str,
                  adapt_neutral: bool,
                  calibration_progress: Callable[[int, int], None] | None,
-                 say: Callable[[str], None]) -> FrameSource:
+                 say: Callable[[str], None], calibration_cache: Path | None = None) -> FrameSource:
     """The one source of :func:`run_puppet`'s arguments, opened (a live source says where it
     listens; weights sources tell ``say`` their name mapping)."""
 
     if video is not None or camera is not None:
         return VideoSource(rig, video=video, camera=camera, masks=masks, calibrate=calibrate, dense=dense,
                            rest_baseline=rest_baseline, tracker=tracker, adapt_neutral=adapt_neutral,
-                           progress=calibration_progress)
+                           progress=calibration_progress, calibration_cache=calibration_cache)
     if weights is not None:
         source = WeightFileSource(weights, list(rig.names), mapping=mapping, fps=fps)
         say(source.name_map.summary())

@@ -22,6 +22,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -469,19 +470,21 @@ class VideoPuppeteer:
     tracker is then dlib.  A frame without a face repeats the previous weights (or zeros before
     any).  With ``rest_baseline`` (the default) the weights given out have each expression's rest
     level removed (:class:`RestBaseline`); :attr:`solver` keeps the weights as solved.
+    ``calibration_cache``: a folder where the landmark calibration is kept for the next start
+    (:func:`scanrig.puppet.calibrate_landmarks`).
     """
 
     def __init__(self, rig: Rig, *, masks: bool = True, smoothing: float = 0.05, min_cutoff: float = 2.0,
                  beta: float = 1.0, refine_scale: int = 2, calibrate: bool = True, dense: bool = True,
                  rest_baseline: bool = True, tracker: str = "auto", adapt_neutral: bool = True,
-                 progress: Callable[[int, int], None] | None = None):
+                 progress: Callable[[int, int], None] | None = None, calibration_cache: str | Path | None = None):
         if not calibrate:
             tracker = "dlib"
         self.tracker = make_tracker(tracker)
         if hasattr(self.tracker, "refine_scale"):
             self.tracker.refine_scale = max(1, int(refine_scale))
-        self.calibration = calibrate_landmarks(rig, tracker=tracker, masks=masks, progress=progress) \
-            if calibrate else None
+        self.calibration = calibrate_landmarks(rig, tracker=tracker, masks=masks, progress=progress,
+                                               cache_dir=calibration_cache) if calibrate else None
         self.solver = PoseExpressionSolver(rig, masks=masks, smoothing=smoothing, calibration=self.calibration,
                                            iterations=VIDEO_ITERATIONS)
         self.scheme = self.solver.scheme

@@ -151,7 +151,7 @@ class VideoSource(FrameSource):
     def __init__(self, rig: Rig, *, video: str | Path | None = None, camera: int | None = None,
                  masks: bool = True, calibrate: bool = True, dense: bool = True, rest_baseline: bool = True,
                  tracker: str = "auto", adapt_neutral: bool = True,
-                 progress: Callable[[int, int], None] | None = None):
+                 progress: Callable[[int, int], None] | None = None, calibration_cache: str | Path | None = None):
 
         if (video is None) == (camera is None):
             raise ValueError("give exactly one of video and camera")
@@ -170,7 +170,8 @@ class VideoSource(FrameSource):
         try:
             self.puppeteer = VideoPuppeteer(rig, masks=masks, calibrate=calibrate, dense=dense,
                                             rest_baseline=rest_baseline, tracker=tracker,
-                                            adapt_neutral=adapt_neutral, progress=progress)
+                                            adapt_neutral=adapt_neutral, progress=progress,
+                                            calibration_cache=calibration_cache)
         except BaseException:
             self.capture.release()
             raise
