@@ -41,3 +41,15 @@ def test_atomic_writes_get_the_umask_mode_not_mkstemps_0600(tmp_path):
     out.chmod(0o640)  # replacing a file keeps the mode its owner gave it
     write_text(out, "{ }")
     assert out.stat().st_mode & 0o777 == 0o640
+
+
+def test_errors_survive_being_sent_between_processes():
+    """scanrig batch sends errors from Dask workers: they must unpickle as what was raised."""
+    import pickle
+
+    from scanrig.core import InputError, StageError
+
+    for err in (InputError("scans/jawOpen.obj", "truncated"), StageError(None, "no face found")):
+        back = pickle.loads(pickle.dumps(err))
+        assert type(back) is type(err) and str(back) == str(err)
+        assert back.path == err.path and back.problem == err.problem

@@ -29,6 +29,11 @@ class InputError(ScanrigError):
         self.problem = problem
         super().__init__(f"{self.path}: {problem}" if self.path is not None else problem)
 
+    def __reduce__(self):
+        # sent between processes (scanrig batch's Dask workers): rebuilt from its own arguments,
+        # not from Exception.args (the message), which __init__ does not take
+        return type(self), (self.path, self.problem)
+
 
 class StageError(InputError):
     """A pipeline stage could not produce a trustworthy result for one input

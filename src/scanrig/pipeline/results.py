@@ -81,7 +81,7 @@ class ExpressionFailure:
         return {"stage": self.stage, "error": self.error, "internal": self.internal}
 
     def __getstate__(self) -> dict:
-        # sent between processes (scanrig batch) without ``exception``: scanrig's errors do not unpickle
+        # sent between processes (scanrig batch) without ``exception``: a library's own errors may not unpickle
         return {**self.__dict__, "exception": None}
 
 
