@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .core import InputError, as_unit_float, canonical_name, read_image, read_obj
+from .core import InputError, as_unit_float, canonical_name, read_image_uint8, read_obj
 from .masks import load_masks
 
 
@@ -50,10 +50,11 @@ class Rig:
         Triangles, shared by every shape.
     uv : (V, 2) float32
         Artist UVs, shared by every shape.
-    neutral_texture : (S, S, 3) float32 in [0, 1], or uint8
-        Neutral texture (sRGB values); 8-bit as the build keeps it (what its
-        PNG holds, a quarter of the memory), float32 as :meth:`load` reads it.
-        Every method reads either (:func:`scanrig.core.as_unit_float`).
+    neutral_texture : (S, S, 3) uint8, or float32 in [0, 1]
+        Neutral texture (sRGB values); 8-bit as the build and :meth:`load`
+        keep it (what its PNG holds: a quarter of the memory of floats, 0.2 GB
+        instead of 0.8 for 62 expressions at 1024x1024), float32 as a caller may
+        give it.  Every method reads either (:func:`scanrig.core.as_unit_float`).
     textures : (K, S, S, 3), same dtype as ``neutral_texture``
         Each expression's texture in the same UV layout.
     unit : str
@@ -151,17 +152,17 @@ class Rig:
             tex_dir = rig_dir / "textures"
             t0_path = next((p for p in (tex_dir / "neutral.png", tex_dir / f"{neutral_name}.png") if p.is_file()),
                            tex_dir / "neutral.png")
-            t0 = read_image(t0_path)
-            texs = np.empty((len(names), *t0.shape), np.float32)
+            t0 = read_image_uint8(t0_path)
+            texs = np.empty((len(names), *t0.shape), np.uint8)
             for k, n in enumerate(names):
-                img = read_image(tex_dir / f"{n}.png")
+                img = read_image_uint8(tex_dir / f"{n}.png")
                 if img.shape != t0.shape:
                     raise InputError(tex_dir / f"{n}.png", f"is {img.shape[1]}x{img.shape[0]}, the neutral "
                                      f"texture {t0.shape[1]}x{t0.shape[0]}: textures must share one size")
                 texs[k] = img
         else:
-            t0 = np.zeros((0, 0, 3), np.float32)
-            texs = np.zeros((len(names), 0, 0, 3), np.float32)
+            t0 = np.zeros((0, 0, 3), np.uint8)
+            texs = np.zeros((len(names), 0, 0, 3), np.uint8)
         lmv = meta.get("landmark_vertices")
         landmark_vertices = None
         if lmv is not None:

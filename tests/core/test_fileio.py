@@ -53,3 +53,20 @@ def test_errors_survive_being_sent_between_processes():
         back = pickle.loads(pickle.dumps(err))
         assert type(back) is type(err) and str(back) == str(err)
         assert back.path == err.path and back.problem == err.problem
+
+
+def test_read_image_uint8_keeps_8_bits_and_rounds_16(tmp_path):
+    import cv2
+
+    from scanrig.core import read_image, read_image_uint8
+
+    rgb = np.random.default_rng(1).integers(0, 256, (5, 7, 3), dtype=np.uint8)
+    cv2.imwrite(str(tmp_path / "a.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    np.testing.assert_array_equal(read_image_uint8(tmp_path / "a.png"), rgb)
+    np.testing.assert_array_equal(read_image(tmp_path / "a.png"), rgb / np.float32(255))
+    deep = np.minimum(rgb.astype(np.uint32) * 257 + 100, 65535).astype(np.uint16)  # a little above each level
+    cv2.imwrite(str(tmp_path / "b.png"), cv2.cvtColor(deep, cv2.COLOR_RGB2BGR))
+    np.testing.assert_array_equal(read_image_uint8(tmp_path / "b.png"), rgb)
+    grey = rgb[..., 0]
+    cv2.imwrite(str(tmp_path / "g.png"), grey)
+    np.testing.assert_array_equal(read_image_uint8(tmp_path / "g.png"), np.repeat(grey[..., None], 3, 2))

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from _synthrig import make_photo_rig
-from scanrig.core import InputError
+from scanrig.core import InputError, as_unit_float, to_uint8
 from scanrig.landmarks import mediapipe_available
 from scanrig.puppet import (
     DLIB68,
@@ -190,7 +190,8 @@ def test_a_combination_expression_does_not_steal_its_parts_weight(photo_rig, pen
     rig = photo_rig
     k_brow, k_jaw = rig.names.index("browInnerUp"), rig.names.index("jawOpen")
     both = rig.shapes[k_brow] + rig.shapes[k_jaw] - rig.neutral
-    tex = rig.textures[k_brow] + rig.textures[k_jaw] - rig.neutral_texture
+    tex = to_uint8(as_unit_float(rig.textures[k_brow]) + as_unit_float(rig.textures[k_jaw])
+                   - as_unit_float(rig.neutral_texture))
     with_surprise = dataclasses.replace(rig, names=[*rig.names, "surprise"], masks=None,
                                         shapes=np.concatenate([rig.shapes, both[None]]),
                                         textures=np.concatenate([rig.textures, tex[None]]))

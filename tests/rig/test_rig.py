@@ -77,13 +77,15 @@ def test_weights_by_name_any_spelling_and_clamped(rig):
 
 def test_texture_blends_with_masks_in_uv(rig):
     w = {"leaky": 0.8, "mouthSmile": 0.3}
-    t0 = rig.neutral_texture
+    assert rig.textures.dtype == np.uint8 and rig.neutral_texture.dtype == np.uint8  # as their PNGs hold them
+    t0 = rig.neutral_texture / np.float32(255)
     expected = t0.copy()
     expected_off = t0.copy()
     for name, x in w.items():
         k = rig.names.index(name)
-        expected += x * rig.texture_mask(k)[..., None] * (rig.textures[k] - t0)
-        expected_off += x * (rig.textures[k] - t0)
+        tk = rig.textures[k] / np.float32(255)
+        expected += x * rig.texture_mask(k)[..., None] * (tk - t0)
+        expected_off += x * (tk - t0)
     np.testing.assert_allclose(rig.texture(w), np.clip(expected, 0, 1), atol=1e-5)
     np.testing.assert_allclose(rig.texture(w, masks=False), np.clip(expected_off, 0, 1), atol=1e-5)
     assert np.abs(rig.texture(w) - rig.texture(w, masks=False)).max() > 0.02

@@ -62,7 +62,7 @@ def _region(page, rig: Rig, vertex_sel: np.ndarray, shape, *, k: int | None = No
 def _texture_change_at_vertices(rig: Rig, k: int, masked: bool) -> np.ndarray:
     from scanrig.masks import sample_image
 
-    d = np.abs(rig.textures[k] - rig.neutral_texture).max(axis=2)
+    d = np.abs(rig.textures[k] / np.float32(255) - rig.neutral_texture / np.float32(255)).max(axis=2)
     if masked:
         d = d * rig.texture_mask(k)
     return sample_image(d, rig.uv)

@@ -126,6 +126,24 @@ def read_image(path: str | Path) -> np.ndarray:
     scanrig.errors.InputError
         If the file is missing or cannot be decoded.
     """
+    image = _read_rgb(path)
+    scale = 65535.0 if image.dtype == np.uint16 else 255.0
+    return image.astype(np.float32) / scale
+
+
+def read_image_uint8(path: str | Path) -> np.ndarray:
+    """Read an image file as RGB uint8, shape (H, W, 3) (16-bit images rounded to 8 bits);
+    raises as :func:`read_image`."""
+    image = _read_rgb(path)
+    if image.dtype == np.uint16:
+        return ((image.astype(np.uint32) * 255 + 32767) // 65535).astype(np.uint8)
+    if image.dtype != np.uint8:
+        raise InputError(path, f"is a {image.dtype} image: an 8- or 16-bit one is needed here")
+    return image
+
+
+def _read_rgb(path: str | Path) -> np.ndarray:
+    """(H, W, 3) RGB of an image file as decoded (uint8 or uint16); alpha dropped, grey repeated."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "image file not found")
@@ -133,12 +151,11 @@ def read_image(path: str | Path) -> np.ndarray:
     image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if image is None:
         raise InputError(path, "not a readable image (corrupt or unsupported format)")
-    scale = 65535.0 if image.dtype == np.uint16 else 255.0
     if image.ndim == 2:
         image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
     elif image.shape[2] == 4:
         image = image[:, :, :3]
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB).astype(np.float32) / scale
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
 def jsonable(x):

@@ -222,7 +222,8 @@ _CACHED_ARRAYS = ("neutral", "deltas", "detected", "prior", "spread")
 
 def _calibration_key(rig: Rig, track, masks: bool, face_width: float, size, random_samples, seed) -> str:
     """A digest of everything :func:`calibrate_landmarks` depends on (the rig's arrays hashed as
-    they are in memory: 0.2 s for an 8-expression rig with 1024-pixel float textures)."""
+    they are in memory: 0.25 s for an 8-expression rig at 1024 pixels, most of it making the mask
+    images, which the dense refinement makes anyway and keeps)."""
     h = hashlib.blake2b(digest_size=16)
     h.update(json.dumps([__version__, code_digest(), track.scheme.name, type(track).__name__, _tracker_version(track),
                          bool(masks), float(face_width), list(size), random_samples, int(seed), list(rig.names)])

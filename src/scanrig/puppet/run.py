@@ -342,7 +342,7 @@ def recording_glb(rig_dir: Path, rig: Rig, *, masks: bool = True) -> bytes:
 
     if rig.masks is None or not masks:
         return (Path(rig_dir) / "rig.glb").read_bytes()
-    return glb_bytes(rig.baked(masks=True))
+    return glb_bytes(rig, masked=True)  # each texture baked as it is written, not all K at once
 
 
 # -------------------------------------------------------------------------------------------------
