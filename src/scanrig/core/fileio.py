@@ -126,9 +126,7 @@ def read_image(path: str | Path) -> np.ndarray:
     scanrig.errors.InputError
         If the file is missing or cannot be decoded.
     """
-    image = _read_rgb(path)
-    scale = 65535.0 if image.dtype == np.uint16 else 255.0
-    return image.astype(np.float32) / scale
+    return as_unit_float(_read_rgb(path))
 
 
 def read_image_uint8(path: str | Path) -> np.ndarray:

@@ -122,9 +122,7 @@ def _shown(image: np.ndarray, width: int, *, nearest: bool = False) -> np.ndarra
 
 
 def _img(image: np.ndarray, *, width: int = _WIDTH, title: str = "") -> str:
-    image = np.asarray(image)
-    if image.dtype != np.uint8:
-        image = to_uint8(image)
+    image = to_uint8(image)
     if image.ndim == 2:
         image = np.repeat(image[..., None], 3, 2)
     image = _shown(image, width)

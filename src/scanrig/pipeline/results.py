@@ -129,8 +129,7 @@ def expression_to_cache(cache: Cache, name: str, key: str, r: ExpressionResult) 
 
 
 def expression_from_cache(name: str, d: dict) -> ExpressionResult:
-    texture = d["texture"]
     return ExpressionResult(name=name, vertices_mm=d["vertices_mm"], filled=d["filled"],
-                            texture=texture if texture.dtype == np.uint8 else to_uint8(texture),
+                            texture=to_uint8(d["texture"]),  # entries of older builds hold floats
                             warped=None, frontal=d["frontal"], displacement=d["displacement"].astype(np.float16),
                             quality=d["meta"]["quality"], timings=d["meta"]["timings"], cached=True)

@@ -242,9 +242,9 @@ def _calibration_key(rig: Rig, track, masks: bool, face_width: float, size, rand
 
 def _tracker_version(track) -> str:
     """The version of the library behind ``track`` (its model ships in that wheel)."""
-    module = "mediapipe" if track.scheme is not DLIB68 else "dlib"
+    package = "dlib-bin" if track.scheme is DLIB68 else "mediapipe"
     try:
-        return importlib.metadata.version(module if module != "dlib" else "dlib-bin")
+        return importlib.metadata.version(package)
     except importlib.metadata.PackageNotFoundError:
         return "unknown"
 
