@@ -206,6 +206,14 @@ class Cylinder:
         return json.dumps(self.to_dict())
 
 
+#: The map reaches this many outer eye-corner distances below the neutral's chin (an open jaw's
+#: chin drops 0.45-0.47 of it), and so much of the neck at most.
+CHIN_ROOM = 0.6
+#: The chin's height below the mouth's lowest landmark when no chin landmark is known, in outer
+#: eye-corner distances (0.31-0.38 on the tuning subjects).
+CHIN_BELOW_MOUTH = 0.35
+
+
 def fit_cylinder(vertices_mm: np.ndarray, landmarks_mm: np.ndarray, valid: np.ndarray | None, *,
                  resolution: int = 1024, path: str | Path | None = None, margin: float = 0.03,
                  max_half_angle_deg: float = 120.0, depth_factor: float = 0.9) -> Cylinder:
@@ -221,10 +229,16 @@ def fit_cylinder(vertices_mm: np.ndarray, landmarks_mm: np.ndarray, valid: np.nd
       distance) behind the eyes -- about the head's centre, so rays from the
       axis meet the face nearly perpendicularly.
     * Ranges: the neutral's extent (0.1-99.9 percentiles) with a ``margin``
-      fraction on each side; heights capped to [chin - 0.5 s, eyes + 1.3 s]
-      (``s`` the outer eye-corner distance, ~90 mm: a little neck, up to the
-      crown) and angles to ``+-max_half_angle_deg``; the angle range is
-      symmetric, so the face's centre line is the map's middle column.
+      fraction on each side, heights capped at ``eyes + 1.3 s`` (``s`` the
+      outer eye-corner distance, ~90 mm: up to the crown) and angles at
+      ``+-max_half_angle_deg``; the angle range is symmetric, so the face's
+      centre line is the map's middle column.  The heights always reach
+      :data:`CHIN_ROOM` ``* s`` below the chin, whatever the neutral's own
+      extent: a scan seen from the front ends at the chin, and an open jaw's
+      chin drops below it (0.45-0.47 s in the ICT-FaceKit jawOpen of the
+      tuning subjects), which a map cut at the neutral's chin cannot hold.
+      Without a chin landmark the chin is taken :data:`CHIN_BELOW_MOUTH`
+      ``* s`` below the mouth's lowest landmark.
 
     Raises
     ------
@@ -254,15 +268,17 @@ def fit_cylinder(vertices_mm: np.ndarray, landmarks_mm: np.ndarray, valid: np.nd
     h = q[:, 1]
     near = radius > 0.25 * half_width
     lm_h = (lm - origin) @ rot[:, 1]
-    low = [i for i in CHIN if ok[i]] or [i for i in MOUTH_AND_CHIN if ok[i]]
-    h_chin = float(lm_h[low].min()) if low else -1.2 * s
-    h_cap = (h_chin - 0.5 * s, 1.3 * s)
+    chin = [i for i in CHIN if ok[i]]
+    mouth = [i for i in MOUTH_AND_CHIN if ok[i]]
+    h_chin = (float(lm_h[chin].min()) if chin else
+              float(lm_h[mouth].min()) - CHIN_BELOW_MOUTH * s if mouth else -1.2 * s)
+    h_top = 1.3 * s
     hv = h[near]
     if len(hv) < 3:
         raise StageError(path, "cannot fit the unwrap cylinder: the scan has no surface around the face's axis")
     lo, hi = np.percentile(hv, [0.1, 99.9])
     pad = margin * (hi - lo)
-    h0, h1 = max(lo - pad, h_cap[0]), min(hi + pad, h_cap[1])
+    h0, h1 = h_chin - CHIN_ROOM * s, min(hi + pad, h_top)
     if not h1 > h0:
         raise StageError(path, "cannot fit the unwrap cylinder: the scan does not span the face's height")
     band = near & (h >= h0) & (h <= h1)

@@ -110,6 +110,28 @@ def test_fit_cylinder_axis_on_tilted_face(tilted_face):
     assert cyl.height_range[0] < h[8] - 10 and cyl.height_range[1] > h[17:27].max() + 50
 
 
+def test_the_map_has_room_below_the_chin_for_an_open_jaw(tilted_face):
+    """A scan seen from the front ends at the chin; the map reaches CHIN_ROOM * s below it anyway."""
+    v, f, lm, grid, m = tilted_face
+    up = m[:3, 1]
+    below_chin = (v - lm[8]) @ up < 0
+    cropped = v[~below_chin]  # the neutral as a frontal sensor sees it: nothing under the chin
+    s = float(np.linalg.norm(lm[36] - lm[45]))
+    cyl = U.fit_cylinder(cropped, lm, OK, resolution=512)
+    h = (lm - cyl.origin) @ cyl.axis
+    assert cyl.height_range[0] == pytest.approx(h[8] - U.CHIN_ROOM * s, abs=1e-6)
+    # an open jaw's chin, 0.47 s lower, falls inside the map, a row or more above its bottom
+    xy, _ = cyl.to_map(lm[8:9] - 0.47 * s * cyl.axis)
+    assert xy[0, 1] < 512 - 1.5
+    # without chin landmarks, the chin is estimated below the mouth
+    ok = OK.copy()
+    ok[[7, 8, 9]] = False
+    no_chin = U.fit_cylinder(cropped, lm, ok, resolution=512)
+    h = (lm - no_chin.origin) @ no_chin.axis
+    lowest_mouth = h[48:68].min()
+    assert no_chin.height_range[0] == pytest.approx(lowest_mouth - (U.CHIN_BELOW_MOUTH + U.CHIN_ROOM) * s, abs=1e-6)
+
+
 def test_fit_cylinder_needs_landmarks(tilted_face):
     v, f, lm, grid, m = tilted_face
     ok = OK.copy()
