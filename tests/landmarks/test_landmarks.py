@@ -143,6 +143,32 @@ def test_landmarks_consistent_across_frames_and_units(pose, base, base_landmarks
     assert L.unit_name(L.estimate_mm_per_unit(lm)) == {1.0: "mm", 1000.0: "m", 10.0: "cm", 25.4: "in"}[UNITS[pose]]
 
 
+def test_an_aligned_scan_is_detected_in_its_reference_view(base, base_landmarks, folder):
+    """detect_in_reference_view renders the scan where the reference's landmarks were found."""
+    rotation, translation, scale = POSES["arbitrary_inches"]
+    scan = posed(base, rotation, translation, scale, folder / "aligned.obj")
+    to_base = np.eye(4)  # the inverse of p' = scale R p + t: the alignment of scan onto base
+    to_base[:3, :3] = rotation.T / scale
+    to_base[:3, 3] = -rotation.T @ np.asarray(translation) / scale
+    ref = base_landmarks
+    lm = L.detect_in_reference_view(scan, to_base, ref.view.rotation, ref.points[ref.valid])
+    assert lm is not None and lm.source == "dlib, neutral's view" and lm.path == scan.path
+    assert lm.valid.sum() >= 66
+    # the render the reference's were found in (framed alike): the same points within about a render
+    # pixel (0.5 mm here; the searched detection of the same scan: median 1, max 4 mm)
+    np.testing.assert_allclose(lm.view.rotation, ref.view.rotation)
+    back = ((lm.points - np.asarray(translation)) / scale) @ rotation  # the scan's frame -> base's, mm
+    err = np.linalg.norm(back - ref.points, axis=1)[lm.valid & ref.valid]
+    assert np.median(err) < 0.6 and err.max() < 2.0, err
+    # the points are the scan's own: on its surface, in its unit
+    mesh = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
+    _, dist, _ = trimesh.proximity.closest_point(mesh, lm.points[lm.valid])
+    assert dist.max() < 1e-6
+    # a view of the back of the face finds nothing, and the caller keeps its own detection
+    behind = np.diag([-1.0, 1.0, -1.0]) @ ref.view.rotation
+    assert L.detect_in_reference_view(scan, to_base, behind, ref.points[ref.valid]) is None
+
+
 def test_winding_and_vertex_colours_do_not_matter(base, base_landmarks, folder):
     # an RGB-D-like scan: vertex colours, clockwise triangles, camera frame
     coloured = face_scan(folder / "rgbd.ply", vertex_colors=True)

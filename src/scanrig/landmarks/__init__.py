@@ -26,6 +26,7 @@ from .detect import (
     OUTER_EYE_DISTANCE_MM,
     UNIT_SNAP_FACTOR,
     Landmarks,
+    detect_in_reference_view,
     detect_landmarks,
     estimate_mm_per_unit,
     landmarks_to_json,
@@ -62,7 +63,7 @@ from .outliers import MAX_NEIGHBOUR_DEVIATION_MM, MAX_RIGID_DISPLACEMENT_MM, lan
 from .search import MIN_VALID, NOSE_POINTS, REFINE_ANGLE_DEG, detect_in_view
 
 __all__ = [
-    "MAX_NEIGHBOUR_DEVIATION_MM", "MAX_RIGID_DISPLACEMENT_MM", "landmark_outliers",
+    "MAX_NEIGHBOUR_DEVIATION_MM", "MAX_RIGID_DISPLACEMENT_MM", "landmark_outliers", "detect_in_reference_view",
     "CLOSED_GAP_PX", "HOLE_BRIDGE_FRACTION", "Lids", "MAX_HOLE_FRACTION", "MIN_SEPARATION", "MIN_THRESHOLD",
     "paired_lids", "refine_lids",
     "COMMON_UNITS", "DlibDetector", "MESH_TO_IBUG68", "MeshDetector", "face_mesh_module", "face_mesh_points",

@@ -49,6 +49,7 @@ from .search import REFINE_ANGLE_DEG, _face_frame, _search, detect_in_view
 
 __all__ = [
     "COMMON_UNITS", "INNER_EYE_DISTANCE_MM", "OUTER_EYE_DISTANCE_MM", "UNIT_SNAP_FACTOR", "Landmarks",
+    "detect_in_reference_view",
     "detect_landmarks", "landmarks_to_json", "load_manual_landmarks", "manual_landmarks_path", "estimate_mm_per_unit",
     "unit_name",
 ]
@@ -283,6 +284,61 @@ def detect_landmarks(scan: Scan, *, detector: LandmarkDetector | None = None, si
     # in the scan): later stages can still use their image position.
     return Landmarks(points=points, valid=valid, image_points=np.asarray(xy, np.float64), source=name, view=view,
                      path=scan.path)
+
+
+def detect_in_reference_view(scan: Scan, to_reference: np.ndarray, view_rotation: np.ndarray,
+                             frame_points: np.ndarray, *, detector: LandmarkDetector | None = None,
+                             size: int = 512) -> Landmarks | None:
+    """Landmarks of an aligned expression, detected in the view its neutral's were.
+
+    :func:`detect_landmarks` searches for a view of each scan on its own.  On a
+    face turned away from the sensor, or a wide-open jaw, the search can settle
+    on an oblique view (one population subject's jawOpen: 40 degrees off, its
+    points 38 map pixels from the truth against 11 for its neutral's), and a
+    detector places the jaw line, lids and lips differently in different views.
+    Once the expression is rigidly aligned, the neutral's own final view is
+    known for it too: rendered there, with the same framing, the same detector
+    sees it as it saw the neutral, so what differs between the two detections
+    is what the face did.
+
+    Parameters
+    ----------
+    scan : Scan
+        The expression, in its own frame and unit.
+    to_reference : (4, 4) float
+        Its scan coordinates to the reference (neutral's) frame, unit included (a similarity).
+    view_rotation : (3, 3) float
+        The neutral's final view (:attr:`FrontalView.rotation`), reference frame.
+    frame_points : (M, 3) float
+        The neutral's valid landmarks, reference frame: what that view was framed on.
+    detector : LandmarkDetector, optional
+        Default :class:`DlibDetector`.
+    size : int
+        Render size, px (the neutral's).
+
+    Returns
+    -------
+    Landmarks or None
+        In the expression's own frame and unit, ``view`` the render (reference
+        frame); None when no face is accepted in that view
+        (:func:`detect_in_view`), and the caller keeps the searched detection.
+    """
+    m = np.asarray(to_reference, dtype=np.float64)
+    moved = Scan(name=scan.name, path=scan.path, vertices=scan.vertices @ m[:3, :3].T + m[:3, 3], faces=scan.faces,
+                 uv=scan.uv, texture=scan.texture, vertex_colors=scan.vertex_colors)
+    detector = DlibDetector() if detector is None else detector
+    view = render_frontal(moved, size=size, view_rotation=view_rotation, frame_points=frame_points)
+    # framed as the neutral's face was, the face is large: the detector's cheap variant suffices
+    found = detect_in_view(moved, view, getattr(detector, "detect_fast", detector.detect),
+                           min_nose_depth=MESH_MIN_NOSE_DEPTH if isinstance(detector, MeshDetector) else None)
+    if found is None or isinstance(found, str):
+        return None
+    xy, points, valid, _ = found
+    inverse = np.linalg.inv(m)
+    own = np.where(valid[:, None], np.nan_to_num(points) @ inverse[:3, :3].T + inverse[:3, 3], np.nan)
+    name = str(getattr(detector, "name", type(detector).__name__))
+    return Landmarks(points=own, valid=valid.copy(), image_points=np.asarray(xy, np.float64),
+                     source=f"{name}, neutral's view", view=view, path=scan.path)
 
 
 def _use_manual(scan: Scan, manual: Path, size: int) -> Landmarks:
