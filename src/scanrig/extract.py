@@ -571,7 +571,7 @@ def fill_invalid(image: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
 
 def distrust_rims(valid: np.ndarray, *, min_area_px: float = 20000.0, rim_px: float = 16.0,
-                  min_island_px: float = 4000.0) -> np.ndarray:
+                  min_island_px: float = 4000.0, spare: np.ndarray | None = None) -> np.ndarray:
     """``valid`` without a band around its large holes.
 
     Near the border of a large region the expression never showed the
@@ -591,6 +591,11 @@ def distrust_rims(valid: np.ndarray, *, min_area_px: float = 20000.0, rim_px: fl
     Parameters
     ----------
     valid : (H, W) bool
+    spare : (H, W) bool, optional
+        Pixels kept wherever they are valid: where the correspondence is not
+        the flow's (a closing eye follows the landmarks' pre-warp,
+        :attr:`scanrig.correspond.Correspondence.follows_prewarp`), so the
+        flow's distrust near a hole does not apply.
 
     Returns
     -------
@@ -608,7 +613,8 @@ def distrust_rims(valid: np.ndarray, *, min_area_px: float = 20000.0, rim_px: fl
     _, labels, stats, _ = cv2.connectedComponentsWithStats(kept.astype(np.uint8), connectivity=8)
     small = stats[:, cv2.CC_STAT_AREA] < min_island_px * scale * scale
     small[0] = False  # label 0: the distrusted pixels themselves
-    return kept & ~small[labels]
+    kept &= ~small[labels]
+    return kept if spare is None else kept | (valid & np.asarray(spare, dtype=bool))
 
 
 def fill_from_neutral(color: np.ndarray, valid: np.ndarray, neutral_color: np.ndarray,

@@ -598,9 +598,34 @@ def test_eye_closure_weight_covers_a_closing_eye_and_its_lid_only():
     usable[44] = usable[46] = False
     w2 = eye_closure_weight(src, tgt, usable, shape=(512, 512))
     assert w2 is not None and float(w2[int(tgt[44, 1]) + 2, int(tgt[44, 0])]) == 1.0
-    # an eye without its corners is left alone
+    # corners the pre-warp left out (outliers of the expression's detection) are the neutral's...
     usable[[42, 45]] = False
-    assert eye_closure_weight(src, tgt, usable, shape=(512, 512)) is None
+    w3 = eye_closure_weight(src, tgt, usable, shape=(512, 512))
+    assert w3 is not None and float(w3[int(round(left[1])), int(round(left[0]))]) == 1.0
+    # ...but an eye whose corners the neutral lacks too is left alone
+    unknown = tgt.copy()
+    unknown[[42, 45]] = np.nan
+    assert eye_closure_weight(src, unknown, usable, shape=(512, 512)) is None
+
+
+def test_closed_lids_meet_without_crossing_so_the_prewarp_keeps_them():
+    from scanrig.correspond import CLOSED_LID_GAP_PX, uncross_lids
+
+    tgt = _face_landmarks()
+    src = tgt.copy()
+    src[[43, 44]] = src[[47, 46]] + [0.0, 0.8]  # a closed left eye, detected a little below its lower lid
+    usable = np.ones(68, bool)
+    out = uncross_lids(src, usable, width=512)
+    gap = CLOSED_LID_GAP_PX * 512 / 1024
+    np.testing.assert_allclose(out[[43, 44], 1], src[[47, 46], 1] - gap)
+    np.testing.assert_array_equal(np.delete(out, [43, 44], axis=0), np.delete(src, [43, 44], axis=0))
+    np.testing.assert_array_equal(uncross_lids(tgt, usable, width=512), tgt)  # open eyes: unchanged
+    # crossed, the pre-warp folds there and drops the lid points; uncrossed, it keeps them
+    _, crossed = cs.prewarp(src, tgt, shape=(512, 512))
+    _, kept = cs.prewarp(out, tgt, shape=(512, 512))
+    assert {43, 44} & set(crossed["dropped"].tolist())
+    assert not {43, 44} & set(kept["dropped"].tolist())
+    assert not np.shares_memory(src, out)  # a copy: the caller's landmarks stay as detected
 
 
 def test_parse_edits_checks_a_document_as_the_file_would_be_checked(tmp_path):

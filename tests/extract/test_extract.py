@@ -504,6 +504,13 @@ def test_distrust_rims_drops_a_band_around_large_holes_only():
     valid[400:600, 20:190] = True  # 200 x 170 px: skin seen on its own
     out = distrust_rims(valid)
     assert not out[100:140, 50:100].any() and out[450:550, 60:150].all()
+    # pixels whose correspondence is the pre-warp's (a closing eye) are kept wherever they are valid
+    spare = np.zeros_like(valid)
+    spare[100:140, 50:100] = spare[:, 205:210] = True
+    spared = distrust_rims(valid, spare=spare)
+    assert spared[100:140, 50:100].all() and spared[:, 205:210].all()
+    np.testing.assert_array_equal(spared & ~spare, out & ~spare)  # nothing else changes
+    assert not (spared & ~valid).any()
 
 
 def test_fill_from_neutral_continues_the_colour_offset_smoothly():

@@ -15,12 +15,21 @@ The paper's three steps, one module each, composed by :func:`correspond`:
 from .correspondence import Correspondence, correspond
 from .edits import EDITS_SUFFIX, Edits, find_edits, load_edits, parse_edits
 from .flow import NEUTRAL_GREY, dense_flow, flow_image, normalised_grey, push_pull
-from .prewarp import DETECTED_LID_BAND, LID_BAND, eye_closure_weight, prewarp, prewarp_field
+from .prewarp import (
+    CLOSED_LID_GAP_PX,
+    DETECTED_LID_BAND,
+    LID_BAND,
+    eye_closure_weight,
+    prewarp,
+    prewarp_field,
+    uncross_lids,
+)
 from .warp import warp_maps
 
 __all__ = [
+    "CLOSED_LID_GAP_PX",
     "Correspondence", "DETECTED_LID_BAND", "EDITS_SUFFIX", "Edits", "LID_BAND", "NEUTRAL_GREY", "correspond",
     "dense_flow", "eye_closure_weight",
     "find_edits", "flow_image", "load_edits", "parse_edits", "normalised_grey", "prewarp", "prewarp_field", "push_pull",
-    "warp_maps",
+    "uncross_lids", "warp_maps",
 ]

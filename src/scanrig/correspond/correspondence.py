@@ -60,11 +60,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core import CHIN, JAW, sample_texture
+from ..core import CHIN, JAW, N_LANDMARKS, sample_texture
 from ..unwrap import FaceMaps
 from .edits import Edits, _draw_dots, _polygon_mask
-from .flow import _flow_pass, flow_image
-from .prewarp import _vet_landmarks, eye_closure_weight, prewarp
+from .flow import _flow_pass, flow_image, pin_bumps
+from .prewarp import _vet_landmarks, eye_closure_weight, prewarp, uncross_lids
 from .warp import _kernels, _remap, warp_maps
 
 __all__ = ["Correspondence", "correspond"]
@@ -133,6 +133,11 @@ class Correspondence:
         fold-overs, ``jaw_contour`` whether the jaw contour pre-warped, residual
         RMS over all valid and over used ones);
         ``triangles`` of the pre-warp.
+    follows_prewarp : (H, W) bool or None
+        Where the correspondence is the pre-warp's, not the flow's: the
+        closing eyes (:func:`scanrig.correspond.eye_closure_weight` at least
+        0.5); None when no eye closes.  Trusted there although the flow is not
+        (:func:`scanrig.extract.distrust_rims` spares it).
 
     Convention
     ----------
@@ -145,12 +150,14 @@ class Correspondence:
     confidence: np.ndarray
     landmark_residual_px: float
     stats: dict
+    follows_prewarp: np.ndarray | None = None
 
 
 def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_landmarks, valid, *,
                edits: Edits | None = None, method: str = "both", anchors=8, finest_scale: int | None = None,
                passes: int = 1, min_confidence: float = 0.2, sigma: float | None = None,
-               jaw_contour: bool | None = None, refined_eyes=(False, False)) -> Correspondence:
+               jaw_contour: bool | None = None, refined_eyes=(False, False),
+               target_bridged: np.ndarray | None = None) -> Correspondence:
     """Dense correspondence of an expression (source) to the neutral (target).
 
     Parameters
@@ -158,7 +165,9 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
     source, target : FaceMaps
         Expression and neutral maps, rigidly aligned, same (H, W).
     source_landmarks, target_landmarks : (68, 2) float
-        Landmarks in map pixels ``(x, y)``.
+        Landmarks in map pixels ``(x, y)``; NaN where unknown.  A closing
+        eye's upper lid points are kept above the lower ones
+        (:func:`scanrig.correspond.uncross_lids`).
     valid : (68,) bool
         Landmarks found in both maps; only these are used.
     edits : Edits, optional
@@ -190,6 +199,14 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
         outline points, not skin points, and slide along the skin (see
         ``_CONTOUR``); otherwise the flow follows the jaw and chin.  Always
         with ``method="landmarks"``, where there is no flow.
+    target_bridged : (H, W) bool, optional
+        Pixels where the target (neutral) has no data but the rig's mesh
+        does (its small holes spanned by a membrane,
+        :func:`scanrig.mesh.fill_neutral_holes`).  Inside a closing eye they
+        keep the pre-warp's correspondence: a scan often loses the lid margin
+        with the wet eyeball, and a lid whose margin had no correspondence
+        would close only as far as the smooth fill of the skin around it (the
+        population's tuning subject 109: 0-1 % of the truth's closure).
 
     Returns
     -------
@@ -223,6 +240,8 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
     if not (src_lm.shape == tgt_lm.shape and lm_ok.shape == (len(src_lm),)):
         raise ValueError(f"landmark shapes disagree: source {src_lm.shape}, target {tgt_lm.shape}, valid {lm_ok.shape}")
     lm_ok = lm_ok & np.isfinite(src_lm).all(1) & np.isfinite(tgt_lm).all(1)
+    if len(lm_ok) == N_LANDMARKS:
+        src_lm = uncross_lids(src_lm, lm_ok, width=w)
     edits = edits if edits is not None else Edits()
     pins_px = np.asarray(edits.pins, dtype=np.float64).reshape(-1, 2, 2) * np.array([w, h], dtype=np.float64) - 0.5
     n_pins = len(pins_px)
@@ -270,6 +289,8 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
         xy, xy_disp, conf, fb_err, flow, tolerances = _flow_pass(
             src_img, tgt_img, src_ok, tgt_ok, xy, xy_disp, finest_scale=finest_scale,
             pins=pins_px[:, 1], dot_radius=dot_radius, lap=lap, suffix="" if p == 0 else f"_{p + 1}")
+    if n_pins and method != "landmarks":  # a pin holds whatever the flow made of its neighbourhood
+        conf = np.maximum(conf, pin_bumps(pins_px[:, 1], dot_radius, (h, w)))
     eyes = None
     if method == "both":
         # closing eyes: the lid stretches over the eyeball, which the flow cannot follow and the
@@ -281,8 +302,11 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
             a = eyes[..., None]
             xy = np.where(np.isfinite(pre), (1.0 - a) * xy + a * pre, xy).astype(xy.dtype)
             conf = np.where(eyes >= 0.5, np.maximum(conf, np.float32(min_confidence)), conf)
+    has_target = np.asarray(target.valid, dtype=bool)
+    if eyes is not None and target_bridged is not None:
+        has_target = has_target | (np.asarray(target_bridged, dtype=bool) & (eyes >= 0.5))
     source_xy = np.empty_like(xy)
-    k.mask_xy(xy, np.ascontiguousarray(target.valid, dtype=bool), source_xy)
+    k.mask_xy(xy, np.ascontiguousarray(has_target), source_xy)
 
     # 9. resample the expression into the neutral's UV, keeping trusted correspondences only
     warped = warp_maps(source, source_xy, keep=conf >= min_confidence)
@@ -328,4 +352,5 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
         "triangles": int(len(info["triangles"])),
     }
     return Correspondence(source_xy=source_xy, warped=warped, confidence=conf,
-                          landmark_residual_px=landmark_rms, stats=stats)
+                          landmark_residual_px=landmark_rms, stats=stats,
+                          follows_prewarp=None if eyes is None else eyes >= 0.5)

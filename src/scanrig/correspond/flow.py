@@ -30,7 +30,7 @@ from ..unwrap import FaceMaps
 from .warp import _kernels as _warp_kernels
 from .warp import _remap
 
-__all__ = ["NEUTRAL_GREY", "dense_flow", "flow_image", "normalised_grey"]
+__all__ = ["NEUTRAL_GREY", "dense_flow", "flow_image", "normalised_grey", "pin_bumps"]
 
 #: Grey level of "no information" in flow images (the mean of a normalised image).
 NEUTRAL_GREY = 128
@@ -352,6 +352,27 @@ def dense_flow(source_img, target_img, *, mask=None, finest_scale: int = 1, patc
     return flow
 
 
+def pin_bumps(pins: np.ndarray, dot_radius: float, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) float32: 1 at each pin's target pixel, falling off as a Gaussian of 1.5 dot radii.
+
+    Where the pins hold: the flow is zeroed under them (the pre-warp, which
+    passes through every pin, decides there) and their correspondence is
+    trusted whatever the flow's confidence (the user placed them).
+    """
+    h, w = shape
+    out = np.zeros((h, w), np.float32)
+    reach = int(math.ceil(4 * dot_radius))
+    for tx, ty in np.asarray(pins, dtype=np.float64).reshape(-1, 2):
+        x0, x1 = max(int(tx) - reach, 0), min(int(tx) + reach + 1, w)
+        y0, y1 = max(int(ty) - reach, 0), min(int(ty) + reach + 1, h)
+        if x0 >= x1 or y0 >= y1:
+            continue
+        gy, gx = np.mgrid[y0:y1, x0:x1]
+        bump = np.exp(-((gx - tx) ** 2 + (gy - ty) ** 2) / (2 * (1.5 * dot_radius) ** 2)).astype(np.float32)
+        np.maximum(out[y0:y1, x0:x1], bump, out=out[y0:y1, x0:x1])
+    return out
+
+
 def _flow_pass(src_img, tgt_img, src_ok, tgt_ok, xy, xy_disp, *, finest_scale, pins, dot_radius, lap,
                suffix=""):
     """One dense-flow refinement of the correspondence ``xy`` (target px -> source px, (H, W, 2)).
@@ -407,15 +428,8 @@ def _flow_pass(src_img, tgt_img, src_ok, tgt_ok, xy, xy_disp, *, finest_scale, p
 
     # replace untrusted flow by a smooth fill from trusted neighbours; pins keep zero flow
     flow = push_pull(fwd, blend)
-    reach = int(math.ceil(4 * dot_radius))
-    for tx, ty in pins:
-        x0, x1 = max(int(tx) - reach, 0), min(int(tx) + reach + 1, w)
-        y0, y1 = max(int(ty) - reach, 0), min(int(ty) + reach + 1, h)
-        if x0 >= x1 or y0 >= y1:
-            continue
-        gy, gx = np.mgrid[y0:y1, x0:x1]
-        d2 = (gx - tx) ** 2 + (gy - ty) ** 2
-        flow[y0:y1, x0:x1] *= (1.0 - np.exp(-d2 / (2 * (1.5 * dot_radius) ** 2)))[..., None].astype(np.float32)
+    if len(pins):
+        flow *= (1.0 - pin_bumps(pins, dot_radius, (h, w)))[..., None]
     lap("fill" + suffix)
 
     # compose: xy'(p) = xy(p + flow(p)), the displacement being 0 past the border (fixed anchors)

@@ -26,7 +26,8 @@ from scipy.spatial import Delaunay
 from ..core import LEFT_BROW, LEFT_EYE, RIGHT_BROW, RIGHT_EYE, lazy_kernels, sample_texture
 from .flow import dense_flow
 
-__all__ = ["DETECTED_LID_BAND", "LID_BAND", "eye_closure_weight", "prewarp_field"]
+__all__ = ["CLOSED_LID_GAP_PX", "DETECTED_LID_BAND", "LID_BAND", "eye_closure_weight", "prewarp_field",
+           "uncross_lids"]
 
 #: Two map points closer than this (pixels) are one point for the triangulation.
 _MIN_POINT_SEPARATION = 1.0
@@ -331,9 +332,12 @@ def eye_closure_weight(source_pts: np.ndarray, target_pts: np.ndarray, usable: n
     source_pts, target_pts : (68, 2) float
         Expression and neutral landmarks, map pixels ``(x, y)``.
     usable : (68,) bool
-        Landmarks that the pre-warp used.  An eye needs both corners and one
-        upper/lower lid pair; a lid point missing (on a hole of the neutral,
-        as eyes often are) takes its partner's place mirrored across the eye.
+        Landmarks that the pre-warp used.  An eye needs one upper/lower lid
+        pair; a lid point missing (on a hole of the neutral, as eyes often
+        are) takes its partner's place mirrored across the eye.  The corners
+        only outline the neutral's eye: one the pre-warp left out (an outlier
+        of the expression's detection) is taken where the neutral has it
+        (finite in ``target_pts``).
     shape : (H, W)
     refined_eyes : (bool, bool)
         Subject's right and left eye: lid points refined on the maps
@@ -353,7 +357,7 @@ def eye_closure_weight(source_pts: np.ndarray, target_pts: np.ndarray, usable: n
         band = LID_BAND if refined else DETECTED_LID_BAND
         corners, upper, lower = eye[[0, 3]], eye[[1, 2]], eye[[5, 4]]  # lower[i] is below upper[i]
         pairs = [(u, d) for u, d in zip(upper, lower) if usable[u] and usable[d]]
-        if not usable[corners].all() or not pairs:
+        if not np.isfinite(tgt[corners]).all() or not pairs:
             continue
         open_src = np.mean([np.linalg.norm(src[u] - src[d]) for u, d in pairs])
         open_tgt = np.mean([np.linalg.norm(tgt[u] - tgt[d]) for u, d in pairs])
@@ -381,3 +385,41 @@ def eye_closure_weight(source_pts: np.ndarray, target_pts: np.ndarray, usable: n
         soft = cv2.GaussianBlur(mask.astype(np.float32) / 255.0, (0, 0), max(1.0, width / 9.0))
         weight = np.maximum(weight, np.clip(2.0 * soft, 0.0, 1.0))  # 1 inside, fading outside
     return weight if closing else None
+
+
+#: A closing eye's upper lid point stays this far (map pixels at 1024, scaled with the width) above
+#: its lower partner in the pre-warp: lids meet, they do not cross.
+CLOSED_LID_GAP_PX = 3.0
+
+
+def uncross_lids(source_pts: np.ndarray, usable: np.ndarray, *, width: int) -> np.ndarray:
+    """The expression's landmarks with each upper lid point kept above its lower partner.
+
+    A closed eye's detected (or refined) upper lid lands on the lower lid, and
+    by a pixel's noise below it; the pre-warp's triangles between the two lids
+    then fold over, and :func:`prewarp` drops the lid point as a detector error,
+    so the eye stays open.  The lids meet but never cross: an upper point
+    below ``lower - gap`` (:data:`CLOSED_LID_GAP_PX`) is raised to it.
+
+    Parameters
+    ----------
+    source_pts : (68, 2) float
+        Expression landmarks, map pixels ``(x, y)`` (y grows downwards).
+    usable : (68,) bool
+        Only pairs of usable points are adjusted.
+    width : int
+        Map width, px.
+
+    Returns
+    -------
+    (68, 2) float64
+        A copy, lids uncrossed.
+    """
+    out = np.array(source_pts, dtype=np.float64, copy=True)
+    usable = np.asarray(usable, bool)
+    gap = CLOSED_LID_GAP_PX * width / 1024.0
+    for eye, _ in _EYES:
+        for up, down in ((eye[1], eye[5]), (eye[2], eye[4])):
+            if usable[up] and usable[down]:
+                out[up, 1] = min(out[up, 1], out[down, 1] - gap)
+    return out
