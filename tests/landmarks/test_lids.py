@@ -101,6 +101,25 @@ def test_a_closed_eye_closes_on_the_neutral_lower_lid(neutral):
         assert expr.points[u, 1] == pytest.approx(expr.points[d, 1] - CLOSED_GAP_PX)
 
 
+def test_an_expression_eye_the_detector_lost_is_read_where_the_neutral_has_it(neutral):
+    """A closed eye's detected points are often outliers (unusable): the neutral's outline places the
+    search (both maps share the neutral's UV), and the closed lids are read all the same."""
+    lids, _ = neutral
+    color, valid, _ = eye_map(0.0, seed=4)
+    pts, usable = detected()
+    pts[[36, 38]] += [[25.0, -30.0], [40.0, 20.0]]  # two blunders of the detector, left out as outliers
+    usable[[36, 38]] = False
+    expr = refine_lids(color, valid, pts, usable, neutral=lids)
+    assert expr.refined[0]
+    for u, d in zip(UPPER, LOWER):
+        np.testing.assert_allclose(expr.points[d], lids.points[d])
+        assert expr.points[u, 1] == pytest.approx(expr.points[d, 1] - CLOSED_GAP_PX)
+    np.testing.assert_allclose(expr.points[36], lids.points[36])  # the lost corner is the neutral's
+    assert expr.points[38, 0] == lids.points[38, 0]  # and the lost lid point is read in the neutral's column
+    # the same on the neutral itself is not refined: it has nobody to borrow the outline from
+    assert not refine_lids(eye_map(10.0)[0], valid, pts, usable).refined[0]
+
+
 def test_eyes_left_as_detected_when_nothing_can_be_seen(neutral):
     lids, _ = neutral
     pts, usable = detected()

@@ -140,6 +140,10 @@ def test_rerun_reuses_the_cache_and_recomputes_only_what_changed(built, tmp_path
     third = build(scans, out, jobs=2)
     recomputed = [n for n, q in third.metadata["quality"].items() if not q["cached"]]
     assert recomputed == ["smile"]
+    # on the neutral from the cache, the same shape as on the neutral computed (the cache keeps all
+    # the expressions use: its view for the landmarks, the holes its mesh spans)
+    smile = rig.names.index("smile")
+    np.testing.assert_allclose(third.shapes[third.names.index("smile")], rig.shapes[smile], atol=1e-6)
 
 
 def test_a_changed_scanrig_never_serves_the_old_ones_results(monkeypatch):

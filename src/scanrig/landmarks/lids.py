@@ -96,9 +96,10 @@ def refine_lids(color: np.ndarray, valid: np.ndarray, points_xy: np.ndarray, usa
     usable : (68,) bool
         Landmarks that may be used (found, not outliers).
     neutral : Lids, optional
-        The neutral's: an expression is read with its thresholds, and its closed lids meet on
-        the neutral's lower lid (both scans' maps share the neutral's UV).  None: this is the
-        neutral, whose thresholds are found here.
+        The neutral's: an expression is read with its thresholds, its eye points that are not
+        usable are the neutral's, and its closed lids meet on the neutral's lower lid (both
+        scans' maps share the neutral's UV).  None: this is the neutral, whose thresholds are
+        found here.
 
     Returns
     -------
@@ -113,9 +114,15 @@ def refine_lids(color: np.ndarray, valid: np.ndarray, points_xy: np.ndarray, usa
     used = np.full(2, np.nan)
     for e, eye in enumerate(EYES):
         idx = list(eye)
-        if not usable[idx].all() or not np.isfinite(pts[idx]).all():
-            continue
-        if neutral is not None and not neutral.refined[e]:
+        if neutral is not None:
+            if not neutral.refined[e]:
+                continue
+            # both maps are in the neutral's UV and the eye's outline hardly moves: where this
+            # scan's detection of it is unusable (a closed eye's points are often outliers), the
+            # neutral's refined points place the search
+            lost = [i for i in idx if not (usable[i] and np.isfinite(pts[i]).all())]
+            pts[lost] = neutral.points[lost]
+        elif not usable[idx].all() or not np.isfinite(pts[idx]).all():
             continue
         outline = pts[idx]
         width = float(np.linalg.norm(outline[3] - outline[0]))

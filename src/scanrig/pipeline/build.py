@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 
 from .. import align, correspond, extract, landmarks, masks, mesh, unwrap
 from .._version import __version__
-from ..core import InputError, ScanrigError, StageError, to_uint8, transform_points
+from ..core import LEFT_EYE, RIGHT_EYE, InputError, ScanrigError, StageError, to_uint8, transform_points
 from ..rig import SAFE_NAME_PATTERN, Rig
 from ..scans import Scan, find_scans, load_scan
 from . import results
@@ -662,6 +662,41 @@ def _detect(scan: Scan, detector) -> landmarks.Landmarks:
     return landmarks.detect_landmarks(scan, detector=detector)
 
 
+def _redetect(scan: Scan, vertices_mm: np.ndarray, mm_per_unit: float, lm: landmarks.Landmarks,
+              alignment: align.Alignment, neutral: NeutralStage,
+              detector) -> tuple[landmarks.Landmarks, align.Alignment]:
+    """An aligned expression's landmarks detected again in the neutral's view
+    (:func:`scanrig.landmarks.detect_in_reference_view`), and the alignment redone from them.
+
+    The searched detection and its alignment are kept when no face is accepted in that view,
+    when the alignment from the new points fails, or when fewer of the new points are usable
+    (valid in both scans and not an outlier).
+    """
+    to_head = alignment.matrix @ np.diag([mm_per_unit] * 3 + [1.0])
+    frame = neutral.landmarks_mm[neutral.landmarks_valid]
+    if detector is None and neutral.landmarks_source.startswith("mediapipe"):
+        detector = landmarks.MeshDetector()  # the neutral's detector, so both detections mean the same
+    if detector is None:
+        with _DETECT_LOCK:
+            new = landmarks.detect_in_reference_view(scan, to_head, neutral.view_rotation, frame)
+    else:
+        new = landmarks.detect_in_reference_view(scan, to_head, neutral.view_rotation, frame, detector=detector)
+    if new is None:
+        return lm, alignment
+    try:
+        redone = align.align_to_neutral(vertices_mm, scan.faces, new.points * mm_per_unit, new.valid,
+                                        None, None, None, None, path=scan.path, reference=neutral.reference)
+    except StageError:
+        return lm, alignment
+
+    def usable(points: landmarks.Landmarks, a: align.Alignment) -> int:
+        return int((points.valid & neutral.landmarks_valid & ~a.landmark_outliers).sum())
+
+    if usable(new, redone) < usable(lm, alignment):
+        return lm, alignment
+    return new, redone
+
+
 def _frontal_image(lm: landmarks.Landmarks) -> np.ndarray:
     if lm.view is None:
         return np.zeros((8, 8, 3), np.uint8)
@@ -684,6 +719,7 @@ def _process_neutral(scan: Scan, opts: BuildOptions, detector) -> NeutralStage:
     t = time.perf_counter()
     all_xy = _complete_landmarks(lm.image_points, lm_xy, lm.valid)
     region = mesh.face_region(maps, all_xy)
+    holes = None
     if opts.artist_mesh is not None:
         mesh_maps = maps
         artist = mesh.load_artist_mesh(opts.artist_mesh, cylinder=cyl, neutral_maps=maps, mm_per_unit=s)
@@ -700,7 +736,8 @@ def _process_neutral(scan: Scan, opts: BuildOptions, detector) -> NeutralStage:
     return NeutralStage(scan_name=scan.name, mm_per_unit=s, landmarks_source=lm.source, cylinder=cyl,
                         maps=maps, landmarks_mm=points_mm, landmarks_xy=lm_xy, landmarks_valid=lm.valid.copy(),
                         frontal=_frontal_image(lm), artist=artist, region=region, texture=texture,
-                        texture_region=texture_region, timings=timings)
+                        texture_region=texture_region, timings=timings,
+                        view_rotation=None if lm.view is None else lm.view.rotation.copy(), bridged=holes)
 
 
 @dataclass
@@ -758,6 +795,9 @@ def prepare_expression(scan: Scan, neutral: NeutralStage, *, detector: landmarks
     points_mm = lm.points * s
     alignment = align.align_to_neutral(vertices_mm, scan.faces, points_mm, lm.valid, None, None, None, None,
                                        path=scan.path, reference=neutral.reference)
+    if points is None and lm.source != "manual" and neutral.view_rotation is not None:
+        lm, alignment = _redetect(scan, vertices_mm, s, lm, alignment, neutral, detector)
+        points_mm = lm.points * s
     aligned = transform_points(alignment.matrix, vertices_mm)
     aligned_points = transform_points(alignment.matrix, np.where(lm.valid[:, None], points_mm, 0.0))
     timings["align_s"] = time.perf_counter() - t
@@ -770,10 +810,14 @@ def prepare_expression(scan: Scan, neutral: NeutralStage, *, detector: landmarks
     lids = None
     if points is None and lm.source != "manual" and neutral.lids is not None:
         lids = landmarks.refine_lids(maps.color, maps.valid, lm_xy, usable, neutral=neutral.lids)
+    prewarp_xy = landmarks.paired_lids(lids, neutral.lids, lm_xy, neutral.landmarks_xy)
+    for eye, paired in zip((RIGHT_EYE, LEFT_EYE), prewarp_xy[2]):
+        if paired:  # lid points read on both maps, whatever the detector made of them
+            lid_points = [eye[1], eye[2], eye[4], eye[5]]
+            usable[lid_points] = neutral.landmarks_valid[lid_points]
     timings["unwrap_s"] = time.perf_counter() - t
     return PreparedExpression(scan=scan, landmarks=lm, mm_per_unit=float(s), alignment=alignment, maps=maps,
-                              landmarks_xy=lm_xy, usable=usable, timings=timings,
-                              prewarp_xy=landmarks.paired_lids(lids, neutral.lids, lm_xy, neutral.landmarks_xy))
+                              landmarks_xy=lm_xy, usable=usable, timings=timings, prewarp_xy=prewarp_xy)
 
 
 def solve_expression(prepared: PreparedExpression, neutral: NeutralStage, *, edits: correspond.Edits | None = None,
@@ -793,8 +837,10 @@ def solve_expression(prepared: PreparedExpression, neutral: NeutralStage, *, edi
     t = time.perf_counter()
     src_xy, tgt_xy, refined_eyes = prepared.prewarp_xy or (prepared.landmarks_xy, neutral.landmarks_xy,
                                                            (False, False))
+    tgt_xy = np.where(neutral.landmarks_valid[:, None], tgt_xy, np.nan)  # what the neutral lacks is unknown
     corr = correspond.correspond(maps, neutral.maps, src_xy, tgt_xy, prepared.usable, edits=edits,
-                                 method=opts.correspondence, refined_eyes=refined_eyes)
+                                 method=opts.correspondence, refined_eyes=refined_eyes,
+                                 target_bridged=neutral.bridged)
     timings["correspond_s"] = time.perf_counter() - t
 
     # rigid refinement from the texture correspondence (ICP on the forehead is blind to yaw, roll, slide)
@@ -810,7 +856,8 @@ def solve_expression(prepared: PreparedExpression, neutral: NeutralStage, *, edi
 
     stage[0] = "extract"
     t = time.perf_counter()
-    trusted = dataclasses.replace(corr.warped, valid=extract.distrust_rims(corr.warped.valid))
+    trusted = dataclasses.replace(corr.warped, valid=extract.distrust_rims(corr.warped.valid,
+                                                                           spare=corr.follows_prewarp))
     shape_mm, filled = extract.extract_shape(neutral.artist, trusted)
     color, color_valid = extract.fill_from_neutral(corr.warped.color, corr.warped.valid, neutral.maps.color,
                                                    neutral.maps.valid)

@@ -40,6 +40,12 @@ class NeutralStage:
     regions: tuple[np.ndarray, np.ndarray] | None = None  # align.correspondence_regions: refinement masks
     lids: landmarks.Lids | None = None  # landmarks.refine_lids on the neutral map (None: manual landmarks)
     mm_per_pixel: float | None = None  # surface distance between neighbouring map pixels on the face (mm)
+    # the rotation of the render its landmarks were detected in (head frame; None: manual landmarks
+    # without a view): the expressions' landmarks are detected again in it once aligned
+    view_rotation: np.ndarray | None = None
+    # (H, W) bool: pixels without neutral data that the generated mesh spans (mesh.fill_neutral_holes;
+    # None with an artist's mesh), where a closing eye's correspondence still follows its pre-warp
+    bridged: np.ndarray | None = None
 
 
 @dataclass
@@ -91,6 +97,7 @@ def maps_arrays(prefix: str, maps: unwrap.FaceMaps) -> dict:
 
 
 _OPTIONAL_ARTIST = ("surface", "neutral_valid", "source_index")
+_OPTIONAL_NEUTRAL = ("view_rotation", "bridged")
 
 
 def neutral_to_cache(cache: Cache, name: str, key: str, st: NeutralStage) -> None:
@@ -100,6 +107,7 @@ def neutral_to_cache(cache: Cache, name: str, key: str, st: NeutralStage) -> Non
         "frontal": st.frontal, "region": st.region, "texture": st.texture, "texture_region": st.texture_region,
         "artist_vertices": a.vertices, "artist_faces": a.faces, "artist_map_xy": a.map_xy, "artist_uv": a.uv,
         **{f"artist_{k}": getattr(a, k) for k in _OPTIONAL_ARTIST if getattr(a, k) is not None},
+        **{k: getattr(st, k) for k in _OPTIONAL_NEUTRAL if getattr(st, k) is not None},
     }, meta={"scan_name": st.scan_name, "mm_per_unit": st.mm_per_unit, "landmarks_source": st.landmarks_source,
              "cylinder": st.cylinder.to_dict(), "own_layout": bool(a.own_layout),
              "map_shape": list(a.map_shape), "timings": st.timings})
@@ -118,7 +126,7 @@ def neutral_from_cache(d: dict) -> NeutralStage:
                         landmarks_mm=d["landmarks_mm"], landmarks_xy=d["landmarks_xy"],
                         landmarks_valid=d["landmarks_valid"], frontal=d["frontal"], artist=artist,
                         region=d["region"], texture=d["texture"], texture_region=d["texture_region"],
-                        timings=meta["timings"])
+                        timings=meta["timings"], **{k: d.get(k) for k in _OPTIONAL_NEUTRAL})
 
 
 def expression_to_cache(cache: Cache, name: str, key: str, r: ExpressionResult) -> None:
