@@ -416,7 +416,7 @@ def _write_realsense_recording(frames: Path, out: Path, n: int) -> None:
             f.pixels, f.bpp, f.stride, f.timestamp = img, bpp, k["width"] * bpp, i * 1000.0 / 30
             f.domain, f.frame_number, f.profile = rs.timestamp_domain.hardware_clock, i, p.as_video_stream_profile()
             s.on_video_frame(f)
-        time.sleep(0.01)
+        time.sleep(0.03)  # the recorder drops a frame when fed faster on a loaded machine
     time.sleep(0.5)
     for s in sensors:
         s.stop()
