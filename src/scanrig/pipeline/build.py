@@ -662,6 +662,19 @@ def _detect(scan: Scan, detector) -> landmarks.Landmarks:
     return landmarks.detect_landmarks(scan, detector=detector)
 
 
+#: New rigid landmarks this close (median, mm) to the old ones leave the expression's alignment as it was.
+SAME_RIGID_MM = 1.0
+_MESH = []  # one MediaPipe detector for every expression of a mediapipe-landmarked neutral (it locks itself)
+_MESH_LOCK = threading.Lock()
+
+
+def _mesh_detector() -> landmarks.MeshDetector:
+    with _MESH_LOCK:
+        if not _MESH:
+            _MESH.append(landmarks.MeshDetector())
+        return _MESH[0]
+
+
 def _redetect(scan: Scan, vertices_mm: np.ndarray, mm_per_unit: float, lm: landmarks.Landmarks,
               alignment: align.Alignment, neutral: NeutralStage,
               detector) -> tuple[landmarks.Landmarks, align.Alignment]:
@@ -670,12 +683,14 @@ def _redetect(scan: Scan, vertices_mm: np.ndarray, mm_per_unit: float, lm: landm
 
     The searched detection and its alignment are kept when no face is accepted in that view,
     when the alignment from the new points fails, or when fewer of the new points are usable
-    (valid in both scans and not an outlier).
+    (valid in both scans and not an outlier).  Where the new rigid landmarks (eye corners, nose
+    bridge) are within :data:`SAME_RIGID_MM` of the old ones and none of those was an outlier,
+    the alignment would start and end the same: it is kept and only the outliers are redone.
     """
     to_head = alignment.matrix @ np.diag([mm_per_unit] * 3 + [1.0])
     frame = neutral.landmarks_mm[neutral.landmarks_valid]
     if detector is None and neutral.landmarks_source.startswith("mediapipe"):
-        detector = landmarks.MeshDetector()  # the neutral's detector, so both detections mean the same
+        detector = _mesh_detector()  # the neutral's detector, so both detections mean the same
     if detector is None:
         with _DETECT_LOCK:
             new = landmarks.detect_in_reference_view(scan, to_head, neutral.view_rotation, frame)
@@ -683,11 +698,22 @@ def _redetect(scan: Scan, vertices_mm: np.ndarray, mm_per_unit: float, lm: landm
         new = landmarks.detect_in_reference_view(scan, to_head, neutral.view_rotation, frame, detector=detector)
     if new is None:
         return lm, alignment
-    try:
-        redone = align.align_to_neutral(vertices_mm, scan.faces, new.points * mm_per_unit, new.valid,
-                                        None, None, None, None, path=scan.path, reference=neutral.reference)
-    except StageError:
-        return lm, alignment
+    rigid = list(align.RIGID_LANDMARKS)
+    both = lm.valid[rigid] & new.valid[rigid]
+    old_rigid = transform_points(to_head, np.nan_to_num(lm.points[rigid][both]))
+    new_rigid = transform_points(to_head, np.nan_to_num(new.points[rigid][both]))
+    if (both.sum() >= 3 and not alignment.landmark_outliers[rigid].any()
+            and np.median(np.linalg.norm(new_rigid - old_rigid, axis=1)) <= SAME_RIGID_MM):
+        moved = transform_points(to_head, np.nan_to_num(new.points))
+        outliers = landmarks.landmark_outliers(moved, neutral.landmarks_mm, new.valid & neutral.landmarks_valid,
+                                               rigid=align.RIGID_LANDMARKS)
+        redone = dataclasses.replace(alignment, landmark_outliers=outliers)
+    else:
+        try:
+            redone = align.align_to_neutral(vertices_mm, scan.faces, new.points * mm_per_unit, new.valid,
+                                            None, None, None, None, path=scan.path, reference=neutral.reference)
+        except StageError:
+            return lm, alignment
 
     def usable(points: landmarks.Landmarks, a: align.Alignment) -> int:
         return int((points.valid & neutral.landmarks_valid & ~a.landmark_outliers).sum())
