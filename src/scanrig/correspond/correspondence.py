@@ -279,6 +279,7 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
     # 3.-8. flow passes: pre-warp, forward/backward flow, confidence, fill, compose
     k = _kernels()
     xy, xy_disp = pre, info["displacement"]
+    pin_weight = pin_bumps(pins_px[:, 1], dot_radius, (h, w)) if n_pins else None  # where the pins hold
     if method == "landmarks":  # ablation: no flow; trust = the source has data there
         data = _remap(src_ok.astype(np.float32), pre)
         conf = np.where(tgt_ok & (data >= 0.5), np.float32(1.0), np.float32(0.0))
@@ -288,9 +289,9 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
     for p in range(max(1, int(passes)) if method != "landmarks" else 0):
         xy, xy_disp, conf, fb_err, flow, tolerances = _flow_pass(
             src_img, tgt_img, src_ok, tgt_ok, xy, xy_disp, finest_scale=finest_scale,
-            pins=pins_px[:, 1], dot_radius=dot_radius, lap=lap, suffix="" if p == 0 else f"_{p + 1}")
-    if n_pins and method != "landmarks":  # a pin holds whatever the flow made of its neighbourhood
-        conf = np.maximum(conf, pin_bumps(pins_px[:, 1], dot_radius, (h, w)))
+            pin_weight=pin_weight, lap=lap, suffix="" if p == 0 else f"_{p + 1}")
+    if pin_weight is not None and method != "landmarks":  # a pin holds whatever the flow made around it
+        conf = np.maximum(conf, pin_weight)
     eyes = None
     if method == "both":
         # closing eyes: the lid stretches over the eyeball, which the flow cannot follow and the

@@ -373,15 +373,15 @@ def pin_bumps(pins: np.ndarray, dot_radius: float, shape: tuple[int, int]) -> np
     return out
 
 
-def _flow_pass(src_img, tgt_img, src_ok, tgt_ok, xy, xy_disp, *, finest_scale, pins, dot_radius, lap,
-               suffix=""):
+def _flow_pass(src_img, tgt_img, src_ok, tgt_ok, xy, xy_disp, *, finest_scale, pin_weight, lap, suffix=""):
     """One dense-flow refinement of the correspondence ``xy`` (target px -> source px, (H, W, 2)).
 
     Warps the source flow image by ``xy``, computes the forward flow (and a
     cheaper backward flow for the consistency check), rates it, replaces
     untrusted flow by a smooth fill and composes: ``xy'(p) = xy(p + flow(p))``.
-    ``xy_disp`` is ``xy`` minus the pixel grid.  Returns ``(xy', xy' - grid,
-    confidence, fb_error, flow, tolerances)``.
+    ``xy_disp`` is ``xy`` minus the pixel grid; ``pin_weight`` is :func:`pin_bumps`
+    of the pins (None without pins).  Returns ``(xy', xy' - grid, confidence,
+    fb_error, flow, tolerances)``.
     """
     k = _kernels()
     wk = _warp_kernels()  # composing coordinate fields
@@ -428,8 +428,8 @@ def _flow_pass(src_img, tgt_img, src_ok, tgt_ok, xy, xy_disp, *, finest_scale, p
 
     # replace untrusted flow by a smooth fill from trusted neighbours; pins keep zero flow
     flow = push_pull(fwd, blend)
-    if len(pins):
-        flow *= (1.0 - pin_bumps(pins, dot_radius, (h, w)))[..., None]
+    if pin_weight is not None:
+        flow *= (1.0 - pin_weight)[..., None]
     lap("fill" + suffix)
 
     # compose: xy'(p) = xy(p + flow(p)), the displacement being 0 past the border (fixed anchors)

@@ -34,6 +34,7 @@ before the error (every view is tried).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
@@ -41,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core import INNER_EYE_CORNERS, N_LANDMARKS, OUTER_EYE_CORNERS, InputError, StageError
+from ..core import INNER_EYE_CORNERS, N_LANDMARKS, OUTER_EYE_CORNERS, InputError, StageError, transform_points
 from ..scans import Scan
 from .detectors import DlibDetector, LandmarkDetector, MeshDetector, mediapipe_available
 from .frontal import FACE_FILL_RANGE, FrontalView, _up_candidates, look_rotation, mean_normal, render_frontal
@@ -324,8 +325,7 @@ def detect_in_reference_view(scan: Scan, to_reference: np.ndarray, view_rotation
         (:func:`detect_in_view`), and the caller keeps the searched detection.
     """
     m = np.asarray(to_reference, dtype=np.float64)
-    moved = Scan(name=scan.name, path=scan.path, vertices=scan.vertices @ m[:3, :3].T + m[:3, 3], faces=scan.faces,
-                 uv=scan.uv, texture=scan.texture, vertex_colors=scan.vertex_colors)
+    moved = dataclasses.replace(scan, vertices=transform_points(m, scan.vertices))
     detector = DlibDetector() if detector is None else detector
     view = render_frontal(moved, size=size, view_rotation=view_rotation, frame_points=frame_points)
     # framed as the neutral's face was, the face is large: the detector's cheap variant suffices
@@ -334,8 +334,7 @@ def detect_in_reference_view(scan: Scan, to_reference: np.ndarray, view_rotation
     if found is None or isinstance(found, str):
         return None
     xy, points, valid, _ = found
-    inverse = np.linalg.inv(m)
-    own = np.where(valid[:, None], np.nan_to_num(points) @ inverse[:3, :3].T + inverse[:3, 3], np.nan)
+    own = np.where(valid[:, None], transform_points(np.linalg.inv(m), np.nan_to_num(points)), np.nan)
     name = str(getattr(detector, "name", type(detector).__name__))
     return Landmarks(points=own, valid=valid.copy(), image_points=np.asarray(xy, np.float64),
                      source=f"{name}, neutral's view", view=view, path=scan.path)
