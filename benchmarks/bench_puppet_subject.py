@@ -37,8 +37,9 @@ Metrics, per rig expression over all frames (weights in [0, 1]):
   percentile there);
 * ``gain``: least-squares slope of recovered against truth (with an intercept; 1 = right size, < 1 =
   the solver gives too little of it, e.g. because another expression took its share);
-* per subject: the mean of these over the expressions (all, and those the landmarks can see:
-  ``observable``), the worst expressions, processing frames/s (``PuppetResult.fps``: the per-frame
+* per subject: the mean of these over the expressions (all; those the landmarks can see:
+  ``observable``; those that act in the video: ``moving``; the held-out ones that never do:
+  ``static``, whose MAE is their false firing), the worst expressions, processing frames/s (``PuppetResult.fps``: the per-frame
   work, excluding reading the video), and ``startup_s``: from calling ``run_puppet`` to the first
   frame's weights (loading the rig, the landmark calibration renders, opening the video, the first
   frame's face detection and solve) on a first start, and ``startup_warm_s`` on a second start of the
@@ -102,23 +103,34 @@ def _log(text: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {text}", file=sys.stderr, flush=True)
 
 
-def subject_expressions(subject, held_out=()) -> list[str]:
-    """The expressions scanned for ``subject``: :data:`CORE`, :data:`OPTIONAL` ones it has, ``held_out``."""
+def subject_expressions(subject, held_out=()) -> tuple[list[str], list[str]]:
+    """The expressions scanned for ``subject`` (:data:`CORE`, the :data:`OPTIONAL` ones it has,
+    then ``held_out``) and the held-out ones among them (canonical names).
+
+    A held-out expression the subject does not have is left out (the built-in head has only the
+    core set): the subject is still measured, on fewer static columns.
+    """
     have = set(subject.expressions)
     names = [n for n in CORE if n in have] + [n for n in OPTIONAL if n in have]
+    held = []
     for n in held_out:
-        if n not in names:
-            names.append(subject.select([n])[0])
-    return names
+        try:
+            canonical = subject.select([n])[0]
+        except KeyError:
+            continue
+        if canonical not in names:
+            names.append(canonical)
+            held.append(canonical)
+    return names, held
 
 
 def prepare(seed: int, work: Path, *, resolution: int, held_out=(), ict_dir=None) -> dict:
     """Scans and rig of one population subject in ``work`` (reused when already there)."""
     variation = draw_variation(seed)
     subject = make_subject(variation, ict_dir=ict_dir)
-    names = subject_expressions(subject, held_out)
+    names, held = subject_expressions(subject, held_out)
     scans, rig_dir = work / "scans", work / "rig"
-    info = {"seed": seed, "variation": variation.to_dict(), "scanned": names}
+    info = {"seed": seed, "variation": variation.to_dict(), "scanned": names, "held_out": held}
     synth_json = scans / "synth.json"
     t0 = time.perf_counter()
     info["scans_reused"] = synth_json.exists() and json.loads(synth_json.read_text()).get("expressions") == names
@@ -168,7 +180,8 @@ def weight_metrics(truth: np.ndarray, recovered: np.ndarray, names, observable=N
 
     out = {"expressions": per}
     for label, keep in (("all", lambda n: True),
-                        ("observable", lambda n: observable is None or n in observable)):
+                        ("observable", lambda n: observable is None or n in observable),
+                        ("moving", lambda n: per[n]["acts"]), ("static", lambda n: not per[n]["acts"])):
         out[label] = {"mae": mean_of("mae", keep), "mae_zeros": mean_of("mae_zeros", keep),
                       "r": mean_of("r", keep), "false_firing": mean_of("false_firing", keep),
                       "gain": mean_of("gain", keep)}
@@ -236,7 +249,7 @@ def bench_subject(seed: int, work: Path, *, frames: int, resolution: int, modes,
         raise NoRig(f"{type(exc).__name__}: {exc}") from exc
     res = dict(prep["info"])
     names = prep["rig_names"]
-    program_names = [n for n in names if n not in held_out]
+    program_names = [n for n in names if n not in res["held_out"]]
     truth_acting, segments = expression_schedule(program_names, frames, seed=seed)
     truth = np.zeros((frames, len(names)))
     for j, n in enumerate(program_names):
@@ -277,6 +290,8 @@ def summarize(subjects: list[dict], modes) -> dict:
                               "mae_zeros": worst[mode]["all"]["mae_zeros"], "worst": worst[mode]["worst"]},
             "mean_over_subjects": {k: _r(np.mean([s[mode]["all"][k] for s in ok if s[mode]["all"][k] is not None]))
                                    for k in ("mae", "mae_zeros", "r", "false_firing", "gain")},
+            "moving_mae": [s[mode]["moving"]["mae"] for s in ok],
+            "static_mae": [s[mode]["static"]["mae"] for s in ok],
             "processing_fps": [min(s[mode]["processing_fps"] for s in ok), max(s[mode]["processing_fps"] for s in ok)],
             "startup_s": [min(s[mode]["startup_s"] for s in ok), max(s[mode]["startup_s"] for s in ok)],
             "startup_warm_s": [min(s[mode]["startup_warm_s"] for s in ok), max(s[mode]["startup_warm_s"] for s in ok)],
@@ -302,18 +317,18 @@ def markdown(doc: dict) -> str:
              f"{doc['settings']['frames']} frames, 640x480, {doc['settings']['seed_set']} seeds, "
              f"rig maps {doc['settings']['resolution']}x{doc['settings']['resolution']}. "
              "MAE over every rig expression; zeros = the MAE of an all-zeros answer; lag in frames.", "",
-             "| seed | subject | mode | MAE | zeros | r | false firing | gain | worst (MAE) | lag | frames/s "
-             "| start-up s (first / again) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| seed | subject | mode | MAE | moving / static | zeros | r | false firing | gain | worst (MAE) | lag "
+             "| frames/s | start-up s (first / again) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in doc["subjects"]:
         if "error" in s:
-            lines.append(f"| {s['seed']} | error: {s['error']} | | | | | | | | | | |")
+            lines.append(f"| {s['seed']} | error: {s['error']} | | | | | | | | | | | |")
             continue
         for mode in doc["settings"]["modes"]:
             m = s[mode]
             worst = ", ".join(f"{w['expression']} {w['mae']:.3f}" for w in m["worst"][:2])
             lines.append(f"| {s['seed']} | {_traits(s['variation'])} | {mode} | {m['all']['mae']:.3f} | "
-                         f"{m['all']['mae_zeros']:.3f} | {m['all']['r']} | {m['all']['false_firing']} | "
+                         f"{m['moving']['mae']} / {m['static']['mae']} | {m['all']['mae_zeros']:.3f} | {m['all']['r']} | {m['all']['false_firing']} | "
                          f"{m['all']['gain']} | {worst} | {m['lag']['frames']} | {m['processing_fps']} | "
                          f"{m['startup_s']} / {m['startup_warm_s']} |")
     for skip in doc.get("skipped", []):

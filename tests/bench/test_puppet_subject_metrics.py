@@ -45,3 +45,19 @@ def test_metrics_of_exact_halved_zero_and_absent_answers(bench):
     assert m["worst"][0]["expression"] == "surprise"
     assert m["observable"]["mae"] == pytest.approx(np.mean([a["mae"], b["mae"], c["mae"]]), abs=1e-4)
     assert not s["observable"] and a["observable"]
+    # the expressions that act in the video, and the held-out one that never does
+    assert m["moving"]["mae"] == pytest.approx(np.mean([a["mae"], b["mae"], c["mae"]]), abs=1e-4)
+    assert m["static"]["mae"] == pytest.approx(0.2)
+
+
+def test_held_out_expressions_a_subject_lacks_are_left_out(bench):
+    class Subject:  # what subject_expressions reads of a synth subject
+        expressions = ["neutral", "jawOpen", "smile", "blink", "mouthRight"]
+
+        def select(self, names):
+            if names[0] not in self.expressions:
+                raise KeyError(names[0])
+            return list(names)
+
+    names, held = bench.subject_expressions(Subject(), ("mouthRight", "jawForward"))
+    assert names == ["neutral", "jawOpen", "smile", "blink", "mouthRight"] and held == ["mouthRight"]

@@ -356,3 +356,23 @@ def test_dense_refinement_recovers_a_known_pose_and_expression(photo_dir):
     assert start >= 0.8 and np.abs(solver.w_obs - truth[obs]).max() < 0.1
     offset = solver.pose.project(reference.L0) - reference.pose.project(reference.L0)
     assert np.sqrt((offset ** 2).sum(1).mean()) < 1.0  # px
+
+
+def test_pose_only_solve_keeps_the_weights_that_the_flow_moves(photo_dir):
+    """With the flow refinement, the landmark solve moves the pose only (``weights=False``): the
+    weights go on from the previous frame's, and a full solve would have moved them."""
+    from scanrig.puppet import PoseExpressionSolver
+
+    rig = Rig.load(photo_dir, textures=False)
+    truth = np.zeros(len(rig.names))
+    truth[rig.names.index("jawOpen")] = 0.7
+    exact = _landmarks_as_rendered(rig, truth, yaw=5.0, pitch=-2.0, roll=1.0)
+    solver = PoseExpressionSolver(rig, smoothing=0.0, damping=0.0, perspective=False)
+    held = np.full(len(solver.w_obs), 0.1)
+    solver.w_obs = held.copy()
+    weights, pose = solver.solve(exact, weights=False)
+    assert pose is not None and np.array_equal(solver.w_obs, held)
+    assert np.allclose(weights[solver.observable], held)
+    jaw = list(np.flatnonzero(solver.observable)).index(rig.names.index("jawOpen"))
+    solver.solve(exact)
+    assert abs(solver.w_obs[jaw] - 0.7) < abs(held[jaw] - 0.7) - 0.3

@@ -4,13 +4,26 @@
 blink or a pucker only part of the way, and an expression that moves the skin
 between landmarks (cheeks, lids) hardly moves them.  The rig itself says much
 more: its texture is the subject's skin.  Per frame, :class:`DenseRefiner`
-renders the rig at the landmark solve's pose and weights (grey, at a reduced
-scale, only around the face), measures the optical flow from that render to
-the frame, and takes one Gauss-Newton step of the pose and the weights
-against a thousand or so textured surface points whose projections should
-move by the flow, together with the landmark residuals and the solver's
-temporal prior.  The pose is eliminated (Schur complement) so that the
-weights stay an exact box-constrained QP (:func:`scanrig.retarget.box_qp`).
+renders the rig at the landmark solve's pose and the weights so far (grey, at
+a reduced scale, only around the face), measures the optical flow from that
+render to the frame, and takes one Gauss-Newton step of the pose and the
+weights against a thousand or so textured surface points whose projections
+should move by the flow, together with the landmark residuals and the
+solver's temporal prior.  The pose is eliminated (Schur complement) so that
+the weights stay an exact box-constrained QP (:func:`scanrig.retarget.box_qp`).
+
+The weights are the flow's: :class:`scanrig.puppet.VideoPuppeteer` lets the
+landmark solve move the pose only, and each frame's step starts from the
+previous frame's weights, so the Gauss-Newton iteration goes on from frame to
+frame.  Its fixed point is where the render and the frame show the same skin
+(zero flow), whatever the flow's shrinkage of small motions; a landmark solve
+of the weights first would pull them back every frame towards the tracker's
+bias on this face (on the subject-video benchmark's tuning seeds, mean weight
+error 0.056 with that solve, 0.046 without, at the same frame rate; two flow
+steps per frame after it gave 0.046 at half the frame rate).  A photometric term
+(the expressions' texture changes explaining what the flow leaves, in locally
+normalised grey) made it worse, 0.039 -> 0.040-0.045 at weights 1-10: the
+render's albedo and the frame's lit skin differ by more than a closing lid.
 
 This is analysis by synthesis, with the flow as the data term: unlike the
 landmarks, it has no detector bias to calibrate, since the render and the
@@ -35,6 +48,11 @@ from ..scans import uv_to_pixels
 from .pose import pose_jacobian, sparse_box_qp
 
 __all__ = ["DenseRefiner"]
+
+#: Scale of the flow's robust (Cauchy) weights, frame pixels: a point whose flow is this long
+#: counts half.  2, 4 and 8 gave the same mean weight error on the subject-video benchmark's
+#: tuning seeds (0.056).
+ROBUST_PX = 2.0
 
 
 class DenseRefiner:
@@ -128,19 +146,21 @@ class DenseRefiner:
 
     # ---------------------------------------------------------------- refinement
 
-    def refine(self, frame_gray: np.ndarray, landmarks: np.ndarray) -> None:
+    def refine(self, frame_gray: np.ndarray, landmarks: np.ndarray) -> bool:
         """Refine ``solver.pose`` and ``solver.w_obs`` in place with the flow from render to frame.
 
-        ``frame_gray`` (H, W) uint8; ``landmarks`` (68, 2) the frame's
-        (smoothed) landmarks in pixels, as given to the solver.
+        ``frame_gray`` (H, W) uint8; ``landmarks`` (N, 2) the frame's
+        (smoothed) landmarks in pixels, as given to the solver.  False when
+        there was nothing to measure (no pose yet, the face too small or
+        outside the frame): the solver's state is then unchanged.
         """
         s = self.solver
         pose, w_cur = s.pose, s.w_obs.copy()
         if pose is None or len(w_cur) == 0:
-            return
+            return False
         out = self._render(pose, w_cur, frame_gray.shape)
         if out is None:
-            return
+            return False
         img, gb, lo, scale, verts = out
         mask = gb.face >= 0
         height, width = mask.shape
@@ -150,7 +170,7 @@ class DenseRefiner:
         frame = cv2.warpAffine(frame_gray, m, (width, height), flags=interp, borderMode=cv2.BORDER_REPLICATE)
         inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
         if inner.sum() < 200:  # the face (nearly) outside the frame: nothing to measure
-            return
+            return False
         sigma = max(2.0, 0.03 * width)
         # render and frame differ in exposure and shading: the flow compares their local texture only
         a = normalised_grey(img, inner, inner, sigma)
@@ -162,7 +182,7 @@ class DenseRefiner:
         grad = np.hypot(gx, gy)
         cand = np.flatnonzero(inner.ravel() & (grad.ravel() > np.percentile(grad[inner], 40)))
         if len(cand) < 50:
-            return
+            return False
         pick = self.rng.choice(cand, size=min(self.samples, len(cand)), replace=False)
         rows, cols = np.divmod(pick, width)
         fid = gb.face[rows, cols]
@@ -173,7 +193,7 @@ class DenseRefiner:
         r_dense = flow[rows, cols].astype(np.float64) / scale  # frame pixels
         # robust (Cauchy) weights against flow outliers: occlusions, specularities
         mag = np.linalg.norm(r_dense, axis=1)
-        c = 1.0 / (1.0 + (mag / 2.0) ** 2)
+        c = 1.0 / (1.0 + (mag / ROBUST_PX) ** 2)
 
         x = np.asarray(landmarks, np.float64)[s.valid]
         lmk = s._shape(w_cur)
@@ -207,6 +227,7 @@ class DenseRefiner:
                           translation=pose.translation + dp[4:6], kappa=pose.kappa, origin=pose.origin)
         s.pose, s.w_obs = pose, w_new
         self.last_points = len(pick)
+        return True
 
     @staticmethod
     def _jacobian(pose, pts: np.ndarray, dpts: np.ndarray):

@@ -42,10 +42,11 @@ __all__ = ["LANDMARK_WEIGHTS", "REST_QUANTILE", "REST_SECONDS", "REST_WARMUP", "
 #: dlib's per-landmark confidence (:data:`scanrig.puppet.DLIB68`'s): the jaw contour counts 1/50.
 LANDMARK_WEIGHTS = DLIB68.confidence
 #: The solves' sparsity prior (``sparsity`` of :class:`PoseExpressionSolver`).  Chosen on the
-#: subject-video benchmark's tuning seeds 100, 101, 103 (mean weight error over the three, with
-#: the MediaPipe tracker and the neutral adaptation): 0 gave 0.084, 0.05 0.064, 0.075 0.064,
-#: 0.1 0.064, 0.2 0.073; 0.05 keeps the most correlation (r 0.86 / 0.91 / 0.79).
-SPARSITY = 0.05
+#: subject-video benchmark's tuning seeds 100, 101, 102 with the weights from the flow (mean
+#: weight error over the three): 0.025 gave 0.053, 0.05 0.046, 0.075 0.042, 0.1 0.039, 0.125
+#: 0.039, 0.15 0.041, 0.2 0.045.  (When the landmark solve gave the weights, on seeds 100, 101,
+#: 103: 0 gave 0.084, 0.05 0.064, 0.1 0.064, 0.2 0.073.)
+SPARSITY = 0.1
 #: How much of the sparsity's shrinkage the solves take back on the expressions it lets act
 #: (:func:`scanrig.puppet.pose.sparse_box_qp`'s ``relax``).  Mean weight error on the
 #: subject-video tuning seeds / on the rig's own video (``benchmarks/bench_puppet.py``, photo
@@ -279,8 +280,12 @@ class PoseExpressionSolver:
         g = g + lam_t * w_prev
         return sparse_box_qp(h, g, self.l1 * diag, w_cur, relax=self.relax)
 
-    def solve(self, points: np.ndarray) -> tuple[np.ndarray, Pose]:
-        """Weights (K,) in rig order (unobservable ones 0) and the pose, for (N, 2) landmarks (pixels)."""
+    def solve(self, points: np.ndarray, *, weights: bool = True) -> tuple[np.ndarray, Pose]:
+        """Weights (K,) in rig order (unobservable ones 0) and the pose, for (N, 2) landmarks (pixels).
+
+        ``weights=False``: the pose alone, the weights kept from the previous frame (the flow
+        refinement then moves them: :class:`VideoPuppeteer`).
+        """
         x = np.asarray(points, np.float64)[self.valid]
         w_prev = self.w_obs.copy()
         self.w_prev = w_prev
@@ -292,7 +297,8 @@ class PoseExpressionSolver:
         for _ in range(self.iterations):
             X = self._shape(w)
             pose = self._refine_pose(pose, X, x, kappa_prev=kappa_prev)
-            w = self._solve_weights(pose, X, x, w, w_prev)
+            if weights:
+                w = self._solve_weights(pose, X, x, w, w_prev)
         pose = self._refine_pose(pose, self._shape(w), x, iters=1, kappa_prev=kappa_prev)
         self.pose, self.w_obs = pose, w
         res = x - pose.project(self._shape(w))
@@ -538,10 +544,14 @@ class VideoPuppeteer:
         c, iod = eye_frame(pts, self.scheme)
         # smooth the face's shape (landmarks relative to the eyes), not the head's motion: no lag on head moves
         smooth = self.filter((pts - c) / iod, t) * iod + c
-        w, pose = self.solver.solve(smooth)
+        # with the flow refinement, the landmarks give the pose and the flow the weights: the
+        # landmark solve's weights carry the tracker's bias on a face that is not the rig's
+        w, pose = self.solver.solve(smooth, weights=self.dense is None)
         if self.dense is not None:
-            self.dense.refine(gray, smooth)
-            pose = self.solver.pose
+            if self.dense.refine(gray, smooth):
+                pose = self.solver.pose
+            else:  # nothing to measure the flow on (the face at the frame's edge): landmarks only
+                w, pose = self.solver.solve(smooth)
             w = np.zeros(len(w), np.float32)
             w[self.solver.observable] = self.solver.w_obs
         if self.adapter is not None:
