@@ -134,18 +134,33 @@ def _remove_inconsistent(disp: np.ndarray, ok: np.ndarray, outlier: np.ndarray, 
         outlier[min(excess, key=lambda c: (excess[c], -dev[c]))] = True
 
 
+def _predictions(neighbours: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
+    """Each landmark's predictions from its neighbours as index pairs ``(j, k)``, predicting
+    ``(disp[j] + disp[k]) / 2`` (``j == k``: one neighbour's displacement), padded with -1:
+    two (68, P) int arrays."""
+    rows = []
+    for near in neighbours:
+        rows.append([(j, j) for j in near] + [(j, k) for a, j in enumerate(near) for k in near[a + 1:]])
+    width = max(len(r) for r in rows)
+    pairs = np.full((len(rows), width, 2), -1, dtype=np.intp)
+    for i, r in enumerate(rows):
+        if r:
+            pairs[i, :len(r)] = r
+    return pairs[..., 0], pairs[..., 1]
+
+
+_PRED_J, _PRED_K = _predictions(NEIGHBOURS)
+
+
 def _deviations(disp: np.ndarray, usable: np.ndarray) -> np.ndarray:
     """(68,) distance (mm) of each usable landmark's displacement from the nearest prediction of its
     usable neighbours (one neighbour's displacement, or halfway between two); 0 when it has none."""
-    out = np.zeros(N_LANDMARKS)
-    for i in np.flatnonzero(usable):
-        near = [j for j in NEIGHBOURS[i] if usable[j]]
-        if not near:
-            continue
-        predictions = [disp[j] for j in near]
-        predictions += [0.5 * (disp[j] + disp[k]) for a, j in enumerate(near) for k in near[a + 1:]]
-        out[i] = float(np.min(np.linalg.norm(disp[i] - np.array(predictions), axis=1)))
-    return out
+    known = np.append(usable, False)  # index -1 (padding) reads False
+    ok = known[_PRED_J] & known[_PRED_K] & usable[:, None]
+    predicted = 0.5 * (disp[_PRED_J] + disp[_PRED_K])  # (68, P, 3)
+    dist = np.where(ok, np.linalg.norm(disp[:, None, :] - predicted, axis=2), np.inf)
+    out = dist.min(axis=1)
+    return np.where(np.isfinite(out), out, 0.0)
 
 
 def _excess(disp: np.ndarray, usable: np.ndarray, limit: float) -> float:
