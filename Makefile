@@ -74,9 +74,11 @@ bench-play: setup
 	$(PY) benchmarks/bench_runtime.py
 	$(PY) benchmarks/bench_puppet.py
 
-# Puppeteering on webcam videos of the subject (not of its rig): 3 tuning subjects, 300 frames.
+# Puppeteering on webcam videos of the subject (not of its rig): 3 tuning subjects, 300 frames,
+# with three expressions in the rig that never act in the video (their weight is false firing).
+HELD_OUT := mouthRight,jawForward,browDown_L
 bench-puppet-subject: setup
-	$(PY) benchmarks/bench_puppet_subject.py --subjects 3 --frames 300 --out bench-results
+	$(PY) benchmarks/bench_puppet_subject.py --subjects 3 --frames 300 --held-out $(HELD_OUT) --out bench-results
 
 # Clean deltas before/after (motion outside each region, folds, accuracy) on 4 sealed subjects.
 bench-deltas: setup

@@ -53,6 +53,11 @@ __all__ = ["DenseRefiner"]
 #: counts half.  2, 4 and 8 gave the same mean weight error on the subject-video benchmark's
 #: tuning seeds (0.056).
 ROBUST_PX = 2.0
+#: Variational refinement iterations of the DIS flow (OpenCV's last stage, most of the flow's
+#: cost at this size).  On the subject-video benchmark's tuning seeds (rigs with three held-out
+#: expressions), mean weight error 0.0451 / 0.0449 / 0.0445 / 0.0448 with 5 / 1 / 2 / 3
+#: iterations and 0.0440 with none, the flow 2x faster (15 -> 7 ms on a 190x230 crop).
+FLOW_REFINE_ITERATIONS = 0
 
 
 class DenseRefiner:
@@ -175,7 +180,8 @@ class DenseRefiner:
         # render and frame differ in exposure and shading: the flow compares their local texture only
         a = normalised_grey(img, inner, inner, sigma)
         b = normalised_grey(frame.astype(np.float32) / 255.0, np.ones(inner.shape, np.float32), np.ones_like(inner), sigma)
-        flow = dense_flow(b, a, finest_scale=self.finest_scale, patch_size=8, patch_stride=4, refine_iterations=5)
+        flow = dense_flow(b, a, finest_scale=self.finest_scale, patch_size=8, patch_stride=4,
+                          refine_iterations=FLOW_REFINE_ITERATIONS)
         # textured points of the render (flow is defined by texture), spread over the face
         gx = cv2.Sobel(a, cv2.CV_32F, 1, 0, ksize=3)
         gy = cv2.Sobel(a, cv2.CV_32F, 0, 1, ksize=3)
