@@ -40,7 +40,8 @@ def test_lid_closure_measures_the_opening_between_facing_lid_vertices():
 
 
 def _subject(means, p95s, *, peer=None, rot=0.1, disp=0.1, closure=0.95, stage=0.5, failed=None):
-    ex = {f"e{i}": {"error_mm": {"mean": m, "p95": p}, "rigid": {"rotation_deg": rot, "displacement_mm": disp}}
+    ex = {f"e{i}": {"error_mm": {"mean": m, "p95": p}, "rigid": {"rotation_deg": 0.1, "displacement_mm": 0.1},
+                    "alignment": {"rotation_deg": rot, "displacement_mm": disp}}
           for i, (m, p) in enumerate(zip(means, p95s))}
     out = {"score": {"expressions": ex}, "lid_closure": {"blink right": closure}, "true_lid_closure": {"blink right": 1.0},
            "stage_median_s": stage, "failed": failed or {}}
@@ -64,6 +65,9 @@ def test_summary_names_the_worst_subject_and_pair_and_judges_every_target():
     for bad in (dict(rot=0.3), dict(disp=0.5), dict(closure=0.5), dict(stage=1.5), dict(failed={"x": {}})):
         s = summarize_population({1: _subject([0.4, 0.5], [1.0, 1.2], peer=2.0, **bad)})
         assert not all(x["pass"] for x in s["verdict"].values()), bad
+    # the alignment against the true poses is judged; the static skin's rigid part is a diagnostic
+    s = summarize_population({1: _subject([0.4, 0.5], [1.0, 1.2], peer=2.0, rot=0.3)})
+    assert s["rotation_deg_max"] == 0.3 and s["static_rigid_rotation_deg_max"] == 0.1
 
 
 @pytest.mark.slow
@@ -80,4 +84,7 @@ def test_one_drawn_subject_end_to_end(tmp_path, ict_dir, monkeypatch):
     assert len(means) + len(subject["failed"]) == 3 and all(0.0 < m < 10.0 for m in means), means
     assert out["summary"]["built_pairs"] == len(means)
     assert subject["stage_median_s"] > 0
+    # the alignment the build applied, against the true poses: recorded and sane for every expression
+    turns = [e["alignment"]["rotation_deg"] for e in subject["score"]["expressions"].values()]
+    assert len(turns) == len(means) and all(0.0 <= t < 3.0 for t in turns), turns
     assert {"blink right", "blink left"} <= set(subject["true_lid_closure"]), subject["true_lid_closure"]

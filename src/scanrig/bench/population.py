@@ -10,8 +10,10 @@ head poses, a fringe over the forehead), and for each one:
 2. ``build``: :func:`scanrig.pipeline.build` in a child process (2 jobs; a failing expression is
    left out and reported, never the subject's whole rig);
 3. ``score``: every built expression against the ground truth (:mod:`scanrig.bench.score`):
-   correspondence error, the rig's residual rigid motion on the static skin (the alignment
-   error), and the lids' closure in closing-eye expressions;
+   correspondence error, the rigid alignment the build applied against the true poses (the
+   issue's bound; the rig's residual rigid motion on the static skin, which mixes in the
+   correspondence's error, is kept as a diagnostic), and the lids' closure in closing-eye
+   expressions;
 4. ``template_fit``: the template-fitting peer on the same scans, scored the same way.
 
 **Seeds.**  :data:`TUNING_SEEDS` may be looked at while tuning; :data:`SEALED_SEEDS` are for
@@ -188,6 +190,7 @@ def summarize_population(subjects: dict) -> dict:
     """The population's figures: per (subject, expression) pairs, the worst subject and pair, the
     peer ratio, lid closure, alignment and speed, each against :data:`TARGETS`."""
     pairs, peer_means, ours_means, closures, rot, disp, stage = [], [], [], [], [], [], []
+    static_rot, static_disp = [], []
     built = failed = 0
     for seed, s in subjects.items():
         if "score" not in s:
@@ -196,10 +199,14 @@ def summarize_population(subjects: dict) -> dict:
         for name, e in s["score"]["expressions"].items():
             built += 1
             pairs.append((seed, name, e["error_mm"]["mean"], e["error_mm"]["p95"]))
+            aligned = e.get("alignment") or {}
+            if aligned:
+                rot.append(aligned["rotation_deg"])
+                disp.append(aligned["displacement_mm"])
             rigid = e.get("rigid") or {}
             if rigid:
-                rot.append(rigid["rotation_deg"])
-                disp.append(rigid["displacement_mm"])
+                static_rot.append(rigid["rotation_deg"])
+                static_disp.append(rigid["displacement_mm"])
             ours_means.append(e["error_mm"]["mean"])
             pe = (s.get("peer_score") or {}).get("expressions", {}).get(name)
             if pe:
@@ -231,6 +238,8 @@ def summarize_population(subjects: dict) -> dict:
         "worst_pair": {"seed": worst[0], "expression": worst[1], "mean_mm": worst[2], "p95_mm": worst[3]},
         "rotation_deg_max": float(max(rot)) if rot else None,
         "displacement_mm_max": float(max(disp)) if disp else None,
+        "static_rigid_rotation_deg_max": float(max(static_rot)) if static_rot else None,
+        "static_rigid_displacement_mm_max": float(max(static_disp)) if static_disp else None,
         "lid_closure_min": float(min(closures)) if closures else None,
         "stage_median_s_max": float(max(stage)) if stage else None,
     }
@@ -259,10 +268,10 @@ def _verdict(s: dict) -> dict:
         f"lid closure >= {t['lid_closure']:.0%} of the truth's":
             check(s["lid_closure_min"] and round(s["lid_closure_min"], 3),
                   (s["lid_closure_min"] or 0) >= t["lid_closure"]),
-        f"rigid rotation <= {t['rotation_deg']} deg":
+        f"alignment rotation vs the true pose <= {t['rotation_deg']} deg":
             check(s["rotation_deg_max"] and round(s["rotation_deg_max"], 3),
                   (s["rotation_deg_max"] or np.inf) <= t["rotation_deg"]),
-        f"rigid displacement <= {t['displacement_mm']} mm":
+        f"alignment displacement vs the true pose <= {t['displacement_mm']} mm":
             check(s["displacement_mm_max"] and round(s["displacement_mm_max"], 3),
                   (s["displacement_mm_max"] or np.inf) <= t["displacement_mm"]),
         f"stages 2-7 median < {t['stage_median_s']} s per expression, every subject":
@@ -286,23 +295,29 @@ def population_markdown(report: dict) -> str:
                   "| target | value | pass |", "|---|---|---|"]
         lines += [f"| {k} | {v['value']} | {'yes' if v['pass'] else '**no**'} |" for k, v in s["verdict"].items()]
     lines += ["", "| seed | subject | mean (mm) | worst expression (mean / p95 mm) | template fitting (mm) | "
-              "lid closure | rigid rot (deg) / disp (mm), worst | stages 2-7 median (s) | failed |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              "lid closure | alignment rot (deg) / disp (mm), worst | static skin's rigid part, worst | "
+              "stages 2-7 median (s) | failed |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for seed, sub in report["subjects"].items():
         if "score" not in sub:
-            lines.append(f"| {seed} | {_describe(sub.get('variation', {}))} | - | {sub.get('error', '-')} | | | | | |")
+            lines.append(f"| {seed} | {_describe(sub.get('variation', {}))} | - | {sub.get('error', '-')} | | | | | | |")
             continue
         ex = sub["score"]["expressions"]
         worst = max(ex, key=lambda n: ex[n]["error_mm"]["mean"])
         mean = np.mean([e["error_mm"]["mean"] for e in ex.values()])
         peer = sub.get("peer_score", {}).get("summary", {}).get("error_mean_mm")
         closure = ", ".join(f"{n} {c:.0%}" for n, c in sub.get("lid_closure", {}).items() if c is not None) or "-"
-        rig = [e.get("rigid") or {} for e in ex.values()]
-        rot = max((r.get("rotation_deg", 0.0) for r in rig), default=0.0)
-        disp = max((r.get("displacement_mm", 0.0) for r in rig), default=0.0)
+        def worst_of(key):
+            found = [e.get(key) or {} for e in ex.values()]
+            return (max((r.get("rotation_deg", 0.0) for r in found), default=0.0),
+                    max((r.get("displacement_mm", 0.0) for r in found), default=0.0))
+
+        rot, disp = worst_of("alignment")
+        static_rot, static_disp = worst_of("rigid")
         failed = ", ".join(sub.get("failed", {})) or "-"
         lines.append(f"| {seed} | {_describe(sub['variation'])} | {mean:.2f} | {worst} "
                      f"{ex[worst]['error_mm']['mean']:.2f} / {ex[worst]['error_mm']['p95']:.2f} | "
                      f"{peer if peer is None else f'{peer:.2f}'} | {closure} | {rot:.2f} / {disp:.2f} | "
+                     f"{static_rot:.2f} / {static_disp:.2f} | "
                      f"{sub.get('stage_median_s') or 0:.2f} | {failed} |")
     return "\n".join(lines) + "\n"

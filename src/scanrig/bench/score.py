@@ -24,7 +24,11 @@ also converts the scan unit to millimetres.  Per expression:
   point on the expression subject mesh); small ``surface_mm`` with large
   ``error_mm`` means the shape has the right surface but slid along it;
 * ``rigid`` / ``error_after_rigid_mm``: :func:`rigid_part`, the share of the
-  error that is a rigid misalignment, measured on the skin that does not move;
+  error that is a rigid misalignment, measured on the skin that does not move
+  (the alignment's error and the correspondence's, mixed);
+* ``alignment`` (:func:`score_rig_dir`, when rig.json records the alignment the
+  build applied): that alignment against the true poses (rotation, mean
+  displacement over the face);
 * ``texture``: :func:`texture_drift` of the expression texture against the
   neutral texture over the face texels (the rig's UV layout rasterised from
   the triangles whose three vertices are scored).
@@ -54,6 +58,7 @@ from ..core import (
     transform_points,
 )
 from ..scans import uv_to_pixels
+from .alignment import alignment_errors
 
 __all__ = [
     "GroundTruth",
@@ -591,10 +596,24 @@ def read_rig_dir(rig_dir: str | Path) -> dict:
 
 
 def score_rig_dir(rig_dir: str | Path, gt_dir: str | Path | GroundTruth, **kwargs) -> dict:
-    """:func:`score_rig` of the rig written in ``rig_dir`` (shapes/*.obj, textures/*.png, rig.json)."""
+    """:func:`score_rig` of the rig written in ``rig_dir`` (shapes/*.obj, textures/*.png, rig.json),
+    with each expression's ``alignment``: the rigid alignment the build applied (rig.json's
+    ``quality[name]["alignment_mm"]``, after its refinement by the correspondence) against the
+    exact one from the synth poses (:func:`scanrig.bench.alignment.alignment_errors`, over the
+    rig's neutral vertices), where rig.json records it."""
     r = read_rig_dir(rig_dir)
-    return score_rig(r["neutral"], r["shapes"], gt_dir, neutral_name=r["neutral_name"], faces=r["faces"],
-                     uv=r["uv"], neutral_texture=r["neutral_texture"], textures=r["textures"] or None, **kwargs)
+    gt = gt_dir if isinstance(gt_dir, GroundTruth) else load_groundtruth(gt_dir)
+    out = score_rig(r["neutral"], r["shapes"], gt, neutral_name=r["neutral_name"], faces=r["faces"],
+                    uv=r["uv"], neutral_texture=r["neutral_texture"], textures=r["textures"] or None, **kwargs)
+    meta = r["metadata"]
+    quality, scale = meta.get("quality", {}), float(meta.get("mm_per_unit", 1.0))
+    applied = {n: (np.asarray(q["alignment_mm"], np.float64), float(q.get("unit_mm_per_unit", scale)))
+               for n, q in quality.items() if "alignment_mm" in q}
+    errors = alignment_errors(applied, gt, r["neutral_name"], scale, np.asarray(r["neutral"]) * scale)
+    for name, entry in out.get("expressions", {}).items():
+        if name in errors:
+            entry["alignment"] = errors[name]
+    return out
 
 
 def score_rig_object(rig, gt_dir: str | Path | GroundTruth, *, neutral_name: str | None = None, **kwargs) -> dict:

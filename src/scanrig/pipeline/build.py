@@ -908,6 +908,8 @@ def solve_expression(prepared: PreparedExpression, neutral: NeutralStage, *, edi
         "alignment_correction_mm": float(refine["correction_mm"]),
         "alignment_correction_deg": float(refine["rotation_deg"]),
         "alignment_static_fraction": float(refine["inlier_fraction"]),
+        # the rigid alignment as applied: the expression scan (its unit scaled to mm) -> head frame (mm)
+        "alignment_mm": np.round(delta @ alignment.matrix, 9).tolist(),
         "landmark_residual_px": float(corr.landmark_residual_px),
         "landmark_residual_mm": float(corr.landmark_residual_px * mm_per_px),
         "flow_confidence": float(conf.mean()) if conf.size else 0.0,
