@@ -280,6 +280,13 @@ def _verdict(s: dict) -> dict:
     }
 
 
+
+def _worst_motion(expressions: dict, key: str) -> tuple[float, float]:
+    """The largest ``rotation_deg`` and ``displacement_mm`` of ``expressions[*][key]`` (0 where absent)."""
+    found = [e.get(key) or {} for e in expressions.values()]
+    return (max((r.get("rotation_deg", 0.0) for r in found), default=0.0),
+            max((r.get("displacement_mm", 0.0) for r in found), default=0.0))
+
 def population_markdown(report: dict) -> str:
     """``population.md``: the verdict, then one row per subject and the worst pairs."""
     s = report["summary"]
@@ -307,13 +314,8 @@ def population_markdown(report: dict) -> str:
         mean = np.mean([e["error_mm"]["mean"] for e in ex.values()])
         peer = sub.get("peer_score", {}).get("summary", {}).get("error_mean_mm")
         closure = ", ".join(f"{n} {c:.0%}" for n, c in sub.get("lid_closure", {}).items() if c is not None) or "-"
-        def worst_of(key):
-            found = [e.get(key) or {} for e in ex.values()]
-            return (max((r.get("rotation_deg", 0.0) for r in found), default=0.0),
-                    max((r.get("displacement_mm", 0.0) for r in found), default=0.0))
-
-        rot, disp = worst_of("alignment")
-        static_rot, static_disp = worst_of("rigid")
+        rot, disp = _worst_motion(ex, "alignment")
+        static_rot, static_disp = _worst_motion(ex, "rigid")
         failed = ", ".join(sub.get("failed", {})) or "-"
         lines.append(f"| {seed} | {_describe(sub['variation'])} | {mean:.2f} | {worst} "
                      f"{ex[worst]['error_mm']['mean']:.2f} / {ex[worst]['error_mm']['p95']:.2f} | "
