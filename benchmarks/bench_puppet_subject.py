@@ -393,6 +393,14 @@ def main(argv=None) -> dict:
                 _log(f"seed {seed}: failed: {exc!r}")
                 doc["subjects"].append({"seed": seed, "error": repr(exc)})
     doc["settings"]["seeds"] = [s["seed"] for s in doc["subjects"]]
+    def key(name: str) -> str:
+        return name.lower().replace("_", "")
+
+    measured = {key(n) for s in doc["subjects"] for n in s.get("held_out", [])}
+    unknown = [n for n in held_out if key(n) not in measured]
+    if unknown:  # a misspelt name must not pass for an expression that never fired
+        doc["settings"]["held_out_on_no_subject"] = unknown
+        _log(f"warning: --held-out {', '.join(unknown)}: no subject has it, so it was measured on none")
     doc["summary"] = summarize([s for s in doc["subjects"] if "error" not in s], modes)
     doc["total_s"] = round(time.perf_counter() - t_start, 1)
     a.out.mkdir(parents=True, exist_ok=True)
