@@ -147,14 +147,15 @@ def bench(
     population: Annotated[int, typer.Option(help="Benchmark N > 0 virtual subjects drawn from seeds instead (population.md); 0: the two-subject benchmark.")] = 0,
     sealed: Annotated[bool, typer.Option("--sealed", help="With --population: the sealed seeds, for reporting (never tune on them).")] = False,
     no_peer: Annotated[bool, typer.Option("--no-peer", help="With --population: skip template fitting.")] = False,
+    keep: Annotated[bool, typer.Option("--keep", help="Keep the scans and rigs in OUT/work (for a look at the worst subject) instead of a temporary folder.")] = False,
 ) -> None:
     """Benchmark accuracy and speed against ground truth and the template-fitting peer."""
     try:
         if population:
             summary = run_population_bench(out, n=population, sealed=sealed, quick=quick, peer=not no_peer,
-                                           console=console)
+                                           console=console, keep=keep)
         else:
-            summary = run_bench(out, quick=quick, subject=subject, runs=runs, console=console)
+            summary = run_bench(out, quick=quick, subject=subject, runs=runs, console=console, keep=keep)
     except ScanrigError as exc:
         fail(exc)
     print(json.dumps(summary.get("verdict", {}), indent=2))
