@@ -4,6 +4,8 @@ The paper's three steps, one module each, composed by :func:`correspond`:
 
 * :mod:`.prewarp`: the Delaunay landmark pre-warp (:func:`prewarp`), and inside a
   closing eye the pre-warp's say (:func:`eye_closure_weight`);
+* :mod:`.jaw`: an open jaw's chin found on the geometry (:func:`track_chin`), whose skin
+  points pre-warp where the detector's jaw outline slides over the skin;
 * :mod:`.flow`: the flow images and DIS optical flow with confidence and fill
   (:func:`dense_flow`, :func:`normalised_grey`);
 * :mod:`.warp`: resampling maps through a field (:func:`warp_maps`); points are read from fields
@@ -15,6 +17,7 @@ The paper's three steps, one module each, composed by :func:`correspond`:
 from .correspondence import Correspondence, correspond
 from .edits import EDITS_SUFFIX, Edits, find_edits, load_edits, parse_edits
 from .flow import NEUTRAL_GREY, dense_flow, flow_image, normalised_grey, push_pull
+from .jaw import ChinTrack, track_chin
 from .prewarp import (
     CLOSED_LID_GAP_PX,
     DETECTED_LID_BAND,
@@ -27,9 +30,9 @@ from .prewarp import (
 from .warp import warp_maps
 
 __all__ = [
-    "CLOSED_LID_GAP_PX",
+    "CLOSED_LID_GAP_PX", "ChinTrack",
     "Correspondence", "DETECTED_LID_BAND", "EDITS_SUFFIX", "Edits", "LID_BAND", "NEUTRAL_GREY", "correspond",
     "dense_flow", "eye_closure_weight",
     "find_edits", "flow_image", "load_edits", "parse_edits", "normalised_grey", "prewarp", "prewarp_field", "push_pull",
-    "uncross_lids", "warp_maps",
+    "track_chin", "uncross_lids", "warp_maps",
 ]

@@ -64,6 +64,7 @@ from ..core import CHIN, JAW, N_LANDMARKS, sample_texture
 from ..unwrap import FaceMaps
 from .edits import Edits, _draw_dots, _polygon_mask
 from .flow import _flow_pass, flow_image, pin_bumps
+from .jaw import track_chin
 from .prewarp import _vet_landmarks, eye_closure_weight, prewarp, uncross_lids
 from .warp import _kernels, _remap, warp_maps
 
@@ -78,22 +79,31 @@ __all__ = ["Correspondence", "correspond"]
 #: (mean 4 mm, p95 21 mm on jawOpen).  So they are used only when the lower lip drops by more than
 #: ``_JAW_OPEN_PX`` (px at 1024) and the chin points drop at least ``_CHIN_FOLLOWS`` of that (the chin is
 #: farther from the hinge than the lip; its skin's drop in map rows is 0.4-0.9 of the lip's on the
-#: tuning subjects, foreshortened under the chin).
+#: tuning subjects, foreshortened under the chin).  Where the jaw opens and its chin is found on the
+#: geometry (:func:`scanrig.correspond.track_chin`), the chin's own skin points pre-warp instead and
+#: the contour is left out.
 _CONTOUR = np.array(JAW)
 _LOWER_LIP = np.array([56, 57, 58])
 _JAW_OPEN_PX = 20.0
 _CHIN_FOLLOWS = 0.4
 
 
+def _lip_drop(source_lm: np.ndarray, target_lm: np.ndarray, ok: np.ndarray) -> float | None:
+    """Median drop of the lower lip's landmarks (map rows, pixels); None without them."""
+    if len(ok) <= int(_LOWER_LIP.max()):
+        return None
+    lip = _LOWER_LIP[ok[_LOWER_LIP]]
+    return float(np.median(source_lm[lip, 1] - target_lm[lip, 1])) if lip.size else None
+
+
 def _contour_follows_jaw(source_lm: np.ndarray, target_lm: np.ndarray, ok: np.ndarray, scale: float) -> bool:
     """Whether the jaw contour landmarks may pre-warp: the jaw opens and the chin follows the lower lip."""
-    if len(ok) <= int(max(_LOWER_LIP.max(), max(CHIN))):
+    lip_drop = _lip_drop(source_lm, target_lm, ok)
+    if lip_drop is None or len(ok) <= int(max(CHIN)):
         return False
-    lip = _LOWER_LIP[ok[_LOWER_LIP]]
     chin = np.array(CHIN)[ok[np.array(CHIN)]]
-    if lip.size == 0 or chin.size == 0:
+    if chin.size == 0:
         return False
-    lip_drop = float(np.median(source_lm[lip, 1] - target_lm[lip, 1]))
     chin_drop = float(np.median(source_lm[chin, 1] - target_lm[chin, 1]))
     return lip_drop > _JAW_OPEN_PX * scale and chin_drop >= _CHIN_FOLLOWS * lip_drop
 
@@ -132,7 +142,8 @@ class Correspondence:
         used, ``rejected`` as isolated blunders, ``dropped`` to avoid
         fold-overs, ``jaw_contour`` whether the jaw contour pre-warped, residual
         RMS over all valid and over used ones);
-        ``triangles`` of the pre-warp.
+        ``triangles`` of the pre-warp; ``chin`` the open jaw's chin track
+        (:meth:`scanrig.correspond.ChinTrack.to_dict`) or None.
     follows_prewarp : (H, W) bool or None
         Where the correspondence is the pre-warp's, not the flow's: the
         closing eyes (:func:`scanrig.correspond.eye_closure_weight` at least
@@ -195,10 +206,13 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
         pre-warp over less of its lid (:func:`eye_closure_weight`).
     jaw_contour : bool, optional
         Pre-warp on the jaw contour landmarks (0-16) too.  By default only when
-        the jaw opens and the detected chin follows the lower lip: they are
-        outline points, not skin points, and slide along the skin (see
-        ``_CONTOUR``); otherwise the flow follows the jaw and chin.  Always
-        with ``method="landmarks"``, where there is no flow.
+        the jaw opens, the chin is not found on the geometry and the detected
+        chin follows the lower lip: they are outline points, not skin points,
+        and slide along the skin (see ``_CONTOUR``).  When the jaw opens (the
+        lower lip drops by more than 20 px at 1024) the chin patch is tracked on
+        the maps' geometry (:func:`scanrig.correspond.track_chin`) and its skin
+        points pre-warp instead; otherwise the flow follows the jaw and chin.
+        Always with ``method="landmarks"``, where there is no flow.
     target_bridged : (H, W) bool, optional
         Pixels where the target (neutral) has no data but the rig's mesh
         does (its small holes spanned by a membrane,
@@ -262,6 +276,14 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
     # 2. vet the landmarks against a coarse independent flow, then the pre-warp field from
     #    pins (protected) + landmarks + border anchors
     prewarp_ok = lm_ok.copy()
+    chin = None
+    if jaw_contour is None and method == "both" and len(lm_ok) == N_LANDMARKS:
+        drop = _lip_drop(src_lm, tgt_lm, lm_ok)
+        if drop is not None and drop > _JAW_OPEN_PX * scale:  # an open jaw: its chin, on the geometry
+            chin = track_chin(source, target, src_lm, tgt_lm, lm_ok)
+            if chin is not None:  # the chin's skin points replace the outline, which slides over it
+                jaw_contour = False
+        lap("track_chin")
     if jaw_contour is None:  # without the flow (the ablation) nothing else would follow the jaw
         jaw_contour = method == "landmarks" or _contour_follows_jaw(src_lm, tgt_lm, lm_ok, scale)
     if not jaw_contour:
@@ -271,8 +293,9 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
     rejected_idx = lm_idx[rejected]
     lm_idx = lm_idx[~rejected]
     lap("vet_landmarks")
-    pts_src = np.concatenate([pins_px[:, 0], src_lm[lm_idx]])
-    pts_tgt = np.concatenate([pins_px[:, 1], tgt_lm[lm_idx]])
+    no_chin = np.zeros((0, 2))
+    pts_src = np.concatenate([pins_px[:, 0], src_lm[lm_idx], chin.source_xy if chin is not None else no_chin])
+    pts_tgt = np.concatenate([pins_px[:, 1], tgt_lm[lm_idx], chin.target_xy if chin is not None else no_chin])
     pre, info = prewarp(pts_src, pts_tgt, shape=(h, w), anchors=anchors, n_protected=n_pins)
     lap("prewarp_field")
 
@@ -327,7 +350,8 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
     cv = conf[sub][tv]
     fe = fb_err[sub][tv]
     fm = np.linalg.norm(flow[sub], axis=2)[tv]
-    dropped = lm_idx[info["dropped"][info["dropped"] >= n_pins] - n_pins].tolist()
+    dropped_points = info["dropped"][(info["dropped"] >= n_pins) & (info["dropped"] < n_pins + len(lm_idx))]
+    dropped = lm_idx[dropped_points - n_pins].tolist()
     lap("diagnostics")
     timings["total"] = round((time.perf_counter() - t_start) * 1e3, 2)
     stats = {
@@ -347,10 +371,12 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
                  "residual_max_px": float(np.nanmax(pin_res)) if n_pins else 0.0,
                  "residual_rms_px": float(np.sqrt(np.nanmean(pin_res**2))) if n_pins else 0.0,
                  "dropped": int(n_pins - np.count_nonzero(info["kept"] < n_pins))},
-        "landmarks": {"valid": int(lm_ok.sum()), "used": int(np.count_nonzero(info["kept"] >= n_pins)),
+        "landmarks": {"valid": int(lm_ok.sum()),
+                      "used": int(np.count_nonzero((info["kept"] >= n_pins) & (info["kept"] < n_pins + len(lm_idx)))),
                       "rejected": rejected_idx.tolist(), "dropped": dropped, "jaw_contour": bool(jaw_contour),
                       "residual_rms_px": landmark_rms, "residual_rms_used_px": used_rms},
         "triangles": int(len(info["triangles"])),
+        "chin": chin.to_dict() if chin is not None else None,
     }
     return Correspondence(source_xy=source_xy, warped=warped, confidence=conf,
                           landmark_residual_px=landmark_rms, stats=stats,

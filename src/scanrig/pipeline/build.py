@@ -912,6 +912,8 @@ def solve_expression(prepared: PreparedExpression, neutral: NeutralStage, *, edi
         "alignment_mm": np.round(delta @ alignment.matrix, 9).tolist(),
         "landmark_residual_px": float(corr.landmark_residual_px),
         "landmark_residual_mm": float(corr.landmark_residual_px * mm_per_px),
+        # an open jaw's chin, tracked on the geometry (scanrig.correspond.track_chin), or None
+        "chin_track": corr.stats.get("chin"),
         "flow_confidence": float(conf.mean()) if conf.size else 0.0,
         "filled_vertices": int(filled.sum()),
         "filled_fraction": float(filled.mean()),

@@ -1,0 +1,258 @@
+"""The open jaw's chin, found on the geometry: pre-warp points on the same skin as the jaw drops.
+
+A detector's jaw contour (iBUG 0-16) is the face's *outline* in a frontal view, not a set of skin
+points: as the jaw opens, the outline slides over the chin.  Where the detected chin does not
+follow the lower lip, ``_contour_follows_jaw`` in :mod:`scanrig.correspond.correspondence` leaves
+the contour out, and the pre-warp spreads the lip's motion between the lip and the map's fixed
+border: the chin lags its skin by 20-40 px at 512, which the flow cannot make up; where it is
+used, it pulls the skin along the outline.  Either way jawOpen scored 3.2-4.4 mm mean, p95 13-25
+mm on tuning subjects 100, 102, 103 and 109.  With the subject's true jaw-contour points in the
+pre-warp instead (an experiment: ``benchmarks/README.md``, the population) the same subjects
+scored 1.1-2.3 mm: the chin's skin points are what the pre-warp lacks.
+
+The chin is bone under thin skin, and it is a dome: a patch of it moves almost rigidly (the
+tuning subjects' truth: a patch of 20 mm radius moves 37-42 mm with 1.8-2.6 mm of non-rigid
+residual, turning 3-6 degrees), and a dome locks a translation in every direction.  So
+:func:`track_chin` takes the neutral's chin patch (below the lower lip, from the position map)
+and slides it onto the expression's surface by point-to-plane ICP, translation only, started
+from the lower lip's 3D motion (a few starts, the best fit kept).  A fit whose chin does not drop
+with the lip is refused: a dome fits other domes (the lip's).  The patch's centre and eight
+points around it, each paired with the expression pixel whose surface point is nearest to where
+the patch put it, become pre-warp points (skin points, unlike the contour).
+
+The translation is a model of the chin's motion, not of the jaw's: a jaw that turns by 20
+degrees turns the patch by as much, and the points at its rim (15 mm out) are then up to 5 mm
+off, which the flow is left to correct.  The virtual subjects' jawOpen turns the chin by 2-6
+degrees only, so this was not measured on a real jaw's rotation.
+
+Convention
+----------
+Map pixels ``(x, y) = (column, row)``, pixel centres at integers; positions in the head frame (mm),
+as in :class:`scanrig.unwrap.FaceMaps`.  Lengths are given in outer eye-corner distances (3D), so
+they hold at any map resolution and head size.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..core import EYE_CORNERS, INNER_EYE_CORNERS, OUTER_EYE_CORNERS, sample_texture
+from ..unwrap import FaceMaps
+
+__all__ = ["CHIN_BELOW_LIP", "CHIN_RADIUS", "ChinTrack", "track_chin"]
+
+#: The chin patch's centre lies this far (3D) below the lower lip's centre (iBUG 57), in outer
+#: eye-corner distances (the truth's chin front: 0.35-0.38 on the tuning subjects).
+CHIN_BELOW_LIP = 0.33
+#: The patch's radius (3D), eye-corner distances (about 21 mm).
+CHIN_RADIUS = 0.24
+#: Starts of the ICP: these multiples of the lower lip's 3D motion.
+STARTS = (0.7, 0.85, 1.0)
+#: A fit is kept when its patch's median point-to-plane residual is under this (eye-corner distances:
+#: about 1.5 mm) and at least ``MIN_INLIERS`` of the patch lies on the expression's surface.
+MAX_RESIDUAL = 0.017
+MIN_INLIERS = 0.7
+#: A patch point farther than this from the expression's surface (eye-corner distances, ~5 mm) is an
+#: outlier of an ICP step.
+OUTLIER = 0.055
+#: The pre-warp points: the patch's centre and eight around it, this share of its radius out.
+RING = 0.7
+#: The chin must drop (along the face's up, from the lips to the eyes) at least this share of the
+#: lower lip's drop (the truth: 0.78-0.84 on the tuning subjects; fits that slid to the wrong
+#: place: 0.11 and 0.44, a right one 0.57).
+MIN_FOLLOW = 0.5
+#: Outer over inner eye-corner distance (3D), for a face whose outer corners are not on the map
+#: (2.3-2.8 on the tuning subjects' truth).
+OUTER_PER_INNER = 2.4
+_LOWER_LIP = (56, 57, 58)
+_ITERATIONS = 20
+
+
+@dataclass
+class ChinTrack:
+    """The chin patch moved onto the expression.
+
+    Attributes
+    ----------
+    translation_mm : (3,) float
+        The patch's motion, head frame (mm).
+    lip_motion_mm : (3,) float
+        The lower lip landmarks' median motion (mm), where the ICP started from.
+    residual_mm : float
+        Median point-to-plane distance of the moved patch to the expression's surface.
+    inlier_fraction : float
+        Share of the patch within the outlier distance of the expression's surface.
+    target_xy, source_xy : (K, 2) float
+        Pre-warp point pairs: neutral map pixels and the expression map pixels of the same skin.
+    """
+
+    translation_mm: np.ndarray
+    lip_motion_mm: np.ndarray
+    residual_mm: float
+    inlier_fraction: float
+    target_xy: np.ndarray
+    source_xy: np.ndarray
+
+    def to_dict(self) -> dict:
+        return {"translation_mm": [round(float(v), 3) for v in self.translation_mm],
+                "lip_motion_mm": [round(float(v), 3) for v in self.lip_motion_mm],
+                "residual_mm": round(self.residual_mm, 3), "inlier_fraction": round(self.inlier_fraction, 3),
+                "points": int(len(self.target_xy))}
+
+
+def _read(maps: FaceMaps, xy: np.ndarray) -> np.ndarray:
+    """(N, 3) head-frame points at map pixels ``xy`` (N, 2); NaN where the map has no data."""
+    pos = sample_texture(maps.position, xy, outside="nan").reshape(-1, 3)
+    ok = sample_texture(maps.valid.astype(np.float32), xy, outside="nan").reshape(-1) > 0.999
+    return np.where(ok[:, None], pos, np.nan)
+
+
+def _eye_scale(maps: FaceMaps, landmarks_xy: np.ndarray) -> float | None:
+    """The outer eye corners' 3D distance (mm) on ``maps``, or the inner ones' times
+    :data:`OUTER_PER_INNER` where an outer corner lies on a hole (glasses rims, a scan's gap)."""
+    for corners, factor in ((OUTER_EYE_CORNERS, 1.0), (INNER_EYE_CORNERS, OUTER_PER_INNER)):
+        xy = landmarks_xy[list(corners)]
+        if np.isfinite(xy).all():
+            p = _read(maps, xy)
+            if np.isfinite(p).all():
+                return factor * float(np.linalg.norm(p[0] - p[1]))
+    return None
+
+
+def _icp_translation(patch: np.ndarray, tree: cKDTree, cloud: np.ndarray, normals: np.ndarray,
+                     start: np.ndarray, outlier_mm: float) -> tuple[np.ndarray, float, float]:
+    """Point-to-plane ICP, translation only: ``(t, median residual, inlier share)``."""
+    t = start.astype(np.float64).copy()
+    for _ in range(_ITERATIONS):
+        dist, idx = tree.query(patch + t)
+        keep = dist < outlier_mm
+        if keep.sum() < 6:
+            return t, np.inf, 0.0
+        n = normals[idx[keep]]
+        r = np.einsum("ij,ij->i", n, cloud[idx[keep]] - (patch[keep] + t))  # signed distance along n
+        step = np.linalg.lstsq(n, r, rcond=None)[0]  # (n . step = r) in the least-squares sense
+        t += step
+        if np.linalg.norm(step) < 0.01:
+            break
+    dist, idx = tree.query(patch + t)
+    keep = dist < outlier_mm
+    if not keep.any():
+        return t, np.inf, 0.0
+    r = np.abs(np.einsum("ij,ij->i", normals[idx[keep]], cloud[idx[keep]] - (patch[keep] + t)))
+    return t, float(np.median(r)), float(keep.mean())
+
+
+def track_chin(source: FaceMaps, target: FaceMaps, source_landmarks: np.ndarray, target_landmarks: np.ndarray,
+               valid: np.ndarray) -> ChinTrack | None:
+    """The neutral's (target's) chin patch moved onto the expression (source) by translation-only ICP.
+
+    Parameters
+    ----------
+    source, target : FaceMaps
+        Expression and neutral maps, rigidly aligned (head frame), same (H, W).
+    source_landmarks, target_landmarks : (68, 2) float
+        Map pixels ``(x, y)``; the lower lip (56-58) and the outer eye corners (36, 45) are used.
+    valid : (68,) bool
+        Landmarks found in both maps.
+
+    Returns
+    -------
+    ChinTrack or None
+        None when the landmarks it needs are missing, the neutral has no chin below the lip, or no
+        start fits the expression's surface within :data:`MAX_RESIDUAL` and :data:`MIN_INLIERS`.
+    """
+    src_lm = np.asarray(source_landmarks, np.float64)
+    tgt_lm = np.asarray(target_landmarks, np.float64)
+    ok = np.asarray(valid, bool) & np.isfinite(src_lm).all(1) & np.isfinite(tgt_lm).all(1)
+    lip = [i for i in _LOWER_LIP if ok[i]]
+    scale = _eye_scale(target, tgt_lm) or _eye_scale(source, src_lm)
+    if not lip or scale is None:
+        return None
+    lip_t, lip_s = _read(target, tgt_lm[lip]), _read(source, src_lm[lip])
+    both = np.isfinite(lip_t).all(1) & np.isfinite(lip_s).all(1)
+    if not both.any():
+        return None
+    lip_motion = np.median(lip_s[both] - lip_t[both], axis=0)
+
+    # the chin centre: down the lower lip's column, the first neutral pixel that far from the lip
+    h, w = target.valid.shape
+    lip_xy = np.median(tgt_lm[lip], axis=0)
+    col = int(round(lip_xy[0]))
+    if not 0 <= col < w:
+        return None
+    rows = np.arange(int(np.ceil(lip_xy[1])), h)
+    rows = rows[target.valid[rows, col]]
+    lip_point = np.median(lip_t[both], axis=0)
+    far = rows[np.linalg.norm(target.position[rows, col] - lip_point, axis=1) >= CHIN_BELOW_LIP * scale]
+    if far.size == 0:
+        return None
+    centre = target.position[far[0], col].astype(np.float64)
+    eyes = _read(target, tgt_lm[list(EYE_CORNERS)])
+    eyes = eyes[np.isfinite(eyes).all(1)]
+    if not len(eyes):
+        return None
+    up = eyes.mean(axis=0) - lip_point  # the face's up, head frame
+    up /= np.linalg.norm(up)
+
+    # the expression's surface below the lips' top (every other pixel at 512)
+    step = max(1, w // 256)
+    top = int(max(0, np.floor(min(src_lm[lip, 1].min(), tgt_lm[lip, 1].min()))))
+    sy, sx = np.mgrid[top:h:step, 0:w:step]
+    have = source.valid[sy, sx]
+    if have.sum() < 12:
+        return None
+    cloud = source.position[sy, sx][have].astype(np.float64)
+    surface = _Surface(cloud=cloud, normals=source.normal[sy, sx][have].astype(np.float64),
+                       xy=np.stack([sx[have], sy[have]], axis=1).astype(np.float64), tree=cKDTree(cloud),
+                       outlier_mm=OUTLIER * scale)
+    ys, xs = np.mgrid[0:h:step, 0:w:step]
+    grid_pos, grid_xy = target.position[ys, xs], np.stack([xs, ys], axis=-1).astype(np.float64)
+    grid_ok = target.valid[ys, xs]
+
+    chin = _fit_patch(centre, grid_pos, grid_ok, grid_xy, surface, [k * lip_motion for k in STARTS], scale)
+    if chin is None:
+        return None
+    t, residual, inliers, pairs = chin
+    if float(t @ up) > MIN_FOLLOW * float(lip_motion @ up):
+        return None  # a dome fits in more places than one: the chin must drop with the lip
+    return ChinTrack(translation_mm=t, lip_motion_mm=lip_motion, residual_mm=residual, inlier_fraction=inliers,
+                     target_xy=pairs[0], source_xy=pairs[1])
+
+
+@dataclass
+class _Surface:
+    """The expression's surface points (head frame), their normals and map pixels, for nearest queries."""
+
+    cloud: np.ndarray
+    normals: np.ndarray
+    xy: np.ndarray
+    tree: cKDTree
+    outlier_mm: float
+
+
+def _fit_patch(centre: np.ndarray, grid_pos: np.ndarray, grid_ok: np.ndarray, grid_xy: np.ndarray,
+               surface: _Surface, starts: list, scale: float):
+    """The neutral's patch around ``centre`` moved onto ``surface`` from the best of ``starts``:
+    ``(translation, residual, inliers, (target_xy, source_xy))``, or None when no start fits."""
+    near = grid_ok & (np.linalg.norm(grid_pos - centre, axis=-1) < CHIN_RADIUS * scale)
+    if near.sum() < 12:
+        return None
+    patch, patch_xy = grid_pos[near].astype(np.float64), grid_xy[near]
+    fits = [_icp_translation(patch, surface.tree, surface.cloud, surface.normals, start, surface.outlier_mm)
+            for start in starts]
+    t, residual, inliers = min(fits, key=lambda f: (f[1] if f[2] >= MIN_INLIERS else np.inf))
+    if not (residual <= MAX_RESIDUAL * scale and inliers >= MIN_INLIERS):
+        return None
+    # the pairs: the patch point nearest the centre and eight around it
+    angles = np.arange(8) * np.pi / 4
+    ring = np.stack([np.cos(angles), np.sin(angles), np.zeros(8)], axis=1)
+    offsets = RING * CHIN_RADIUS * scale * np.concatenate([np.zeros((1, 3)), ring])
+    chosen = np.unique(cKDTree(patch).query(centre + offsets)[1])
+    dist, idx = surface.tree.query(patch[chosen] + t)
+    good = dist < 0.5 * surface.outlier_mm
+    if not good.any():
+        return None
+    return t, residual, inliers, (patch_xy[chosen][good], surface.xy[idx[good]])

@@ -1,0 +1,140 @@
+"""The open jaw's chin found on the geometry (:mod:`scanrig.correspond.jaw`): known motions.
+
+A face is a height field in millimetres on a 512x512 map (0.5 mm per pixel): cheeks curving
+away, a lower lip, a chin dome, the turn under the chin.  The "expression" moves everything
+below the mouth by a known translation (the jaw drops and moves back; the mouth between is
+open, no data), the rest stays.  The tracked chin must recover that translation within a bound,
+its pre-warp pairs must land on the same skin, a chin that stays put must not be reported as
+dropping with the lip, and :func:`scanrig.correspond.correspond` must pre-warp on it.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from scanrig import correspond as cs
+from scanrig.correspond.jaw import track_chin
+from scanrig.unwrap import FaceMaps
+
+N = 512
+MM_PER_PX = 0.5
+#: The jaw's true motion (mm, head frame: x to the subject's left, y up, z out of the face).
+JAW = np.array([1.5, -25.0, -15.0])
+MOUTH_Y = -37.0  # mm: the mouth; below it the jaw moves
+
+
+def _mm(x_px, y_px):
+    return (np.asarray(x_px) - N / 2) * MM_PER_PX, -(np.asarray(y_px) - N / 2) * MM_PER_PX
+
+
+def _px(x_mm, y_mm):
+    return np.asarray(x_mm) / MM_PER_PX + N / 2, -np.asarray(y_mm) / MM_PER_PX + N / 2
+
+
+def face_depth(x, y):
+    """Z (mm) of the face at (x, y) mm: curved cheeks, a lower lip, a chin dome, the turn under it."""
+    z = 100.0 - x**2 / 240.0
+    z = z + 6.0 * np.exp(-((x / 18.0) ** 2 + ((y + 40.0) / 5.0) ** 2))  # lower lip
+    z = z + 12.0 * np.exp(-((x / 16.0) ** 2 + ((y + 62.0) / 11.0) ** 2))  # chin
+    return z - 0.06 * np.clip(-78.0 - y, 0.0, None) ** 2  # under the chin
+
+
+def _texture(x, y, seed=0):
+    """Skin-like colour as a function of the skin's own (x, y) mm: it moves with the skin."""
+    rng = np.random.default_rng(seed)
+    field = cv2.GaussianBlur(rng.random((600, 600)).astype(np.float32), (0, 0), 2.0)
+    field = (field - field.mean()) / field.std()
+    u = (x / 0.5 + 300.0).astype(np.float32)
+    v = (-y / 0.5 + 300.0).astype(np.float32)
+    grey = cv2.remap(field, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    return np.clip(0.55 + 0.08 * grey, 0, 1)[..., None] * np.array([1.0, 0.8, 0.7], np.float32)
+
+
+def _maps(jaw: np.ndarray) -> FaceMaps:
+    """The face with everything below the mouth moved by ``jaw`` (mm); the open mouth has no data."""
+    yy, xx = np.mgrid[0:N, 0:N].astype(np.float64)
+    x, y = _mm(xx, yy)
+    moved = y < MOUTH_Y + jaw[1]
+    # a moved pixel shows the skin that was at (x - jx, y - jy)
+    sx, sy = np.where(moved, x - jaw[0], x), np.where(moved, y - jaw[1], y)
+    z = face_depth(sx, sy) + np.where(moved, jaw[2], 0.0)
+    valid = moved | (y > MOUTH_Y)
+    pos = np.stack([x, y, z], axis=-1)
+    gy, gx = np.gradient(z, axis=(0, 1))
+    normal = np.stack([-gx / MM_PER_PX, gy / MM_PER_PX, np.ones_like(z)], axis=-1)
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    color = _texture(sx, sy)
+    keep = valid[..., None]
+    return FaceMaps(position=np.where(keep, pos, 0).astype(np.float32),
+                    color=np.where(keep, color, 0).astype(np.float32),
+                    normal=np.where(keep, normal, 0).astype(np.float32), valid=valid)
+
+
+#: The lower lip's landmarks move this much more than the jaw (a lip parts further than the chin
+#: drops; detectors overshoot too): the ICP, not its start, must find the chin.
+LIP_OVERSHOOT = 1.3
+
+
+def _landmarks(jaw: np.ndarray) -> np.ndarray:
+    """(68, 2) map landmarks: eye corners and the lower lip (moved with the jaw, and some); NaN elsewhere."""
+    lm = np.full((68, 2), np.nan)
+    for i, (x, y) in {36: (-45.0, 30.0), 39: (-16.0, 30.0), 42: (16.0, 30.0), 45: (45.0, 30.0)}.items():
+        lm[i] = _px(x, y)
+    for i, (x, y) in {56: (-9.0, -41.0), 57: (0.0, -42.0), 58: (9.0, -41.0)}.items():
+        lm[i] = _px(x + LIP_OVERSHOOT * jaw[0], y + LIP_OVERSHOOT * jaw[1])
+    return lm
+
+
+@pytest.fixture(scope="module")
+def neutral():
+    return _maps(np.zeros(3)), _landmarks(np.zeros(3))
+
+
+def _valid(src_lm, tgt_lm):
+    return np.isfinite(src_lm).all(1) & np.isfinite(tgt_lm).all(1)
+
+
+def test_the_chin_is_tracked_to_its_true_motion(neutral):
+    target, tgt_lm = neutral
+    source, src_lm = _maps(JAW), _landmarks(JAW)
+    chin = track_chin(source, target, src_lm, tgt_lm, _valid(src_lm, tgt_lm))
+    assert chin is not None
+    assert np.linalg.norm(chin.translation_mm - JAW) < 0.5, chin.translation_mm
+    assert chin.residual_mm < 0.3 and chin.inlier_fraction > 0.9
+    # each pair is the same skin: the target pixel moved by the jaw's (x, y) motion in pixels
+    expected = chin.target_xy + np.array([JAW[0], -JAW[1]]) / MM_PER_PX
+    assert len(chin.target_xy) >= 5
+    assert np.abs(chin.source_xy - expected).max() <= 1.5, np.abs(chin.source_xy - expected).max()
+    # and on the chin: below the lower lip
+    assert (chin.target_xy[:, 1] > tgt_lm[57, 1]).all()
+
+
+def test_a_chin_that_stays_put_is_not_called_dropped(neutral):
+    """The lower lip drops (its landmarks move) but the chin does not: no chin track, whatever the lip says."""
+    target, tgt_lm = neutral
+    src_lm = _landmarks(JAW)
+    chin = track_chin(target, target, src_lm, tgt_lm, _valid(src_lm, tgt_lm))
+    assert chin is None
+
+
+def test_without_the_landmarks_it_needs_there_is_no_track(neutral):
+    target, tgt_lm = neutral
+    source, src_lm = _maps(JAW), _landmarks(JAW)
+    src_lm[[56, 57, 58]] = np.nan
+    assert track_chin(source, target, src_lm, tgt_lm, _valid(src_lm, tgt_lm)) is None
+
+
+def test_the_correspondence_pre_warps_on_the_chin(neutral):
+    target, tgt_lm = neutral
+    source, src_lm = _maps(JAW), _landmarks(JAW)
+    result = cs.correspond(source, target, src_lm, tgt_lm, _valid(src_lm, tgt_lm))
+    assert result.stats["chin"] is not None and not result.stats["landmarks"]["jaw_contour"]
+    # the chin's skin (neutral pixels around the dome) corresponds to where it moved, within 2 px
+    cx, cy = _px(0.0, -62.0)
+    ys, xs = np.mgrid[int(cy) - 15:int(cy) + 16:5, int(cx) - 15:int(cx) + 16:5]
+    got = result.source_xy[ys, xs]
+    want = np.stack([xs, ys], axis=-1) + np.array([JAW[0], -JAW[1]]) / MM_PER_PX
+    err = np.linalg.norm(got - want, axis=-1)
+    assert np.isfinite(err).all() and err.max() < 2.0, err.max()
