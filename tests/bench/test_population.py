@@ -58,6 +58,11 @@ def test_summary_names_the_worst_subject_and_pair_and_judges_every_target():
     assert s["worst_pair"]["seed"] == 2 and s["worst_pair"]["mean_mm"] == 1.2
     assert s["pairs_within"] == pytest.approx(0.75) and s["subjects_failed"] == [3]
     assert s["peer_ratio"] == pytest.approx(2.0 / np.mean([0.4, 0.5, 0.6, 1.2]))
+    # each expression over the subjects: e1 is 0.5 / 1.2 on subject 1 (within) and 1.2 / 3.0 on 2 (not)
+    e1 = s["per_expression"]["e1"]
+    assert e1["subjects"] == 2 and e1["mean_mm"] == pytest.approx(0.85) and e1["p95_mm"] == pytest.approx(2.1)
+    assert e1["within"] == pytest.approx(0.5) and e1["worst"] == {"seed": 2, "mean_mm": 1.2, "p95_mm": 3.0}
+    assert s["lid_closure_median"] == pytest.approx(0.95)
     v = {k.split(" ")[0] + k.split(" ")[1]: x["pass"] for k, x in s["verdict"].items()}
     assert not all(v.values())  # a failed subject, 75 % of pairs, a 2.4x ratio: not the targets
     good = summarize_population({1: _subject([0.4, 0.5], [1.0, 1.2], peer=2.0)})

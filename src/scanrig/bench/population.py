@@ -226,6 +226,9 @@ def summarize_population(subjects: dict) -> dict:
         by_subject.setdefault(seed, []).append((mean, p95))
     subject_means = {seed: float(np.mean([m for m, _ in v])) for seed, v in by_subject.items()}
     worst_subject = max(subject_means, key=subject_means.get)
+    by_expression: dict[str, list] = {}
+    for seed, name, mean, p95 in pairs:
+        by_expression.setdefault(name, []).append((seed, mean, p95))
     out = {
         "subjects": len(subjects),
         "subjects_failed": [seed for seed, s in subjects.items() if "error" in s],
@@ -241,13 +244,27 @@ def summarize_population(subjects: dict) -> dict:
         "static_rigid_rotation_deg_max": float(max(static_rot)) if static_rot else None,
         "static_rigid_displacement_mm_max": float(max(static_disp)) if static_disp else None,
         "lid_closure_min": float(min(closures)) if closures else None,
+        "lid_closure_median": float(np.median(closures)) if closures else None,
         "stage_median_s_max": float(max(stage)) if stage else None,
+        "stage_median_s_median": float(np.median(stage)) if stage else None,
+        "per_expression": {name: _expression_figures(v) for name, v in sorted(by_expression.items())},
     }
     if peer_means:
         out["peer_mean_mm"] = float(np.mean(peer_means))
         out["peer_ratio"] = out["peer_mean_mm"] / out["mean_mm"] if out["mean_mm"] > 0 else None
     out["verdict"] = _verdict(out)
     return out
+
+
+def _expression_figures(rows: list) -> dict:
+    """One expression over the subjects, from ``(seed, mean, p95)`` rows: the mean of their means
+    and p95s, the share within the pair targets, and the worst subject."""
+    seeds, means, p95s = zip(*rows)
+    within = [m <= TARGETS["pair_mean_mm"] and p <= TARGETS["pair_p95_mm"] for m, p in zip(means, p95s)]
+    worst = int(np.argmax(means))
+    return {"subjects": len(rows), "mean_mm": float(np.mean(means)), "p95_mm": float(np.mean(p95s)),
+            "within": float(np.mean(within)),
+            "worst": {"seed": seeds[worst], "mean_mm": float(means[worst]), "p95_mm": float(p95s[worst])}}
 
 
 def _verdict(s: dict) -> dict:
@@ -301,6 +318,11 @@ def population_markdown(report: dict) -> str:
                   + (f"; template fitting {s['peer_mean_mm']:.2f} mm" if "peer_mean_mm" in s else "") + ".", "",
                   "| target | value | pass |", "|---|---|---|"]
         lines += [f"| {k} | {v['value']} | {'yes' if v['pass'] else '**no**'} |" for k, v in s["verdict"].items()]
+        lines += ["", "| expression | subjects | mean (mm) | p95, mean over subjects (mm) | within target | "
+                  "worst subject (mean / p95 mm) |", "|---|---|---|---|---|---|"]
+        lines += [f"| {n} | {e['subjects']} | {e['mean_mm']:.2f} | {e['p95_mm']:.2f} | {e['within']:.0%} | "
+                  f"{e['worst']['seed']} ({e['worst']['mean_mm']:.2f} / {e['worst']['p95_mm']:.2f}) |"
+                  for n, e in s.get("per_expression", {}).items()]
     lines += ["", "| seed | subject | mean (mm) | worst expression (mean / p95 mm) | template fitting (mm) | "
               "lid closure | alignment rot (deg) / disp (mm), worst | static skin's rigid part, worst | "
               "stages 2-7 median (s) | failed |",
