@@ -154,7 +154,8 @@ def track_chin(source: FaceMaps, target: FaceMaps, source_landmarks: np.ndarray,
     source, target : FaceMaps
         Expression and neutral maps, rigidly aligned (head frame), same (H, W).
     source_landmarks, target_landmarks : (68, 2) float
-        Map pixels ``(x, y)``; the lower lip (56-58) and the outer eye corners (36, 45) are used.
+        Map pixels ``(x, y)``; the lower lip (56-58) and the eye corners (36, 39, 42, 45: the scale
+        and the face's up) are used.
     valid : (68,) bool
         Landmarks found in both maps.
 
@@ -196,6 +197,10 @@ def track_chin(source: FaceMaps, target: FaceMaps, source_landmarks: np.ndarray,
         return None
     up = eyes.mean(axis=0) - lip_point  # the face's up, head frame
     up /= np.linalg.norm(up)
+    right = np.cross(up, target.normal[far[0], col].astype(np.float64))  # across the face, in its plane
+    if np.linalg.norm(right) < 1e-6:
+        return None
+    right /= np.linalg.norm(right)
 
     # the expression's surface below the lips' top (every other pixel at 512)
     step = max(1, w // 256)
@@ -212,7 +217,8 @@ def track_chin(source: FaceMaps, target: FaceMaps, source_landmarks: np.ndarray,
     grid_pos, grid_xy = target.position[ys, xs], np.stack([xs, ys], axis=-1).astype(np.float64)
     grid_ok = target.valid[ys, xs]
 
-    chin = _fit_patch(centre, grid_pos, grid_ok, grid_xy, surface, [k * lip_motion for k in STARTS], scale)
+    chin = _fit_patch(centre, (right, up), grid_pos, grid_ok, grid_xy, surface, [k * lip_motion for k in STARTS],
+                      scale)
     if chin is None:
         return None
     t, residual, inliers, pairs = chin
@@ -233,10 +239,11 @@ class _Surface:
     outlier_mm: float
 
 
-def _fit_patch(centre: np.ndarray, grid_pos: np.ndarray, grid_ok: np.ndarray, grid_xy: np.ndarray,
+def _fit_patch(centre: np.ndarray, axes: tuple, grid_pos: np.ndarray, grid_ok: np.ndarray, grid_xy: np.ndarray,
                surface: _Surface, starts: list, scale: float):
     """The neutral's patch around ``centre`` moved onto ``surface`` from the best of ``starts``:
-    ``(translation, residual, inliers, (target_xy, source_xy))``, or None when no start fits."""
+    ``(translation, residual, inliers, (target_xy, source_xy))``, or None when no start fits.
+    ``axes`` are two unit vectors across the patch (the face's right and up), for its pairs."""
     near = grid_ok & (np.linalg.norm(grid_pos - centre, axis=-1) < CHIN_RADIUS * scale)
     if near.sum() < 12:
         return None
@@ -248,7 +255,7 @@ def _fit_patch(centre: np.ndarray, grid_pos: np.ndarray, grid_ok: np.ndarray, gr
         return None
     # the pairs: the patch point nearest the centre and eight around it
     angles = np.arange(8) * np.pi / 4
-    ring = np.stack([np.cos(angles), np.sin(angles), np.zeros(8)], axis=1)
+    ring = np.cos(angles)[:, None] * axes[0] + np.sin(angles)[:, None] * axes[1]
     offsets = RING * CHIN_RADIUS * scale * np.concatenate([np.zeros((1, 3)), ring])
     chosen = np.unique(cKDTree(patch).query(centre + offsets)[1])
     dist, idx = surface.tree.query(patch[chosen] + t)
