@@ -16,9 +16,9 @@ residual, turning 3-6 degrees), and a dome locks a translation in every directio
 :func:`track_chin` takes the neutral's chin patch (below the lower lip, from the position map)
 and slides it onto the expression's surface by point-to-plane ICP, translation only, started
 from the lower lip's 3D motion (a few starts, the best fit kept).  A fit whose chin does not drop
-with the lip is refused: a dome fits other domes (the lip's).  The patch's centre and eight
-points around it, each paired with the expression pixel whose surface point is nearest to where
-the patch put it, become pre-warp points (skin points, unlike the contour).
+with the lip is refused: a dome fits other domes (the lip's).  The patch's centre and two rings
+of eight points around it, each paired with the expression pixel whose surface point is nearest
+to where the patch put it, become pre-warp points (skin points, unlike the contour).
 
 The translation is a model of the chin's motion, not of the jaw's: a jaw that turns by 20
 degrees turns the patch by as much, and the points at its rim (15 mm out) are then up to 5 mm
@@ -58,8 +58,10 @@ MIN_INLIERS = 0.7
 #: A patch point farther than this from the expression's surface (eye-corner distances, ~5 mm) is an
 #: outlier of an ICP step.
 OUTLIER = 0.055
-#: The pre-warp points: the patch's centre and eight around it, this share of its radius out.
-RING = 0.7
+#: The pre-warp points: the patch's centre and eight around it at each of these shares of its
+#: radius (one ring at 0.7 gave a jawOpen mean over tuning seeds 100-109 of 1.95 mm, these two
+#: 1.82; single subjects moved by up to 0.6 mm with the pattern: fewer points, more luck).
+RINGS = (0.4, 0.8)
 #: The chin must drop (along the face's up, from the lips to the eyes) at least this share of the
 #: lower lip's drop (the truth: 0.78-0.84 on the tuning subjects; fits that slid to the wrong
 #: place: 0.11 and 0.44, a right one 0.57).
@@ -253,10 +255,10 @@ def _fit_patch(centre: np.ndarray, axes: tuple, grid_pos: np.ndarray, grid_ok: n
     t, residual, inliers = min(fits, key=lambda f: (f[1] if f[2] >= MIN_INLIERS else np.inf))
     if not (residual <= MAX_RESIDUAL * scale and inliers >= MIN_INLIERS):
         return None
-    # the pairs: the patch point nearest the centre and eight around it
+    # the pairs: the patch point nearest the centre and eight around it on each ring
     angles = np.arange(8) * np.pi / 4
     ring = np.cos(angles)[:, None] * axes[0] + np.sin(angles)[:, None] * axes[1]
-    offsets = RING * CHIN_RADIUS * scale * np.concatenate([np.zeros((1, 3)), ring])
+    offsets = CHIN_RADIUS * scale * np.concatenate([np.zeros((1, 3))] + [r * ring for r in RINGS])
     chosen = np.unique(cKDTree(patch).query(centre + offsets)[1])
     dist, idx = surface.tree.query(patch[chosen] + t)
     good = dist < 0.5 * surface.outlier_mm
