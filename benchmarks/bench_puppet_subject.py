@@ -76,6 +76,7 @@ import numpy as np
 
 from scanrig.bench.machine import machine_info
 from scanrig.bench.population import SEALED_SEEDS, TUNING_SEEDS
+from scanrig.core import canonical_name
 from scanrig.pipeline import build
 from scanrig.puppet import run_puppet
 from scanrig.rig import Rig
@@ -393,11 +394,8 @@ def main(argv=None) -> dict:
                 _log(f"seed {seed}: failed: {exc!r}")
                 doc["subjects"].append({"seed": seed, "error": repr(exc)})
     doc["settings"]["seeds"] = [s["seed"] for s in doc["subjects"]]
-    def key(name: str) -> str:
-        return name.lower().replace("_", "")
-
-    measured = {key(n) for s in doc["subjects"] for n in s.get("held_out", [])}
-    unknown = [n for n in held_out if key(n) not in measured]
+    measured = {canonical_name(n) for s in doc["subjects"] for n in s.get("held_out", [])}
+    unknown = [n for n in held_out if canonical_name(n) not in measured]
     if unknown:  # a misspelt name must not pass for an expression that never fired
         doc["settings"]["held_out_on_no_subject"] = unknown
         _log(f"warning: --held-out {', '.join(unknown)}: no subject has it, so it was measured on none")

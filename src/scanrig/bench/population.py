@@ -297,12 +297,12 @@ def _verdict(s: dict) -> dict:
     }
 
 
-
 def _worst_motion(expressions: dict, key: str) -> tuple[float, float]:
     """The largest ``rotation_deg`` and ``displacement_mm`` of ``expressions[*][key]`` (0 where absent)."""
     found = [e.get(key) or {} for e in expressions.values()]
     return (max((r.get("rotation_deg", 0.0) for r in found), default=0.0),
             max((r.get("displacement_mm", 0.0) for r in found), default=0.0))
+
 
 def population_markdown(report: dict) -> str:
     """``population.md``: the verdict, then one row per subject and the worst pairs."""
