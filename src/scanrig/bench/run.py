@@ -139,10 +139,10 @@ def run_population_bench(out: str | Path, *, n: int, sealed: bool = False, quick
     """
     if console is None:
         console = Console(stderr=True)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     if n < 1:
         raise InputError(None, f"--population {n}: give at least one subject")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
     seeds = population_seeds(n, sealed=sealed)
     start = time.perf_counter()
 
