@@ -347,13 +347,23 @@ def test_dense_refinement_recovers_a_known_pose_and_expression(photo_dir):
     obs = np.flatnonzero(solver.observable)
     solver.pose = dataclasses.replace(reference.pose, translation=reference.pose.translation + [4.0, -3.0])
     # 5 px off, no expression
+    start_pose = solver.pose
     start = np.abs(solver.w_obs - truth[obs]).max()
-    refiner = DenseRefiner(rig, solver)
-    for _ in range(6):
-        refiner.refine(gray, exact)
-        solver.w_prev = solver.w_obs.copy()
-    assert refiner.last_points > 500
-    assert start >= 0.8 and np.abs(solver.w_obs - truth[obs]).max() < 0.1
+
+    def refined(**options):
+        solver.pose, solver.w_obs = start_pose, np.zeros(len(obs))
+        refiner = DenseRefiner(rig, solver, **options)
+        for _ in range(6):
+            refiner.refine(gray, exact)
+            solver.w_prev = solver.w_obs.copy()
+        assert refiner.last_points > 500
+        return solver.w_obs.copy()
+
+    shrunk = refined(relax=0.0)  # the sparsity's L1 pull kept on what acts
+    w = refined()  # relaxed (the default): the L1 pull chooses what acts, not how much
+    assert start >= 0.8 and np.abs(w - truth[obs]).max() < 0.1
+    acting = truth[obs] > 0
+    assert (truth[obs] - shrunk)[acting].mean() > 0.1 + (truth[obs] - w)[acting].mean()
     offset = solver.pose.project(reference.L0) - reference.pose.project(reference.L0)
     assert np.sqrt((offset ** 2).sum(1).mean()) < 1.0  # px
 

@@ -47,7 +47,7 @@ from ..rig import Rig
 from ..scans import uv_to_pixels
 from .pose import pose_jacobian, sparse_box_qp
 
-__all__ = ["DenseRefiner"]
+__all__ = ["DENSE_RELAX", "DENSE_SPARSITY", "DenseRefiner"]
 
 #: Scale of the flow's robust (Cauchy) weights, frame pixels: a point whose flow is this long
 #: counts half.  2, 4 and 8 gave the same mean weight error on the subject-video benchmark's
@@ -58,6 +58,16 @@ ROBUST_PX = 2.0
 #: expressions), mean weight error 0.0451 / 0.0449 / 0.0445 / 0.0448 with 5 / 1 / 2 / 3
 #: iterations and 0.0440 with none, the flow 2x faster (15 -> 7 ms on a 190x230 crop).
 FLOW_REFINE_ITERATIONS = 0
+#: The flow solve's sparsity prior and relaxation (``sparsity`` and ``relax`` of
+#: :class:`DenseRefiner`; :func:`scanrig.puppet.pose.sparse_box_qp`): the L1 pull chooses which
+#: expressions act, and with ``relax`` 1 those are then solved without it (the relaxed lasso: no
+#: shrinkage of what acts).  Chosen on the subject-video benchmark's tuning seeds 100-105 (rigs
+#: with three held-out expressions; mean weight error over the moving columns / the static
+#: ones): sparsity 0.1 relax 0.5 (the landmark solve's, used here before) 0.044 / 0.073; with
+#: relax 1: 0.15 0.042, 0.2 0.039, 0.25 0.036 / 0.062, 0.275 0.036 / 0.063, 0.3 0.037 / 0.057;
+#: (seeds 100-102 only) 0.35 0.045, 0.4 0.052, 0.5 0.069; 0.3 with relax 0.8 0.043.
+DENSE_SPARSITY = 0.275
+DENSE_RELAX = 1.0
 
 
 class DenseRefiner:
@@ -80,10 +90,15 @@ class DenseRefiner:
         Most surface points used per frame.
     dense_weight : float
         Weight of all the flow points together relative to all the landmarks.
+    sparsity, relax : float, optional
+        The weights' L1 pull towards 0 (as :class:`PoseExpressionSolver`'s ``sparsity``, plus the
+        solver's :attr:`~PoseExpressionSolver.combination_pull`) and how much of its shrinkage the
+        expressions that act take back (default :data:`DENSE_SPARSITY`, :data:`DENSE_RELAX`).
     """
 
     def __init__(self, rig: Rig, solver, *, masks: bool = True, face_px: int = 160, samples: int = 1500,
-                 dense_weight: float = 10.0, texture_size: int = 256, finest_scale: int = 0):
+                 dense_weight: float = 10.0, texture_size: int = 256, finest_scale: int = 0,
+                 sparsity: float | None = None, relax: float | None = None):
         if rig.neutral_texture.size == 0:
             raise ValueError("dense refinement renders the rig: load it with textures")
         self.solver = solver
@@ -112,6 +127,8 @@ class DenseRefiner:
         self.dv = dv  # (Ko, V, 3)
         self.face_px, self.samples, self.dense_weight = int(face_px), int(samples), float(dense_weight)
         self.finest_scale = int(finest_scale)
+        self.l1 = float(DENSE_SPARSITY if sparsity is None else sparsity) + solver.combination_pull
+        self.relax = float(DENSE_RELAX if relax is None else relax)
         self.rng = np.random.default_rng(0)
         self.face_width = 2.5 * solver.iod  # rig units
         self.last_points = 0
@@ -225,7 +242,7 @@ class DenseRefiner:
         w_prev = s.w_prev
         h = a_red + np.diag(lam_t + lam_0)
         g = b_red + a_red @ w_cur + lam_t * w_prev
-        w_new = sparse_box_qp(h, g, s.l1 * diag, w_cur, relax=s.relax)
+        w_new = sparse_box_qp(h, g, self.l1 * diag, w_cur, relax=self.relax)
         dp = hpp_inv @ (gp - hpw @ (w_new - w_cur))
         rot = rotation_from_vector(dp[:3]) @ pose.rotation
         u, _, vt = np.linalg.svd(rot)

@@ -41,13 +41,12 @@ __all__ = ["LANDMARK_WEIGHTS", "REST_QUANTILE", "REST_SECONDS", "REST_WARMUP", "
 
 #: dlib's per-landmark confidence (:data:`scanrig.puppet.DLIB68`'s): the jaw contour counts 1/50.
 LANDMARK_WEIGHTS = DLIB68.confidence
-#: The solves' sparsity prior (``sparsity`` of :class:`PoseExpressionSolver`).  Chosen on the
-#: subject-video benchmark's tuning seeds 100, 101, 102 with the weights from the flow (mean
-#: weight error over the three): 0.025 gave 0.053, 0.05 0.046, 0.075 0.042, 0.1 0.039, 0.125
-#: 0.039, 0.15 0.041, 0.2 0.045.  (When the landmark solve gave the weights, on seeds 100, 101,
-#: 103: 0 gave 0.084, 0.05 0.064, 0.1 0.064, 0.2 0.073.)
+#: The landmark solve's sparsity prior (``sparsity`` of :class:`PoseExpressionSolver`; the flow
+#: refinement has its own, :data:`scanrig.puppet.dense.DENSE_SPARSITY`).  Chosen on the
+#: subject-video benchmark's tuning seeds 100, 101, 103 with the landmark solve giving the
+#: weights (mean weight error): 0 gave 0.084, 0.05 0.064, 0.1 0.064, 0.2 0.073.
 SPARSITY = 0.1
-#: How much of the sparsity's shrinkage the solves take back on the expressions it lets act
+#: How much of the sparsity's shrinkage the landmark solve takes back on the expressions it lets act
 #: (:func:`scanrig.puppet.pose.sparse_box_qp`'s ``relax``).  Mean weight error on the
 #: subject-video tuning seeds / on the rig's own video (``benchmarks/bench_puppet.py``, photo
 #: rig): 0 gave 0.064 / 0.099, 0.5 0.067 / 0.083, 1 0.075 / 0.074 (no sparsity: 0.084 / 0.074).
@@ -125,8 +124,8 @@ class PoseExpressionSolver:
         :data:`SPARSITY`).  A face does a few things at a time; without it every expression
         that can explain a little of the residual (a lighting change, the tracker's
         coupling of the eyes and the mouth) takes a little, and a combination expression
-        takes what its parts explain (``surprise`` for browsUp + jawOpen).  Also in the
-        flow refinement's solve (:class:`DenseRefiner`).
+        takes what its parts explain (``surprise`` for browsUp + jawOpen).  The flow
+        refinement's solve has its own (:class:`DenseRefiner`'s ``sparsity``).
 
     Attributes
     ----------
@@ -134,6 +133,9 @@ class PoseExpressionSolver:
         The landmarks :meth:`solve` takes (N per frame).
     valid : (N,) bool
         The landmarks on the rig (the others are ignored).
+    combination_pull : (Ko,) float64
+        The extra L1 pull of each observable expression that the others explain together
+        (:func:`combination_shares`), on top of the sparsity (both solves add it).
     """
 
     def __init__(self, rig: Rig, *, masks: bool = True, smoothing: float = 0.05, damping: float = 0.01,
@@ -191,7 +193,8 @@ class PoseExpressionSolver:
         # the L1 pull per observable expression: the sparsity, and more for an expression that
         # others explain together (it takes only what they cannot)
         ramp = np.clip((self.combination - COMBINATION_SHARE) / (1.0 - COMBINATION_SHARE), 0.0, 1.0)
-        self.l1 = self.sparsity + COMBINATION_PENALTY * ramp
+        self.combination_pull = COMBINATION_PENALTY * ramp
+        self.l1 = self.sparsity + self.combination_pull
         self.relax = RELAX
         self.perspective = bool(perspective)
         self.pose: Pose | None = None
