@@ -314,6 +314,32 @@ def test_tracking_ahead_on_a_worker_gives_the_same_weights(photo_dir, tmp_path, 
     assert np.abs(ahead).max() > 0.1  # the take acts: the comparison is not of zeros
 
 
+def test_render_draws_the_face_box_only_with_the_same_pixels_as_the_whole_frame(photo_dir):
+    """:class:`RigRenderer` rasterises only the rig's bounding box: every pixel equals a
+    rasterisation of the whole frame, the face near, past and across the frame's edges."""
+    from scanrig.core import interpolate, rasterize, sample_texture, to_uint8
+    from scanrig.puppet import RigRenderer, face_axes, head_rotation, inter_ocular_distance
+
+    rig = Rig.load(photo_dir)
+    renderer = RigRenderer(rig, texture_size=256)
+    weights = np.zeros(len(rig.names))
+    weights[rig.names.index("jawOpen")] = 0.7
+    size = (320, 240)
+    centre, right, up, fwd = face_axes(rig)
+    iod = inter_ocular_distance(rig)
+    for yaw, shift, face_width in ((8.0, (0.0, 0.0), 0.45), (-15.0, (140.0, -20.0), 0.45), (0.0, (0.0, 30.0), 1.6)):
+        got = renderer.render(weights, size=size, yaw=yaw, shift=shift, face_width=face_width)
+        cam = (rig.evaluate(weights).astype(np.float64) - centre) @ (head_rotation(yaw) @ np.stack([right, -up, -fwd])).T
+        z = cam[:, 2] + 10.0 * iod
+        f = face_width * size[0] / (2.5 * iod) * 10.0 * iod
+        xy = np.stack([f * cam[:, 0] / z + 0.5 * size[0] - 0.5 + shift[0], f * cam[:, 1] / z + 0.5 * size[1] - 0.5 + shift[1]], 1)
+        gb = rasterize(xy, z, rig.faces, width=size[0], height=size[1])
+        whole = sample_texture(renderer.texture(weights), interpolate(gb, rig.faces, renderer.uv_px))
+        whole[~gb.mask] = 0.45
+        assert gb.mask.sum() > 100 and (face_width > 1 or not gb.mask.all())  # the last: face over the frame
+        np.testing.assert_array_equal(got, to_uint8(whole))
+
+
 def _landmarks_as_rendered(rig: Rig, weights, *, yaw, pitch, roll, face_width=0.35, size=(640, 480)):
     """Pixel positions of the rig's landmark vertices in :func:`render_rig`'s orthographic image."""
     from scanrig.puppet import face_axes, head_rotation

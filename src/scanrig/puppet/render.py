@@ -110,11 +110,19 @@ class RigRenderer:
         f = face_width * w_img / (2.5 * iod) * dist
         xy = np.stack([f * cam[:, 0] / z + 0.5 * w_img - 0.5 + shift[0],
                        f * cam[:, 1] / z + 0.5 * h_img - 0.5 + shift[1]], 1)
-        gb = rasterize(xy, z, rig.faces, width=w_img, height=h_img)
+        out = np.full((h_img, w_img, 3), to_uint8(np.float32(background)), np.uint8)
+        # only the rig's bounding box is rasterised and textured (the face is a fraction of the
+        # frame): an integer shift keeps every pixel centre where it was, so the pixels are the same
+        lo = np.clip(np.floor(xy.min(axis=0)).astype(int) - 1, 0, [w_img, h_img])
+        hi = np.clip(np.ceil(xy.max(axis=0)).astype(int) + 2, 0, [w_img, h_img])
+        if np.any(hi <= lo):
+            return out
+        gb = rasterize(xy - lo, z, rig.faces, width=int(hi[0] - lo[0]), height=int(hi[1] - lo[1]))
         uvp = interpolate(gb, rig.faces, self.uv_px)
         img = sample_texture(self.texture(weights), uvp)
         img[~gb.mask] = background
-        return to_uint8(img)
+        out[lo[1]:hi[1], lo[0]:hi[0]] = to_uint8(img)
+        return out
 
 
 def render_rig(rig: Rig, weights, *, size: tuple[int, int] = (640, 480), yaw: float = 0.0, pitch: float = 0.0,
