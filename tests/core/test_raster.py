@@ -56,3 +56,23 @@ def test_face_mask_limits_the_triangles_drawn():
     keep[:3] = True
     g = rasterize(xy, np.zeros(len(xy)), faces, width=16, height=16, face_mask=keep)
     assert set(np.unique(g.face[g.mask])) <= {0, 1, 2}
+
+
+def test_interpolate_fills_empty_pixels_and_blends_each_channel_by_the_barycentrics():
+    """Per covered pixel, the three corners' attributes weighted by the G-buffer's barycentrics;
+    ``fill`` elsewhere; a 1-D attribute gives an (H, W) image."""
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-5, 45, (60, 2))
+    faces = rng.integers(0, 60, (40, 3))
+    g = rasterize(xy, rng.uniform(0, 1, 60), faces, width=40, height=30)
+    assert 0 < g.mask.sum() < g.mask.size
+    attributes = rng.normal(size=(60, 3))
+    got = interpolate(g, faces, attributes, fill=np.nan)
+    rows, cols = np.nonzero(g.mask)
+    corners = attributes[faces[g.face[rows, cols]]]  # (P, 3 corners, C)
+    want = np.einsum("pj,pjc->pc", g.bary[rows, cols].astype(np.float64), corners)
+    np.testing.assert_allclose(got[rows, cols], want, atol=1e-5)
+    assert np.isnan(got[~g.mask]).all()
+    one = interpolate(g, faces, attributes[:, 1])
+    assert one.shape == (30, 40) and (one[~g.mask] == 0).all()
+    np.testing.assert_array_equal(one, np.where(g.mask, got[..., 1], 0))

@@ -165,16 +165,36 @@ def interpolate(gbuffer: GBuffer, faces: np.ndarray, attributes: np.ndarray, *, 
     -------
     (H, W, C) or (H, W) float32
     """
-    attributes = np.asarray(attributes, dtype=np.float32)
+    attributes = np.ascontiguousarray(attributes, dtype=np.float32)
     squeeze = attributes.ndim == 1
     if squeeze:
         attributes = attributes[:, None]
     h, w = gbuffer.face.shape
     out = np.full((h, w, attributes.shape[1]), fill, dtype=np.float32)
-    m = gbuffer.mask
-    tri = np.asarray(faces)[gbuffer.face[m]]  # (P, 3)
-    bary = gbuffer.bary[m]  # (P, 3)
-    # Three gathers and fused multiply-adds: several times faster than an einsum over (P, 3, C).
-    out[m] = (attributes[tri[:, 0]] * bary[:, 0:1] + attributes[tri[:, 1]] * bary[:, 1:2]
-              + attributes[tri[:, 2]] * bary[:, 2:3])
+    # one pass over the pixels (numba): 5-10x faster than gathering the covered pixels' corners
+    # with numpy, with the same float32 sums in the same order
+    _interpolate_kernel()(np.ascontiguousarray(gbuffer.face), np.ascontiguousarray(gbuffer.bary),
+                          np.ascontiguousarray(faces, dtype=np.int64), attributes, out)
     return out[..., 0] if squeeze else out
+
+
+@lazy_kernels
+def _interpolate_kernel():
+    """The per-pixel loop of :func:`interpolate`, compiled on first use."""
+    import numba  # heavy: numba compiles on first use
+
+    @numba.njit(cache=True, nogil=True)
+    def kernel(face, bary, faces, attributes, out):
+        height, width = face.shape
+        channels = attributes.shape[1]
+        for py in range(height):
+            for px in range(width):
+                f = face[py, px]
+                if f < 0:
+                    continue
+                i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
+                b0, b1, b2 = bary[py, px, 0], bary[py, px, 1], bary[py, px, 2]
+                for c in range(channels):
+                    out[py, px, c] = attributes[i0, c] * b0 + attributes[i1, c] * b1 + attributes[i2, c] * b2
+
+    return kernel

@@ -41,7 +41,7 @@ import math
 import cv2
 import numpy as np
 
-from ..core import as_unit_float, rasterize, rotation_from_vector, sample_texture
+from ..core import as_unit_float, interpolate, rasterize, rotation_from_vector, sample_texture
 from ..correspond import dense_flow, normalised_grey
 from ..rig import Rig
 from ..scans import uv_to_pixels
@@ -159,11 +159,7 @@ class DenseRefiner:
         inside = near[self.faces].any(axis=1)
         gb = rasterize(pix, y[:, 2], self.faces, width=width, height=height, face_mask=inside)
         tex = self.t0 + np.tensordot(w, self.dt, axes=(0, 0)) if len(w) else self.t0
-        bary = gb.bary
-        f = np.maximum(gb.face, 0)
-        tri = self.faces[f]
-        uv = np.einsum("hwj,hwjc->hwc", bary, self.uvp[tri])
-        img = sample_texture(tex[..., None], uv)[..., 0]
+        img = sample_texture(tex[..., None], interpolate(gb, self.faces, self.uvp))[..., 0]
         return img, gb, lo, scale, verts
 
     # ---------------------------------------------------------------- refinement
