@@ -297,12 +297,14 @@ class PoseExpressionSolver:
         if self.pose is None:
             self.pose = self._init_pose(self._shape(w), x)
         pose = self.pose
-        for _ in range(self.iterations):
-            X = self._shape(w)
-            pose = self._refine_pose(pose, X, x, kappa_prev=kappa_prev)
-            if weights:
+        if weights:
+            for _ in range(self.iterations):
+                X = self._shape(w)
+                pose = self._refine_pose(pose, X, x, kappa_prev=kappa_prev)
                 w = self._solve_weights(pose, X, x, w, w_prev)
-        pose = self._refine_pose(pose, self._shape(w), x, iters=1, kappa_prev=kappa_prev)
+            pose = self._refine_pose(pose, self._shape(w), x, iters=1, kappa_prev=kappa_prev)
+        else:  # the shape is fixed: Gauss-Newton steps of the pose alone, from the previous frame's
+            pose = self._refine_pose(pose, self._shape(w), x, iters=POSE_ONLY_ITERATIONS, kappa_prev=kappa_prev)
         self.pose, self.w_obs = pose, w
         res = x - pose.project(self._shape(w))
         self.residual_px = float(np.sqrt(np.mean(np.sum(res ** 2, 1))))
@@ -467,6 +469,12 @@ class FrameResult:
 #: 0.061 / 0.041 / 0.074 with 3; a 300-frame run of the photo rig's take 4 % shorter (median of
 #: three, whole process).
 VIDEO_ITERATIONS = 2
+#: Gauss-Newton steps of :meth:`PoseExpressionSolver.solve` with ``weights=False`` (the pose
+#: alone, from the previous frame's; the flow refinement then moves the pose again).  On the
+#: subject-video benchmark's tuning seeds 100-105, weight MAE over the moving columns 0.036 with 2
+#: and with 7 (before: two pose / weight alternations of 3 steps, then 1), 0.037 with 3; 9-10 %
+#: more frames per second with 2.
+POSE_ONLY_ITERATIONS = 2
 
 
 class VideoPuppeteer:
