@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core import GBuffer, lazy_kernels, rasterize, sample_texture, to_uint8
+from ..core import GBuffer, interpolate, rasterize, sample_texture, to_uint8
 from ..scans import Scan, uv_to_pixels
 
 __all__ = [
@@ -184,9 +184,8 @@ def render_frontal(scan: Scan, *, size: int = 512, view_rotation: np.ndarray | N
 def _shade(scan: Scan, gbuffer: GBuffer) -> np.ndarray:
     """Colour (H, W, 3) float32 of ``scan`` in ``gbuffer`` (as :func:`scanrig.scans.shade`), zeros where empty.
 
-    Interpolates with a small numba loop (~2 ms at 512x512 against ~20 ms for
-    :func:`scanrig.core.interpolate`) and samples the texture at the (H, W, 2)
-    image of texture coordinates (:func:`scanrig.core.sample_texture`).
+    Interpolates with :func:`scanrig.core.interpolate` and samples the texture at the
+    (H, W, 2) image of texture coordinates (:func:`scanrig.core.sample_texture`).
     """
 
     if scan.has_texture:
@@ -194,36 +193,12 @@ def _shade(scan: Scan, gbuffer: GBuffer) -> np.ndarray:
         attributes = uv_to_pixels(scan.uv, tw, th).astype(np.float32)
     else:
         attributes = np.asarray(scan.vertex_colors, dtype=np.float32)
-    out = np.zeros(gbuffer.face.shape + (attributes.shape[1],), dtype=np.float32)
-    _interp_kernel()(gbuffer.face, gbuffer.bary, np.ascontiguousarray(scan.faces, dtype=np.int64),
-                     np.ascontiguousarray(attributes), out)
+    out = interpolate(gbuffer, scan.faces, attributes)
     if not scan.has_texture:
         return out
     color = sample_texture(scan.texture, out)
     color[gbuffer.face < 0] = 0.0
     return color
-
-
-@lazy_kernels
-def _interp_kernel():
-    """Per-pixel barycentric interpolation of vertex attributes (numba, compiled once, cached on disk)."""
-    import numba  # heavy: numba compiles on first use
-
-    @numba.njit(cache=True, nogil=True)
-    def kernel(face, bary, faces, attributes, out):
-        h, w = face.shape
-        nc = attributes.shape[1]
-        for r in range(h):
-            for c in range(w):
-                f = face[r, c]
-                if f < 0:
-                    continue
-                i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
-                b0, b1, b2 = bary[r, c, 0], bary[r, c, 1], bary[r, c, 2]
-                for k in range(nc):
-                    out[r, c, k] = b0 * attributes[i0, k] + b1 * attributes[i1, k] + b2 * attributes[i2, k]
-
-    return kernel
 
 
 def mean_normal(scan: Scan, *, max_faces: int = 30000) -> tuple[np.ndarray, float]:
