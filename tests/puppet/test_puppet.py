@@ -394,6 +394,49 @@ def test_dense_refinement_recovers_a_known_pose_and_expression(photo_dir):
     assert np.sqrt((offset ** 2).sum(1).mean()) < 1.0  # px
 
 
+def test_dense_refinement_ignores_what_moves_beyond_the_rigs_outline(photo_dir):
+    """The frame shows the rig, its expression known, in front of a textured background that
+    slides (a neck or a wall moving behind the jaw line).  Flow patches across the rig's outline
+    would read that motion as the face's; the flow is measured only deep enough inside it, so
+    the solve started at the truth stays there."""
+    from scanrig.puppet import DenseRefiner, PoseExpressionSolver
+
+    rig = Rig.load(photo_dir)
+    # the photo rig is a square sheet: cut it to the landmarks' outline, as a scanned face ends
+    hull = cv2.convexHull(rig.neutral[rig.landmark_vertices][:, :2].astype(np.float32))
+    centroids = rig.neutral[rig.faces].mean(axis=1)[:, :2]
+    keep = [cv2.pointPolygonTest(hull, (float(x), float(y)), False) >= 0 for x, y in centroids]
+    rig = dataclasses.replace(rig, faces=rig.faces[np.asarray(keep)])
+    truth = np.zeros(len(rig.names))
+    truth[rig.names.index("jawOpen")] = 0.6
+    truth[rig.names.index("mouthSmile_R")] = 0.5
+    on_dark = render_rig(rig, truth, face_width=0.35, distance_iod=1e4, background=0.0)
+    on_light = render_rig(rig, truth, face_width=0.35, distance_iod=1e4, background=1.0)
+    face = (on_dark == on_light).all(axis=2)
+    rng = np.random.default_rng(5)
+    wall = cv2.GaussianBlur(rng.uniform(0, 255, (on_dark.shape[0], on_dark.shape[1] + 40)).astype(np.float32), (0, 0), 1.5)
+    exact = _landmarks_as_rendered(rig, truth, yaw=0.0, pitch=0.0, roll=0.0)
+    solver = PoseExpressionSolver(rig, smoothing=0.0, damping=0.0, perspective=False)
+    for _ in range(3):
+        solver.solve(exact)
+    obs = np.flatnonzero(solver.observable)
+    solver.w_obs = truth[obs].copy()
+    start_pose = solver.pose
+    refiner = DenseRefiner(rig, solver)
+    errors = []
+    for step in range(6):
+        behind = wall[:, 6 * step:6 * step + on_dark.shape[1]]  # slides 6 px a frame
+        gray = np.where(face, cv2.cvtColor(on_dark, cv2.COLOR_RGB2GRAY), behind.clip(0, 255)).astype(np.uint8)
+        refiner.refine(gray, exact)
+        solver.w_prev = solver.w_obs.copy()
+        errors.append(np.abs(solver.w_obs - truth[obs]).max())
+    offset = solver.pose.project(solver.L0) - start_pose.project(solver.L0)
+    assert refiner.last_points > 300
+    # measured 0.004 (0.022 with the points 2 px inside the outline, 0.012 with 4 px)
+    assert np.mean(errors) < 0.01, errors
+    assert np.sqrt((offset ** 2).sum(1).mean()) < 1.0  # px
+
+
 def test_pose_only_solve_keeps_the_weights_that_the_flow_moves(photo_dir):
     """With the flow refinement, the landmark solve moves the pose only (``weights=False``): the
     weights go on from the previous frame's, and a full solve would have moved them."""

@@ -58,6 +58,14 @@ ROBUST_PX = 2.0
 #: expressions), mean weight error 0.0451 / 0.0449 / 0.0445 / 0.0448 with 5 / 1 / 2 / 3
 #: iterations and 0.0440 with none, the flow 2x faster (15 -> 7 ms on a 190x230 crop).
 FLOW_REFINE_ITERATIONS = 0
+#: Side of the flow's patches (DIS), render pixels.  The flow is measured only at points at
+#: least this far inside the render's outline: a patch across the outline compares the rig's
+#: edge with whatever the frame shows beyond it (under the jaw: the neck), and that bias was
+#: what made a chin-forward expression fire where none acted.  On the subject-video benchmark's
+#: tuning seeds 100-105, points this far in (8 px) against 2 px (before): moving columns' mean
+#: weight error 0.036 -> 0.035, static columns' 0.060 -> 0.039 (5 px 0.051, 10 px 0.044, 12 px
+#: 0.045, 16 px 0.052).
+FLOW_PATCH_PX = 8
 #: The flow solve's sparsity prior and relaxation (``sparsity`` and ``relax`` of
 #: :class:`DenseRefiner`; :func:`scanrig.puppet.pose.sparse_box_qp`): the L1 pull chooses which
 #: expressions act, and with ``relax`` 1 those are then solved without it (the relaxed lasso: no
@@ -193,13 +201,16 @@ class DenseRefiner:
         # render and frame differ in exposure and shading: the flow compares their local texture only
         a = normalised_grey(img, inner, inner, sigma)
         b = normalised_grey(frame.astype(np.float32) / 255.0, np.ones(inner.shape, np.float32), np.ones_like(inner), sigma)
-        flow = dense_flow(b, a, finest_scale=self.finest_scale, patch_size=8, patch_stride=4,
+        flow = dense_flow(b, a, finest_scale=self.finest_scale, patch_size=FLOW_PATCH_PX, patch_stride=4,
                           refine_iterations=FLOW_REFINE_ITERATIONS)
-        # textured points of the render (flow is defined by texture), spread over the face
+        # textured points of the render (flow is defined by texture), spread over the face, and
+        # far enough inside the rig's outline that no flow patch there sees past it (the jaw line)
         gx = cv2.Sobel(a, cv2.CV_32F, 1, 0, ksize=3)
         gy = cv2.Sobel(a, cv2.CV_32F, 0, 1, ksize=3)
         grad = np.hypot(gx, gy)
-        cand = np.flatnonzero(inner.ravel() & (grad.ravel() > np.percentile(grad[inner], 40)))
+        side = 2 * FLOW_PATCH_PX + 1
+        deep = cv2.erode(mask.astype(np.uint8), np.ones((side, side), np.uint8)).astype(bool)
+        cand = np.flatnonzero(deep.ravel() & (grad.ravel() > np.percentile(grad[inner], 40)))
         if len(cand) < 50:
             return False
         pick = self.rng.choice(cand, size=min(self.samples, len(cand)), replace=False)
