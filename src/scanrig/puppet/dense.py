@@ -62,19 +62,34 @@ FLOW_REFINE_ITERATIONS = 0
 #: least this far inside the render's outline: a patch across the outline compares the rig's
 #: edge with whatever the frame shows beyond it (under the jaw: the neck), and that bias was
 #: what made a chin-forward expression fire where none acted.  On the subject-video benchmark's
-#: tuning seeds 100-105, points this far in (8 px) against 2 px (before): moving columns' mean
-#: weight error 0.036 -> 0.035, static columns' 0.060 -> 0.039 (5 px 0.051, 10 px 0.044, 12 px
-#: 0.045, 16 px 0.052).
+#: tuning seeds 100-105 (sparsity 0.275), points this far in (8 px) against 2 px (before):
+#: moving columns' mean weight error 0.036 -> 0.035, static columns' 0.060 -> 0.039 (5 px 0.051,
+#: 10 px 0.044, 12 px 0.045, 16 px 0.052).
 FLOW_PATCH_PX = 8
 #: The flow solve's sparsity prior and relaxation (``sparsity`` and ``relax`` of
 #: :class:`DenseRefiner`; :func:`scanrig.puppet.pose.sparse_box_qp`): the L1 pull chooses which
 #: expressions act, and with ``relax`` 1 those are then solved without it (the relaxed lasso: no
 #: shrinkage of what acts).  Chosen on the subject-video benchmark's tuning seeds 100-105 (rigs
-#: with three held-out expressions; mean weight error over the moving columns / the static
-#: ones): sparsity 0.1 relax 0.5 (the landmark solve's, used here before) 0.044 / 0.073; with
-#: relax 1: 0.15 0.042, 0.2 0.039, 0.25 0.036 / 0.062, 0.275 0.036 / 0.063, 0.3 0.037 / 0.057;
-#: (seeds 100-102 only) 0.35 0.045, 0.4 0.052, 0.5 0.069; 0.3 with relax 0.8 0.043.
-DENSE_SPARSITY = 0.275
+#: with three held-out expressions, points 8 px inside the outline) by three figures: the mean
+#: weight error over the moving columns, over the static ones, and the mean correlation of blink,
+#: jawOpen, smile and browsUp (the subjects where one of the four is under 0.8):
+#:
+#: ======================  ======  ======  ============
+#: sparsity, relax         moving  static  r (r < 0.8)
+#: ======================  ======  ======  ============
+#: 0.1, 0.5 (the landmark   0.041   0.056  0.947 (2)
+#: solve's, used before)
+#: 0.1, 1                   0.045   0.072  0.947 (2)
+#: **0.15, 1**              0.038   0.060  0.954 (1)
+#: 0.2, 1                   0.035   0.050  0.939 (3)
+#: 0.25, 1                  0.036   0.045  0.926 (4)
+#: 0.275, 1                 0.035   0.039  0.914 (4)
+#: ======================  ======  ======  ============
+#:
+#: A stronger pull silences more false firing but delays a blink's onset until it clears the
+#: threshold (blink's correlation 0.85 -> 0.65 on seed 102 at 0.275): 0.15 is the strongest that
+#: loses no correlation anywhere.
+DENSE_SPARSITY = 0.15
 DENSE_RELAX = 1.0
 
 
