@@ -316,7 +316,8 @@ def test_tracking_ahead_on_a_worker_gives_the_same_weights(photo_dir, tmp_path, 
 
 def test_render_draws_the_face_box_only_with_the_same_pixels_as_the_whole_frame(photo_dir):
     """:class:`RigRenderer` rasterises only the rig's bounding box: every pixel equals a
-    rasterisation of the whole frame, the face near, past and across the frame's edges."""
+    rasterisation of the whole frame, the face near, past and across the frame's edges, and with
+    a vertex that is not finite (its triangles are skipped, not the whole face)."""
     from scanrig.core import interpolate, rasterize, sample_texture, to_uint8
     from scanrig.puppet import RigRenderer, face_axes, head_rotation, inter_ocular_distance
 
@@ -327,7 +328,13 @@ def test_render_draws_the_face_box_only_with_the_same_pixels_as_the_whole_frame(
     size = (320, 240)
     centre, right, up, fwd = face_axes(rig)
     iod = inter_ocular_distance(rig)
-    for yaw, shift, face_width in ((8.0, (0.0, 0.0), 0.45), (-15.0, (140.0, -20.0), 0.45), (0.0, (0.0, 30.0), 1.6)):
+    broken = np.array(rig.neutral, copy=True)
+    broken[len(broken) // 2] = np.nan
+    for yaw, shift, face_width, bad in ((8.0, (0.0, 0.0), 0.45, False), (-15.0, (140.0, -20.0), 0.45, False),
+                                        (0.0, (0.0, 30.0), 1.6, False), (5.0, (0.0, 0.0), 0.45, True)):
+        if bad:
+            rig = dataclasses.replace(rig, neutral=broken)
+            renderer = RigRenderer(rig, texture_size=256)
         got = renderer.render(weights, size=size, yaw=yaw, shift=shift, face_width=face_width)
         cam = (rig.evaluate(weights).astype(np.float64) - centre) @ (head_rotation(yaw) @ np.stack([right, -up, -fwd])).T
         z = cam[:, 2] + 10.0 * iod

@@ -113,8 +113,11 @@ class RigRenderer:
         out = np.full((h_img, w_img, 3), to_uint8(np.float32(background)), np.uint8)
         # only the rig's bounding box is rasterised and textured (the face is a fraction of the
         # frame): an integer shift keeps every pixel centre where it was, so the pixels are the same
-        lo = np.clip(np.floor(xy.min(axis=0)).astype(int) - 1, 0, [w_img, h_img])
-        hi = np.clip(np.ceil(xy.max(axis=0)).astype(int) + 2, 0, [w_img, h_img])
+        drawn = xy[np.isfinite(xy).all(axis=1)]  # the rasteriser skips triangles with a non-finite corner
+        if len(drawn) == 0:
+            return out
+        lo = np.clip(np.floor(drawn.min(axis=0)).astype(int) - 1, 0, [w_img, h_img])
+        hi = np.clip(np.ceil(drawn.max(axis=0)).astype(int) + 2, 0, [w_img, h_img])
         if np.any(hi <= lo):
             return out
         gb = rasterize(xy - lo, z, rig.faces, width=int(hi[0] - lo[0]), height=int(hi[1] - lo[1]))
