@@ -116,6 +116,16 @@ def load_scan(path: str | Path, *, name: str | None = None) -> Scan:
     if obj_text is not None:
         _check_obj_records(path, obj_text, last_only=True)
         obj_has_texture = _check_obj_textures(path, obj_text)
+        simple = _read_simple_obj(path, obj_text) if obj_has_texture else None
+        if simple is not None:
+            vertices, faces, uv, texture = simple
+            if not np.isfinite(vertices).all():
+                bad = int((~np.isfinite(vertices).all(axis=1)).sum())
+                raise InputError(path, f"{bad} vertices have NaN or infinite coordinates")
+            if not np.isfinite(uv).all():
+                raise InputError(path, "texture coordinates contain NaN or infinite values")
+            return Scan(name=name or path.stem, path=path, vertices=vertices, faces=faces, uv=uv, texture=texture,
+                        vertex_colors=None)
 
     def damaged(problem: str) -> InputError:
         """The error for a mesh that does not add up: the OBJ line at fault if there is one."""
@@ -204,6 +214,79 @@ _BAD_OBJ_RECORD = re.compile(
     flags=re.M)
 _NEEDS = {"v": "a vertex needs 3 numbers", "vt": "a texture coordinate needs 1 to 3 numbers",
           "f": "a face needs at least 3 vertex indices"}
+
+
+#: The OBJ records :func:`_read_simple_obj` reads (with ``v``, ``vt`` and ``f``); any other makes it decline.
+_SIMPLE_OBJ_OTHER = ("#", "mtllib ", "usemtl ", "o ", "g ", "s ")
+
+
+def _read_simple_obj(path: Path, text: str):
+    """A textured OBJ in the common one-index layout, read with numpy: (vertices, faces, uv, texture) or None.
+
+    The layout: one material library naming one texture, one object, ``v x y z``, ``vt u v`` (as
+    many as ``v``) and triangles ``f a/a b/b c/c`` whose texture index is the vertex index (what
+    :func:`write_textured_obj` and ``scanrig synth`` write).  That is the whole grammar; for
+    anything else (split texture indices, polygons, normals, vertex colours, several objects or
+    materials, a record it cannot read) it returns None and the caller reads the file with
+    trimesh, whose result it equals array for array where it does read (tested).  Why: trimesh's
+    parser is Python that holds the GIL, 0.5 s for a 9 MB scan, while the expression beside it in
+    ``scanrig build --jobs 2`` waits; this reads the same file in about a fifth of that.
+    """
+    from PIL import Image  # trimesh decodes textures with PIL: the same pixels
+
+    libraries = obj_material_libraries(text)
+    if len(libraries) != 1:
+        return None
+    mtl = path.parent / libraries[0]
+    textures = mtl_texture_names(mtl.read_text(errors="replace"))
+    if len(textures) != 1:
+        return None
+    data = text.encode()
+    buf = np.frombuffer(data, dtype=np.uint8)
+    ends = np.append(np.flatnonzero(buf == 10), len(buf))  # each line's end (its newline)
+    starts = np.insert(ends[:-1] + 1, 0, 0)
+    padded = np.append(buf, np.zeros(3, np.uint8))  # the first three bytes of every line, past the end too
+    c0, c1, c2 = padded[starts], padded[starts + 1], padded[starts + 2]
+    kinds = {"v": (c0 == ord("v")) & (c1 == ord(" ")), "vt": (c0 == ord("v")) & (c1 == ord("t")) & (c2 == ord(" ")),
+             "f": (c0 == ord("f")) & (c1 == ord(" "))}
+    other = np.flatnonzero(~(kinds["v"] | kinds["vt"] | kinds["f"]))
+    objects = materials = 0
+    for i in other:  # the few other lines, one by one
+        line = data[starts[i]:ends[i]].decode(errors="replace").strip()
+        if not line:
+            continue
+        if not line.startswith(_SIMPLE_OBJ_OTHER):
+            return None
+        objects += line.startswith(("o ", "g "))
+        materials += line.startswith("usemtl ")
+    blocks, counts = {}, {}
+    for kind, is_kind in kinds.items():
+        rows = np.flatnonzero(is_kind)
+        if len(rows) == 0 or rows[-1] - rows[0] + 1 != len(rows):  # missing, or not in one run of lines
+            return None
+        blocks[kind] = data[starts[rows[0]]:ends[rows[-1]]].replace(f"{kind} ".encode(), b" ")
+        counts[kind] = len(rows)
+    if objects > 1 or materials > 1 or counts["vt"] != counts["v"] or b"//" in blocks["f"]:
+        return None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # where a record stops parsing numpy warns or raises
+            vertices = np.fromstring(blocks["v"], dtype=np.float64, sep=" ")
+            uv = np.fromstring(blocks["vt"], dtype=np.float64, sep=" ")
+            corners = np.fromstring(blocks["f"].replace(b"/", b" "), dtype=np.int64, sep=" ")
+    except ValueError:  # a record that is not numbers: trimesh's path names the line
+        return None
+    if vertices.size != 3 * counts["v"] or uv.size != 2 * counts["vt"] or corners.size != 6 * counts["f"]:
+        return None
+    corners = corners.reshape(-1, 3, 2)
+    if not np.array_equal(corners[..., 0], corners[..., 1]) or corners.min() < 1 or corners.max() > counts["v"]:
+        return None
+    try:
+        with Image.open(mtl.parent / textures[0]) as image:
+            texture = np.asarray(image.convert("RGB"), dtype=np.float32) / 255.0
+    except Exception:  # an image PIL cannot read: trimesh's path says what is wrong with it
+        return None
+    return (vertices.reshape(-1, 3), corners[..., 0] - 1, uv.reshape(-1, 2).astype(np.float32), texture)
 
 
 def _read_text(path: Path) -> str:

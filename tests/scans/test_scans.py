@@ -125,3 +125,59 @@ def test_material_libraries_are_found_by_line(tmp_path):
     assert obj_material_libraries(text) == ["a.mtl", "my scan.mtl", "last.mtl"]
     assert obj_material_libraries("v 1 2 3\n") == []
     assert mtl_texture_names("newmtl m\nmap_Kd -bm 0.5 skin.png\n map_Kd b.png\n") == ["skin.png", "b.png"]
+
+
+def _grid_obj(tmp_path, n=120):
+    """A textured grid of n x n vertices as write_textured_obj writes it (one index per corner)."""
+    u, v = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n))
+    verts = np.stack([u.ravel() * 100, v.ravel() * 80, np.sin(u.ravel() * 3) * 10], 1)
+    ids = np.arange(n * n).reshape(n, n)
+    a, b, c, d = ids[:-1, :-1].ravel(), ids[:-1, 1:].ravel(), ids[1:, :-1].ravel(), ids[1:, 1:].ravel()
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([b, d, c], 1)])
+    tex = np.random.default_rng(1).random((64, 48, 3)).astype(np.float32)
+    path = tmp_path / "grid.obj"
+    write_textured_obj(path, verts, faces, np.stack([u.ravel(), v.ravel()], 1), tex)
+    return path
+
+
+@pytest.mark.parametrize("layout", ["as_written", "crlf", "split_uv", "quads", "normals", "comment_inside", "two_objects"])
+def test_obj_reader_fast_path_equals_trimesh_and_declines_other_layouts(tmp_path, monkeypatch, layout):
+    """The common one-index OBJ is read with numpy; every other layout falls to trimesh.  Either
+    way the scan is the one trimesh reads, array for array."""
+    import scanrig.scans as scans
+
+    path = _grid_obj(tmp_path)
+    text = path.read_text()
+    lines = text.splitlines()
+    if layout == "crlf":
+        text = "\r\n".join(lines) + "\r\n"
+    elif layout == "split_uv":  # one corner's texture index differs from its vertex index (a UV seam)
+        first_f = next(i for i, line in enumerate(lines) if line.startswith("f "))
+        a, b, c = (corner.split("/")[0] for corner in lines[first_f][2:].split())
+        lines[first_f] = f"f {a}/{b} {b}/{b} {c}/{c}"
+        text = "\n".join(lines) + "\n"
+    elif layout == "quads":
+        lines.append("f 1/1 2/2 122/122 121/121")
+        text = "\n".join(lines) + "\n"
+    elif layout == "normals":
+        lines = [line if not line.startswith("f ") else "f " + " ".join(
+            f"{c}/1" for c in line[2:].split()) for line in lines]  # v/vt/vn
+        lines.insert(3, "vn 0 0 1")
+        text = "\n".join(lines) + "\n"
+    elif layout == "comment_inside":
+        lines.insert(10, "# a comment between the vertices")
+        text = "\n".join(lines) + "\n"
+    elif layout == "two_objects":
+        first_f = next(i for i, line in enumerate(lines) if line.startswith("f "))
+        lines.insert(first_f + 100, "o second")
+        text = "\n".join(lines) + "\n"
+    path.write_text(text)
+    fast = scans._read_simple_obj(path, path.read_text())
+    assert (fast is not None) == (layout in ("as_written", "crlf"))
+    got = load_scan(path)
+    monkeypatch.setattr(scans, "_read_simple_obj", lambda *_: None)
+    want = load_scan(path)
+    for key in ("vertices", "faces", "uv", "texture"):
+        a, b = getattr(got, key), getattr(want, key)
+        assert a.dtype == b.dtype and np.array_equal(a, b), key
+    assert got.vertices.shape[0] >= 120 * 120
