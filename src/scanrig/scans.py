@@ -228,9 +228,11 @@ def _read_simple_obj(path: Path, text: str):
     :func:`write_textured_obj` and ``scanrig synth`` write).  That is the whole grammar; for
     anything else (split texture indices, polygons, normals, vertex colours, several objects or
     materials, a record it cannot read) it returns None and the caller reads the file with
-    trimesh, whose result it equals array for array where it does read (tested).  Why: trimesh's
-    parser is Python that holds the GIL, 0.5 s for a 9 MB scan, while the expression beside it in
-    ``scanrig build --jobs 2`` waits; this reads the same file in about a fifth of that.
+    trimesh, whose result it equals array for array where it does read (tested; like trimesh it
+    keeps the vertices up to the last one a face uses, and a vertex no face uses before that is
+    left to trimesh).  Why: trimesh's parser is Python that holds the GIL, 0.4-0.9 s for a 9-27 MB
+    scan, while the expression beside it in ``scanrig build --jobs 2`` waits; this loads the same
+    scan in half the time or less, the texture's decoding included.
     """
     from PIL import Image  # trimesh decodes textures with PIL: the same pixels
 
@@ -281,12 +283,16 @@ def _read_simple_obj(path: Path, text: str):
     corners = corners.reshape(-1, 3, 2)
     if not np.array_equal(corners[..., 0], corners[..., 1]) or corners.min() < 1 or corners.max() > counts["v"]:
         return None
+    faces = corners[..., 0] - 1
+    kept = int(faces.max()) + 1  # trimesh keeps the vertices up to the last one a face uses
+    if not (np.bincount(faces.ravel(), minlength=kept) > 0).all():
+        return None  # a vertex no face uses, before that: trimesh's path decides what that is
     try:
         with Image.open(mtl.parent / textures[0]) as image:
             texture = np.asarray(image.convert("RGB"), dtype=np.float32) / 255.0
     except Exception:  # an image PIL cannot read: trimesh's path says what is wrong with it
         return None
-    return (vertices.reshape(-1, 3), corners[..., 0] - 1, uv.reshape(-1, 2).astype(np.float32), texture)
+    return vertices.reshape(-1, 3)[:kept], faces, uv.reshape(-1, 2)[:kept].astype(np.float32), texture
 
 
 def _read_text(path: Path) -> str:

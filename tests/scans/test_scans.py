@@ -140,7 +140,8 @@ def _grid_obj(tmp_path, n=120):
     return path
 
 
-@pytest.mark.parametrize("layout", ["as_written", "crlf", "split_uv", "quads", "normals", "comment_inside", "two_objects"])
+@pytest.mark.parametrize("layout", ["as_written", "crlf", "unused_last", "split_uv", "quads", "normals", "comment_inside",
+                                    "two_objects", "unused_inside"])
 def test_obj_reader_fast_path_equals_trimesh_and_declines_other_layouts(tmp_path, monkeypatch, layout):
     """The common one-index OBJ is read with numpy; every other layout falls to trimesh.  Either
     way the scan is the one trimesh reads, array for array."""
@@ -155,6 +156,16 @@ def test_obj_reader_fast_path_equals_trimesh_and_declines_other_layouts(tmp_path
         first_f = next(i for i, line in enumerate(lines) if line.startswith("f "))
         a, b, c = (corner.split("/")[0] for corner in lines[first_f][2:].split())
         lines[first_f] = f"f {a}/{b} {b}/{b} {c}/{c}"
+        text = "\n".join(lines) + "\n"
+    elif layout == "unused_last":  # a vertex after the last one any face uses (trimesh drops it)
+        last_v = max(i for i, line in enumerate(lines) if line.startswith("v "))
+        lines.insert(last_v + 1, "v 1 2 3")
+        last_vt = max(i for i, line in enumerate(lines) if line.startswith("vt "))
+        lines.insert(last_vt + 1, "vt 0.1 0.2")
+        text = "\n".join(lines) + "\n"
+    elif layout == "unused_inside":  # vertex 1 used by no face, vertices after it are
+        lines = [line if not line.startswith("f ") else "f " + " ".join(
+            "2/2" if c == "1/1" else c for c in line[2:].split()) for line in lines]
         text = "\n".join(lines) + "\n"
     elif layout == "quads":
         lines.append("f 1/1 2/2 122/122 121/121")
@@ -173,10 +184,15 @@ def test_obj_reader_fast_path_equals_trimesh_and_declines_other_layouts(tmp_path
         text = "\n".join(lines) + "\n"
     path.write_text(text)
     fast = scans._read_simple_obj(path, path.read_text())
-    assert (fast is not None) == (layout in ("as_written", "crlf"))
-    got = load_scan(path)
+    assert (fast is not None) == (layout in ("as_written", "crlf", "unused_last"))
     monkeypatch.setattr(scans, "_read_simple_obj", lambda *_: None)
-    want = load_scan(path)
+    try:
+        want = load_scan(path)
+    except InputError as error:  # trimesh cannot read it either: the fast path must not have
+        assert fast is None and layout == "unused_inside", error
+        return
+    monkeypatch.undo()
+    got = load_scan(path)
     for key in ("vertices", "faces", "uv", "texture"):
         a, b = getattr(got, key), getattr(want, key)
         assert a.dtype == b.dtype and np.array_equal(a, b), key
