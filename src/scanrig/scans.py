@@ -223,7 +223,8 @@ _SIMPLE_OBJ_OTHER = ("#", "mtllib ", "usemtl ", "o ", "g ", "s ")
 def _read_simple_obj(path: Path, text: str):
     """A textured OBJ in the common one-index layout, read with numpy: (vertices, faces, uv, texture) or None.
 
-    The layout: one material library naming one texture, one object, ``v x y z``, ``vt u v`` (as
+    The layout: one material library with one material naming one texture, used once (``usemtl``),
+    at most one object, ``v x y z``, ``vt u v`` (as
     many as ``v``) and triangles ``f a/a b/b c/c`` whose texture index is the vertex index (what
     :func:`write_textured_obj` and ``scanrig synth`` write).  That is the whole grammar; for
     anything else (split texture indices, polygons, normals, vertex colours, several objects or
@@ -240,8 +241,9 @@ def _read_simple_obj(path: Path, text: str):
     if len(libraries) != 1:
         return None
     mtl = path.parent / libraries[0]
-    textures = mtl_texture_names(mtl.read_text(errors="replace"))
-    if len(textures) != 1:
+    mtl_text = mtl.read_text(errors="replace")
+    textures = mtl_texture_names(mtl_text)
+    if len(textures) != 1 or len(re.findall(r"^\s*newmtl\s", mtl_text, flags=re.M)) != 1:
         return None
     data = text.encode()
     buf = np.frombuffer(data, dtype=np.uint8)
@@ -268,7 +270,7 @@ def _read_simple_obj(path: Path, text: str):
             return None
         blocks[kind] = data[starts[rows[0]]:ends[rows[-1]]].replace(f"{kind} ".encode(), b" ")
         counts[kind] = len(rows)
-    if objects > 1 or materials > 1 or counts["vt"] != counts["v"] or b"//" in blocks["f"]:
+    if objects > 1 or materials != 1 or counts["vt"] != counts["v"] or b"//" in blocks["f"]:
         return None
     try:
         with warnings.catch_warnings():
