@@ -147,7 +147,7 @@ class Rig:
             raise InputError(neutral_obj, "has UV seams (a vertex with two UVs): the rig needs one UV per vertex")
         shapes = np.empty((len(names), len(verts), 3), np.float32)
         for k, n in enumerate(names):
-            shapes[k] = _read_obj_vertices(rig_dir / "shapes" / f"{n}.obj", len(verts))
+            shapes[k] = _read_obj_vertices(rig_dir / "shapes" / f"{n}.obj", len(verts), neutral_obj)
         if textures:
             tex_dir = rig_dir / "textures"
             t0_path = next((p for p in (tex_dir / "neutral.png", tex_dir / f"{neutral_name}.png") if p.is_file()),
@@ -379,8 +379,10 @@ _SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]*")
 SAFE_NAME_PATTERN = _SAFE_NAME
 
 
-def _read_obj_vertices(path: Path, n_expected: int) -> np.ndarray:
-    """The ``v`` lines of an OBJ as (N, 3) float32 (fast path for the rig's shapes)."""
+def _read_obj_vertices(path: Path, n_expected: int, neutral: Path) -> np.ndarray:
+    """The ``v`` lines of an OBJ as (N, 3) float32 (fast path for the rig's shapes); ``n_expected``
+    is the vertex count of the ``neutral`` OBJ (named in the error when they differ: either may be
+    the damaged one)."""
 
     if not path.is_file():
         raise InputError(path, "shape file missing (every expression in rig.json needs shapes/<name>.obj)")
@@ -395,8 +397,8 @@ def _read_obj_vertices(path: Path, n_expected: int) -> np.ndarray:
                          "not 3 (x y z) each")
     verts = vals.reshape(len(rows), -1)[:, :3] if rows else np.zeros((0, 3))
     if len(verts) != n_expected:
-        raise InputError(path, f"has {len(verts)} vertices, the neutral {n_expected}: every shape must share "
-                         "the neutral's vertex count and order")
+        raise InputError(path, f"has {len(verts)} vertices, the neutral ({neutral.name}) {n_expected}: every shape "
+                         "must share the neutral's vertex count and order")
     if not np.isfinite(verts).all():
         raise InputError(path, "vertices with NaN or infinite coordinates")
     return verts.astype(np.float32)
