@@ -231,7 +231,7 @@ def _read_simple_obj(path: Path, text: str):
     materials, a record it cannot read) it returns None and the caller reads the file with
     trimesh, whose result it equals array for array where it does read (tested; like trimesh it
     keeps the vertices up to the last one a face uses, and a vertex no face uses before that is
-    left to trimesh).  Why: trimesh's parser is Python that holds the GIL, 0.4-0.9 s for a 9-27 MB
+    left to trimesh).  Why: trimesh's parser is Python that holds the GIL, 0.4-0.9 s for a 10-22 MB
     scan, while the expression beside it in ``scanrig build --jobs 2`` waits; this loads the same
     scan in half the time or less, the texture's decoding included.
     """
