@@ -55,6 +55,12 @@ REFINE_MIN_POINTS = 300
 #: them: measured ratio ~2.3 on the virtual subject for the structure, realsense and kinect1 sensors).
 _NOISE_HIGHPASS_PX = 12.0
 _NOISE_CALIBRATION = 2.3
+#: Bottom of :func:`skull_sides_mask`, in outer eye-corner distances above the eye corners.  The
+#: population's tuning seeds 100-111 (quick: jawOpen, smile, blink), expressions whose rigid
+#: alignment meets 0.2 deg and 0.3 mm: 23 of 36 from 0.1 s below the corners, 26 with 0.1 s above
+#: them, 24 with 0.25 s above (fewer points on the noisier sensors); worst rotation 0.45 / 0.40 /
+#: 0.58 deg.
+SIDES_BOTTOM = 0.1
 #: IRLS passes of :func:`refine_with_correspondence`: the Cauchy start, each intermediate kernel
 #: width, the final width (stops earlier on convergence).
 _REFINE_PASSES = (8, 3, 10)
@@ -88,15 +94,19 @@ def mid_face_mask(vertices: np.ndarray, landmarks: np.ndarray, valid: np.ndarray
 
 
 def skull_sides_mask(vertices: np.ndarray, landmarks: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
-    """(N,) bool: the temples and the sides of the head, skin fixed to the skull in every expression.
+    """(N,) bool: the temples and the sides of the head, skin fixed to the skull in most expressions.
 
     Same face frame as :func:`upper_face_mask` (``s`` the outer eye-corner distance, ~90 mm):
     ``|u| >= 0.55 s`` (outside the outer eye corners, ~5 mm beyond them, and on round the head as
-    far as the maps reach), from ``0.1 s`` below the eye corners up to ``0.85 s`` above them, plus the
-    top of the forehead (``0.45 s`` to ``0.85 s`` above the eye corners) at any ``u`` and depth.
+    far as the maps reach), from :data:`SIDES_BOTTOM` x ``s`` above the eye corners up to ``0.85 s``
+    above them, plus the top of the forehead (``0.45 s`` to ``0.85 s`` above the eye corners) at
+    any ``u`` and depth.
 
-    No expression moves this skin much (the brows, the lids, the cheeks and the nose all lie
-    outside it; a strong smile's crow's feet reach its edge by the outer eye corners), so when an expression deforms the fixed upper face (brows raised or lowered, a sneer
+    The skin in front of the ear at the eyes' height is not in it: a smile pulls it towards the
+    mouth and an open jaw drags it (ICT-FaceKit's ground truth, a tuning subject: 1.8 and 0.9 mm
+    median motion beyond ``0.7 s`` at the eye corners' height, 0.8 and 0.25 mm from 0.1 s to
+    0.25 s above them).  What is left moves with the brows only (raised brows slide the
+    hairline's skin), so when an expression deforms the fixed upper face (brows lowered, a sneer
     wrinkling the nose bridge) or the mid face (a smile lifting the cheekbones), it still holds
     the largest rigid consensus for the redescending kernel of
     :func:`refine_with_correspondence`.  Its depth is not used (the sides of a scan are seen
@@ -109,7 +119,7 @@ def skull_sides_mask(vertices: np.ndarray, landmarks: np.ndarray, valid: np.ndar
     """
     p, q, ok, s, v_eye, w_outer, w_inner = face_coordinates(vertices, landmarks, valid)
     u, v = p[:, 0], p[:, 1]
-    temples = (np.abs(u) >= 0.55 * s) & (v >= v_eye - 0.1 * s) & (v <= v_eye + 0.85 * s)
+    temples = (np.abs(u) >= 0.55 * s) & (v >= v_eye + SIDES_BOTTOM * s) & (v <= v_eye + 0.85 * s)
     top = (v >= v_eye + 0.45 * s) & (v <= v_eye + 0.85 * s)
     return temples | top
 
