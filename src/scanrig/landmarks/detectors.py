@@ -102,6 +102,10 @@ class LandmarkDetector(Protocol):
 
 _DLIB_LOCK = threading.Lock()
 _DLIB_MODELS: dict[str, tuple] = {}
+#: Held while dlib's shared models run: its HOG detector is not safe to call from two threads at
+#: once ("concurrent access ... should be protected by a mutex", dlib's object_detector).  Only
+#: the dlib calls hold it, so a build's other expression renders, aligns and flows meanwhile.
+_DLIB_RUN_LOCK = threading.Lock()
 
 
 def predictor_model_path() -> Path:
@@ -209,7 +213,12 @@ class DlibDetector:
 
         image = np.ascontiguousarray(_as_rgb_uint8(image))
         detector, predictor = self._models()
-        for level in (self.upsample if upsample is None else upsample):
+        with _DLIB_RUN_LOCK:
+            return self._detect_all(dlib, detector, predictor, image,
+                                    self.upsample if upsample is None else upsample)
+
+    def _detect_all(self, dlib, detector, predictor, image: np.ndarray, levels) -> list[dict]:
+        for level in levels:
             rects, scores, _ = detector.run(image, int(level), 0.0)
             if len(rects) == 0:
                 continue

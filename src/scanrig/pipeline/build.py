@@ -59,7 +59,6 @@ OPTION_RANGES = {"resolution": (128, 8192), "vertices": (100, 1_000_000), "textu
                  "jobs": (1, 256)}
 CORRESPONDENCE_METHODS = ("both", "landmarks", "flow")
 
-_DETECT_LOCK = threading.Lock()
 
 
 @dataclass
@@ -656,9 +655,6 @@ def _load_edits(scan_path: Path) -> correspond.Edits | None:
 
 
 def _detect(scan: Scan, detector) -> landmarks.Landmarks:
-    if detector is None:
-        with _DETECT_LOCK:  # dlib's models are shared by the threads
-            return landmarks.detect_landmarks(scan)
     return landmarks.detect_landmarks(scan, detector=detector)
 
 
@@ -691,11 +687,7 @@ def _redetect(scan: Scan, vertices_mm: np.ndarray, mm_per_unit: float, lm: landm
     frame = neutral.landmarks_mm[neutral.landmarks_valid]
     if detector is None and neutral.landmarks_source.startswith("mediapipe"):
         detector = _mesh_detector()  # the neutral's detector, so both detections mean the same
-    if detector is None:
-        with _DETECT_LOCK:
-            new = landmarks.detect_in_reference_view(scan, to_head, neutral.view_rotation, frame)
-    else:
-        new = landmarks.detect_in_reference_view(scan, to_head, neutral.view_rotation, frame, detector=detector)
+    new = landmarks.detect_in_reference_view(scan, to_head, neutral.view_rotation, frame, detector=detector)
     if new is None:
         return lm, alignment
     rigid = list(align.RIGID_LANDMARKS)
