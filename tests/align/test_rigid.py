@@ -290,3 +290,23 @@ def test_a_sparsely_sampled_scan_covers_as_much_as_a_dense_one(face):
     rot_err, trans_err = _errors(a.matrix, m)
     assert rot_err < 0.1 and trans_err < 0.2, (rot_err, trans_err)
 
+
+
+def test_point_tree_answers_as_scipy_and_survives_pickling():
+    """The ICP's nearest neighbours (small_gicp's k-d tree) are scipy's, misses included."""
+    import pickle
+
+    from scipy.spatial import cKDTree
+
+    from scanrig.align.rigid import PointTree
+
+    rng = np.random.default_rng(4)
+    target = rng.uniform(0.0, 100.0, (5000, 3))
+    queries = rng.uniform(-10.0, 110.0, (800, 3))
+    tree = pickle.loads(pickle.dumps(PointTree(target)))
+    dist, idx = tree.nearest(queries, 3.0)
+    want_dist, want_idx = cKDTree(target).query(queries, k=1, distance_upper_bound=3.0)
+    assert np.isinf(want_dist).sum() > 50 and np.isfinite(want_dist).sum() > 50  # both cases occur
+    assert np.array_equal(idx, want_idx)
+    assert np.array_equal(np.isfinite(dist), np.isfinite(want_dist))
+    assert np.allclose(dist[np.isfinite(dist)], want_dist[np.isfinite(want_dist)], atol=1e-9)

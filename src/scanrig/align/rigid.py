@@ -33,8 +33,8 @@ regions of each face"):
 
 Why not ``small_gicp.align``?  Its Python binding exposes no robust kernel and
 its PLANE_ICP stops early at the default rotation epsilon (see the toolchain
-note).  The ICP here is a ~40-line Gauss-Newton loop around a scipy k-d
-tree; it converges in 5-20 iterations (to ~0.005 deg on exact,
+note).  The ICP here is a ~40-line Gauss-Newton loop around small_gicp's k-d
+tree (:class:`PointTree`); it converges in 5-20 iterations (to ~0.005 deg on exact,
 differently-meshed data) and is fast enough (see :func:`align_to_neutral`).
 
 Frames: all inputs are in millimetres.  ``vertices_mm`` / ``landmarks_mm``
@@ -48,7 +48,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..core import (
     EYE_CORNERS,
@@ -375,6 +374,41 @@ def _cloud_samples(points: np.ndarray, voxel: float, viewpoint: np.ndarray) -> t
 
 # --------------------------------------------------------------------------- ICP
 
+class PointTree:
+    """Nearest-neighbour queries on a fixed point set (mm), for the ICP.
+
+    small_gicp's k-d tree answers the same nearest neighbours as scipy's ``cKDTree`` in about
+    half the time (an 8,000-point expression sample against a 28,000-point neutral: 2.4 against
+    4.5 ms a query), and the ICP is almost all queries.
+    """
+
+    def __init__(self, points: np.ndarray):
+        import small_gicp  # heavy: only for ICP
+
+        self._points = np.ascontiguousarray(points, dtype=np.float64)
+        self.n = len(self._points)
+        self._tree = small_gicp.KdTree(self._points, num_threads=1)
+
+    def __getstate__(self):  # the native tree does not pickle (a build's stages go to Dask workers)
+        return {"points": self._points}
+
+    def __setstate__(self, state):
+        self.__init__(state["points"])
+
+    def nearest(self, points: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(distance, index)`` of each of ``points`` ((N, 3)) nearest point, each (N,): ``inf``
+        and ``n`` (one past the last point) where it is farther than ``max_distance``, as scipy's
+        ``cKDTree.query`` with ``distance_upper_bound``."""
+        idx, sq = self._tree.batch_nearest_neighbor_search(np.ascontiguousarray(points, dtype=np.float64),
+                                                           num_threads=1)
+        idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+        dist = np.sqrt(np.asarray(sq, dtype=np.float64).reshape(-1))
+        far = (idx < 0) | ~(dist <= max_distance)
+        dist[far] = np.inf
+        idx[far] = self.n
+        return dist, idx
+
+
 def _robust_plane_icp(src, src_n, tgt, tgt_n, tree, init, *, d_start, d_end, max_iterations=60):
     """Point-to-plane ICP with a Cauchy kernel (IRLS).  Returns (matrix, iterations)."""
     r_mat = init[:3, :3].copy()
@@ -383,7 +417,7 @@ def _robust_plane_icp(src, src_n, tgt, tgt_n, tree, init, *, d_start, d_end, max
     it = final = 0
     for it in range(1, max_iterations + 1):
         p = src @ r_mat.T + t_vec
-        dist, idx = tree.query(p, k=1, distance_upper_bound=d_max, workers=1)
+        dist, idx = tree.nearest(p, d_max)
         ok = np.isfinite(dist)
         if ok.sum() < 12:
             break
@@ -457,7 +491,7 @@ class NeutralReference:
     points, normals : (M, 3) float64
         ICP target: the neutral's upper face grown by :data:`TARGET_MARGIN_MM`
         (mesh vertices, or voxel-averaged cloud samples), outward unit normals.
-    tree : scipy.spatial.cKDTree
+    tree : PointTree
         On ``points``.
     n_reference : int
         Number of :data:`COVERAGE_VOXEL_MM` voxels of the neutral's upper-face
@@ -468,7 +502,7 @@ class NeutralReference:
     valid: np.ndarray
     points: np.ndarray
     normals: np.ndarray
-    tree: object
+    tree: PointTree
     n_reference: int
 
 
@@ -506,7 +540,7 @@ def prepare_neutral(vertices_mm: np.ndarray, faces: np.ndarray | None, landmarks
     pts, nrm = np.ascontiguousarray(pts), np.ascontiguousarray(nrm)
     lm = lm.copy()
     lm[~ok] = np.nan
-    return NeutralReference(landmarks=lm, valid=ok, points=pts, normals=nrm, tree=cKDTree(pts), n_reference=n_ref)
+    return NeutralReference(landmarks=lm, valid=ok, points=pts, normals=nrm, tree=PointTree(pts), n_reference=n_ref)
 
 
 def align_to_neutral(vertices_mm: np.ndarray, faces: np.ndarray | None, landmarks_mm: np.ndarray,
@@ -606,7 +640,7 @@ def align_to_neutral(vertices_mm: np.ndarray, faces: np.ndarray | None, landmark
 
     # quality figures
     p = transform_points(matrix, src)
-    dist, idx = tree.query(p, k=1, distance_upper_bound=INLIER_DISTANCE_MM, workers=1)
+    dist, idx = tree.nearest(p, INLIER_DISTANCE_MM)
     found = np.isfinite(dist)
     inl = np.zeros(len(p), dtype=bool)
     ii = idx[found]
