@@ -57,7 +57,7 @@ from ..core import (
     OUTER_EYE_CORNERS,
     RIGHT_EYE,
     StageError,
-    cross_rows,
+    lazy_kernels,
     rigid_from_points,
     rotation_from_vector,
     transform_points,
@@ -409,34 +409,99 @@ class PointTree:
         return dist, idx
 
 
+@lazy_kernels
+def _icp_kernels():
+    """Compile (once per process, cached on disk by numba) one pass of :func:`_robust_plane_icp`.
+
+    ``residuals``: each source point's point-to-plane residual against its nearest target and
+    whether the pair is used (found within the search radius, normals agreeing);
+    ``normal_equations``: the Cauchy weights and the 6x6 Gauss-Newton system about the weighted
+    centre, accumulated without the (M, 6) Jacobian.  The numpy version spent ~2.5 ms a pass on
+    8,000 points in small array operations.
+    """
+    import numba  # heavy: numba compiles on first use
+
+    @numba.njit(cache=True, nogil=True)
+    def residuals(p, src_n, tgt, tgt_n, idx, found, rot, res, use):
+        n_use = 0
+        for i in range(p.shape[0]):
+            use[i] = False
+            if not found[i]:
+                continue
+            j = idx[i]
+            nx, ny, nz = tgt_n[j, 0], tgt_n[j, 1], tgt_n[j, 2]
+            sx, sy, sz = src_n[i, 0], src_n[i, 1], src_n[i, 2]
+            agree = ((rot[0, 0] * sx + rot[0, 1] * sy + rot[0, 2] * sz) * nx
+                     + (rot[1, 0] * sx + rot[1, 1] * sy + rot[1, 2] * sz) * ny
+                     + (rot[2, 0] * sx + rot[2, 1] * sy + rot[2, 2] * sz) * nz)
+            if agree > 0.5:
+                use[i] = True
+                res[i] = nx * (p[i, 0] - tgt[j, 0]) + ny * (p[i, 1] - tgt[j, 1]) + nz * (p[i, 2] - tgt[j, 2])
+                n_use += 1
+        return n_use
+
+    @numba.njit(cache=True, nogil=True)
+    def normal_equations(p, tgt_n, idx, use, res, c, a, b, centre):
+        wsum = 0.0
+        centre[:] = 0.0
+        for i in range(p.shape[0]):
+            if use[i]:
+                w = 1.0 / (1.0 + (res[i] / c) ** 2)
+                wsum += w
+                for k in range(3):
+                    centre[k] += w * p[i, k]
+        for k in range(3):
+            centre[k] /= wsum
+        a[:, :] = 0.0
+        b[:] = 0.0
+        jac = np.empty(6)
+        for i in range(p.shape[0]):
+            if not use[i]:
+                continue
+            w = 1.0 / (1.0 + (res[i] / c) ** 2)
+            j = idx[i]
+            nx, ny, nz = tgt_n[j, 0], tgt_n[j, 1], tgt_n[j, 2]
+            x0, x1, x2 = p[i, 0] - centre[0], p[i, 1] - centre[1], p[i, 2] - centre[2]
+            jac[0] = x1 * nz - x2 * ny
+            jac[1] = x2 * nx - x0 * nz
+            jac[2] = x0 * ny - x1 * nx
+            jac[3], jac[4], jac[5] = nx, ny, nz
+            for r in range(6):
+                wr = w * jac[r]
+                b[r] -= wr * res[i]
+                for col in range(r, 6):
+                    a[r, col] += wr * jac[col]
+        for r in range(6):
+            for col in range(r):
+                a[r, col] = a[col, r]
+
+    return residuals, normal_equations
+
+
 def _robust_plane_icp(src, src_n, tgt, tgt_n, tree, init, *, d_start, d_end, max_iterations=60):
     """Point-to-plane ICP with a Cauchy kernel (IRLS).  Returns (matrix, iterations)."""
+    residuals, normal_equations = _icp_kernels()
+    src = np.ascontiguousarray(src, dtype=np.float64)
+    src_n = np.ascontiguousarray(src_n, dtype=np.float64)
+    tgt = np.ascontiguousarray(tgt, dtype=np.float64)
+    tgt_n = np.ascontiguousarray(tgt_n, dtype=np.float64)
     r_mat = init[:3, :3].copy()
     t_vec = init[:3, 3].copy()
+    res = np.empty(len(src))
+    use = np.empty(len(src), dtype=np.bool_)
+    a, b, centre = np.empty((6, 6)), np.empty(6), np.empty(3)
     d_max = d_start
     it = final = 0
     for it in range(1, max_iterations + 1):
-        p = src @ r_mat.T + t_vec
+        p = np.ascontiguousarray(src @ r_mat.T + t_vec)
         dist, idx = tree.nearest(p, d_max)
-        ok = np.isfinite(dist)
-        if ok.sum() < 12:
+        found = np.isfinite(dist)
+        if found.sum() < 12:
             break
-        ii = idx[ok]
-        pp, q, n = p[ok], tgt[ii], tgt_n[ii]
-        ns = src_n[ok] @ r_mat.T
-        comp = np.einsum("ij,ij->i", ns, n) > 0.5
-        if comp.sum() < 12:
+        if residuals(p, src_n, tgt, tgt_n, idx, found, r_mat, res, use) < 12:
             break
-        pp, q, n = pp[comp], q[comp], n[comp]
-        res = np.einsum("ij,ij->i", n, pp - q)
-        sigma = max(1.4826 * float(np.median(np.abs(res))), 0.05)
-        c = 2.385 * sigma
-        wgt = 1.0 / (1.0 + (res / c) ** 2)
-        centre = (wgt @ pp) / wgt.sum()
-        jac = np.concatenate([cross_rows(pp - centre, n), n], axis=1)  # (M, 6)
-        jw = jac * wgt[:, None]
-        a = jw.T @ jac
-        b = -jw.T @ res
+        sigma = max(1.4826 * float(np.median(np.abs(res[use]))), 0.05)
+        normal_equations(p, tgt_n, idx, use, res, 2.385 * sigma, a, b, centre)
         a[np.diag_indices(6)] += 1e-9 * np.trace(a)
         x = np.linalg.solve(a, b)
         dr = rotation_from_vector(x[:3])
