@@ -60,7 +60,6 @@ OPTION_RANGES = {"resolution": (128, 8192), "vertices": (100, 1_000_000), "textu
 CORRESPONDENCE_METHODS = ("both", "landmarks", "flow")
 
 
-
 @dataclass
 class BuildOptions:
     """Parameters of a build (all but ``jobs`` and ``use_cache`` enter the cache key)."""
