@@ -653,10 +653,6 @@ def _load_edits(scan_path: Path) -> correspond.Edits | None:
     return correspond.load_edits(path) if path.is_file() else None
 
 
-def _detect(scan: Scan, detector) -> landmarks.Landmarks:
-    return landmarks.detect_landmarks(scan, detector=detector)
-
-
 #: New rigid landmarks this close (median, mm) to the old ones leave the expression's alignment as it was.
 SAME_RIGID_MM = 1.0
 _MESH = []  # one MediaPipe detector for every expression of a mediapipe-landmarked neutral (it locks itself)
@@ -723,7 +719,7 @@ def _frontal_image(lm: landmarks.Landmarks) -> np.ndarray:
 def _process_neutral(scan: Scan, opts: BuildOptions, detector) -> NeutralStage:
     timings = {}
     t = time.perf_counter()
-    lm = _detect(scan, detector)
+    lm = landmarks.detect_landmarks(scan, detector=detector)
     s = landmarks.estimate_mm_per_unit(lm)
     timings["landmarks_s"] = time.perf_counter() - t
     vertices_mm = scan.vertices * s
@@ -802,7 +798,7 @@ def prepare_expression(scan: Scan, neutral: NeutralStage, *, detector: landmarks
     timings = {}
     stage[0] = "landmarks"
     t = time.perf_counter()
-    lm = points if points is not None else _detect(scan, detector)
+    lm = points if points is not None else landmarks.detect_landmarks(scan, detector=detector)
     s = expression_scale(landmarks.estimate_mm_per_unit(lm), neutral.mm_per_unit)
     timings["landmarks_s"] = time.perf_counter() - t
 
