@@ -52,8 +52,11 @@ def _texture(x, y, seed=0):
     return np.clip(0.55 + 0.08 * grey, 0, 1)[..., None] * np.array([1.0, 0.8, 0.7], np.float32)
 
 
-def _maps(jaw: np.ndarray) -> FaceMaps:
-    """The face with everything below the mouth moved by ``jaw`` (mm); the open mouth has no data."""
+def _maps(jaw: np.ndarray, *, moved_texture_seed: int = 0) -> FaceMaps:
+    """The face with everything below the mouth moved by ``jaw`` (mm); the open mouth has no data.
+
+    ``moved_texture_seed`` other than 0 gives the moved skin another texture (one no flow can match).
+    """
     yy, xx = np.mgrid[0:N, 0:N].astype(np.float64)
     x, y = _mm(xx, yy)
     moved = y < MOUTH_Y + jaw[1]
@@ -66,6 +69,8 @@ def _maps(jaw: np.ndarray) -> FaceMaps:
     normal = np.stack([-gx / MM_PER_PX, gy / MM_PER_PX, np.ones_like(z)], axis=-1)
     normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
     color = _texture(sx, sy)
+    if moved_texture_seed:
+        color = np.where(moved[..., None], _texture(sx, sy, seed=moved_texture_seed), color)
     keep = valid[..., None]
     return FaceMaps(position=np.where(keep, pos, 0).astype(np.float32),
                     color=np.where(keep, color, 0).astype(np.float32),
@@ -138,3 +143,19 @@ def test_the_correspondence_pre_warps_on_the_chin(neutral):
     want = np.stack([xs, ys], axis=-1) + np.array([JAW[0], -JAW[1]]) / MM_PER_PX
     err = np.linalg.norm(got - want, axis=-1)
     assert np.isfinite(err).all() and err.max() < 2.0, err.max()
+
+
+def test_where_the_flow_fails_the_chin_keeps_its_track(neutral):
+    """The chin's skin looks different in the expression (no flow can match it: stubble, a shadow,
+    a sensor's blur): the tracked chin, not the flow filled in from its neighbours, decides there,
+    and the warped maps keep the chin for the mesh instead of leaving a hole to fill."""
+    target, tgt_lm = neutral
+    source, src_lm = _maps(JAW, moved_texture_seed=7), _landmarks(JAW)
+    result = cs.correspond(source, target, src_lm, tgt_lm, _valid(src_lm, tgt_lm))
+    assert result.stats["chin"] is not None
+    cx, cy = _px(0.0, -62.0)
+    ys, xs = np.mgrid[int(cy) - 10:int(cy) + 11:5, int(cx) - 10:int(cx) + 11:5]
+    want = np.stack([xs, ys], axis=-1) + np.array([JAW[0], -JAW[1]]) / MM_PER_PX
+    err = np.linalg.norm(result.source_xy[ys, xs] - want, axis=-1)
+    assert np.isfinite(err).all() and err.max() < 2.0, err.max()
+    assert result.warped.valid[ys, xs].all() and result.follows_prewarp[ys, xs].all()

@@ -18,7 +18,10 @@ section 4.3):
    mouth interior the neutral never showed, skin the expression hides, painted
    occlusions) and its immediate neighbourhood are replaced by a smooth
    multi-scale fill from confident neighbours, so the correspondence degrades
-   gracefully (stretches) instead of tearing or spiking;
+   gracefully (stretches) instead of tearing or spiking.  Over an open jaw's chin,
+   tracked on the geometry (:func:`scanrig.correspond.track_chin`), the fill holds
+   the pre-warp instead: the chin's skin points are measured, its neighbours' flow
+   is not;
 3. **compose and resample**: ``source_xy = prewarp(target_xy + flow)``; the
    expression's position, colour and normal maps are resampled there
    (:func:`warp_maps`), giving the expression in the neutral's UV.  Only
@@ -85,6 +88,14 @@ __all__ = ["Correspondence", "correspond"]
 _CONTOUR = np.array(JAW)
 _LOWER_LIP = np.array([56, 57, 58])
 _JAW_OPEN_PX = 20.0
+#: Where the flow is not trusted over the tracked chin patch (and this many px around it, at 1024),
+#: the chin's pre-warp holds: the flow's fill takes zero flow there instead of spreading its
+#: neighbours' flow over the chin, and the chin counts as trusted (as a closing lid does).  On tuning
+#: subject 109 (stubble) the flow's fill had moved the chin 13 px off a pre-warp 3 px from the truth
+#: and left it untrusted, the mesh's chin then filled in 24 mm short (jawOpen 2.21 -> 1.05 mm mean,
+#: p95 19.0 -> 5.4; tuning seeds 100-111: mean 1.67 -> 1.57 mm; Gaussians of 10-24 px around the
+#: patch's points instead of the patch: 1.58).
+_CHIN_HOLD_PX = 8.0
 _CHIN_FOLLOWS = 0.4
 
 
@@ -303,6 +314,7 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
     k = _kernels()
     xy, xy_disp = pre, info["displacement"]
     pin_weight = pin_bumps(pins_px[:, 1], dot_radius, (h, w)) if n_pins else None  # where the pins hold
+    chin_hold = chin.patch_weight((h, w), _CHIN_HOLD_PX * scale) if chin is not None else None
     if method == "landmarks":  # ablation: no flow; trust = the source has data there
         data = _remap(src_ok.astype(np.float32), pre)
         conf = np.where(tgt_ok & (data >= 0.5), np.float32(1.0), np.float32(0.0))
@@ -312,7 +324,9 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
     for p in range(max(1, int(passes)) if method != "landmarks" else 0):
         xy, xy_disp, conf, fb_err, flow, tolerances = _flow_pass(
             src_img, tgt_img, src_ok, tgt_ok, xy, xy_disp, finest_scale=finest_scale,
-            pin_weight=pin_weight, lap=lap, suffix="" if p == 0 else f"_{p + 1}")
+            pin_weight=pin_weight, lap=lap, suffix="" if p == 0 else f"_{p + 1}", hold_weight=chin_hold)
+    if chin_hold is not None and method != "landmarks":
+        conf = np.where(chin_hold >= 0.5, np.maximum(conf, np.float32(min_confidence)), conf)
     if pin_weight is not None and method != "landmarks":  # a pin holds whatever the flow made around it
         conf = np.maximum(conf, pin_weight)
     eyes = None
@@ -380,4 +394,10 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
     }
     return Correspondence(source_xy=source_xy, warped=warped, confidence=conf,
                           landmark_residual_px=landmark_rms, stats=stats,
-                          follows_prewarp=None if eyes is None else eyes >= 0.5)
+                          follows_prewarp=_follows_prewarp(eyes, chin_hold))
+
+
+def _follows_prewarp(*weights) -> np.ndarray | None:
+    """(H, W) bool where any of the (H, W) weights given (None: absent) is at least 0.5, or None."""
+    parts = [a >= 0.5 for a in weights if a is not None]
+    return np.logical_or.reduce(parts) if parts else None

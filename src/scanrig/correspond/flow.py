@@ -373,14 +373,17 @@ def pin_bumps(pins: np.ndarray, dot_radius: float, shape: tuple[int, int]) -> np
     return out
 
 
-def _flow_pass(src_img, tgt_img, src_ok, tgt_ok, xy, xy_disp, *, finest_scale, pin_weight, lap, suffix=""):
+def _flow_pass(src_img, tgt_img, src_ok, tgt_ok, xy, xy_disp, *, finest_scale, pin_weight, lap, suffix="",
+               hold_weight=None):
     """One dense-flow refinement of the correspondence ``xy`` (target px -> source px, (H, W, 2)).
 
     Warps the source flow image by ``xy``, computes the forward flow (and a
     cheaper backward flow for the consistency check), rates it, replaces
     untrusted flow by a smooth fill and composes: ``xy'(p) = xy(p + flow(p))``.
     ``xy_disp`` is ``xy`` minus the pixel grid; ``pin_weight`` is :func:`pin_bumps`
-    of the pins (None without pins).  Returns ``(xy', xy' - grid, confidence,
+    of the pins (None without pins); ``hold_weight`` (H, W, in [0, 1], or None) where the
+    pre-warp is measured and holds wherever the flow is not trusted: the fill takes zero
+    flow there, in that proportion.  Returns ``(xy', xy' - grid, confidence,
     fb_error, flow, tolerances)``.
     """
     k = _kernels()
@@ -427,7 +430,11 @@ def _flow_pass(src_img, tgt_img, src_ok, tgt_ok, xy, xy_disp, *, finest_scale, p
     lap("confidence" + suffix)
 
     # replace untrusted flow by a smooth fill from trusted neighbours; pins keep zero flow
-    flow = push_pull(fwd, blend)
+    if hold_weight is not None:  # where the flow is not trusted, the pre-warp holds (zero flow)
+        fill_weight = blend + (1.0 - blend) * hold_weight
+        flow = push_pull(fwd * (blend / np.maximum(fill_weight, 1e-6))[..., None], fill_weight)
+    else:
+        flow = push_pull(fwd, blend)
     if pin_weight is not None:
         flow *= (1.0 - pin_weight)[..., None]
     lap("fill" + suffix)

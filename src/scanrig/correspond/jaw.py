@@ -36,6 +36,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -97,6 +98,23 @@ class ChinTrack:
     inlier_fraction: float
     target_xy: np.ndarray
     source_xy: np.ndarray
+
+    def patch_weight(self, shape: tuple[int, int], falloff_px: float) -> np.ndarray:
+        """(H, W) float32: 1 over the tracked patch (the convex hull of ``target_xy``), falling off
+        outside it as a Gaussian of ``falloff_px`` (neutral map pixels): where the track holds."""
+        h, w = shape
+        inside = np.zeros((h, w), np.uint8)
+        if len(self.target_xy) >= 3:
+            hull = cv2.convexHull(np.round(self.target_xy).astype(np.int32).reshape(-1, 1, 2))
+            cv2.fillConvexPoly(inside, hull, 1)
+        else:
+            for x, y in np.round(self.target_xy).astype(int):
+                if 0 <= x < w and 0 <= y < h:
+                    inside[y, x] = 1
+        if not inside.any():
+            return np.zeros((h, w), np.float32)
+        dist = cv2.distanceTransform(1 - inside, cv2.DIST_L2, 5)
+        return np.exp(-0.5 * (dist / max(falloff_px, 1e-6)) ** 2).astype(np.float32)
 
     def to_dict(self) -> dict:
         return {"translation_mm": [round(float(v), 3) for v in self.translation_mm],
