@@ -371,24 +371,3 @@ def test_sneer_moving_most_of_the_face_does_not_bias(face, seed):
     # the face regions alone (today's fixed region before the temples): the moving skin wins
     delta_f, _ = align.refine_with_correspondence(neutral, warped, face_only, depth_region=depth, cylinder=cyl)
     assert rotation_angle_deg((delta_f @ err)[:3, :3]) > 0.5
-
-
-#: The expressions of the synth's core set that leave the brows alone (raised brows slide the
-#: hairline's skin, which the redescending kernel leaves out).
-_BROWS_STILL = ("jawOpen", "smile", "blink", "puff", "pucker", "mouthLeft", "sneer", "smileBlink")
-
-
-def test_skull_sides_hold_still_in_every_expression_that_leaves_the_brows(ict_dir):
-    """On ICT-FaceKit's ground truth the skin of skull_sides_mask barely moves, except with the
-    brows: with the band in front of the ears at the eyes' height (the region's bottom at 0.1 s
-    below the eye corners instead of above) a smile moved its median point by 0.77 mm."""
-    from scanrig.synth import get_subject
-
-    subject = get_subject("ict", ict_dir=ict_dir)
-    points = subject.vertices
-    marks = points[subject.landmarks]
-    sides = align.skull_sides_mask(points, marks, None) & ~align.upper_face_mask(points, marks, None) & subject.skin
-    assert sides.sum() > 800, sides.sum()
-    for name in _BROWS_STILL:
-        motion = np.linalg.norm(subject.expressions[name][sides] - points[sides], axis=1)
-        assert np.median(motion) <= 0.3, (name, float(np.median(motion)))

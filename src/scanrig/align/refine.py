@@ -55,12 +55,15 @@ REFINE_MIN_POINTS = 300
 #: them: measured ratio ~2.3 on the virtual subject for the structure, realsense and kinect1 sensors).
 _NOISE_HIGHPASS_PX = 12.0
 _NOISE_CALIBRATION = 2.3
-#: Bottom of :func:`skull_sides_mask`, in outer eye-corner distances above the eye corners.  The
-#: population's tuning seeds 100-111 (quick: jawOpen, smile, blink), expressions whose rigid
-#: alignment meets 0.2 deg and 0.3 mm: 23 of 36 from 0.1 s below the corners, 26 with 0.1 s above
-#: them, 24 with 0.25 s above (fewer points on the noisier sensors); worst rotation 0.45 / 0.40 /
-#: 0.58 deg.
-SIDES_BOTTOM = 0.1
+#: Bottom of :func:`skull_sides_mask`, in outer eye-corner distances above the eye corners
+#: (negative: below).  Measured on tuning seeds 100-105 with 11 expressions each (63 in all):
+#: from 0.1 s below the corners, 57 % of the expressions meet 0.2 deg and 0.3 mm, mean vertex error
+#: 1.000 mm; from 0.1 s above them (the skin in front of the ears at the eyes' height left out, which
+#: a smile and an open jaw move), 52 % and 1.015 mm: better for jawOpen and smile, worse for sneer
+#: (0.37 -> 0.46 deg mean), raised and lowered brows, pucker and jawForward; from the corners' own
+#: height 51 %, 1.006 mm.  (Chosen first on jawOpen, smile and blink alone, where 0.1 s above won:
+#: 26 of 36 expressions against 23.)
+SIDES_BOTTOM = -0.1
 #: IRLS passes of :func:`refine_with_correspondence`: the Cauchy start, each intermediate kernel
 #: width, the final width (stops earlier on convergence).
 _REFINE_PASSES = (8, 3, 10)
@@ -102,12 +105,11 @@ def skull_sides_mask(vertices: np.ndarray, landmarks: np.ndarray, valid: np.ndar
     above them, plus the top of the forehead (``0.45 s`` to ``0.85 s`` above the eye corners) at
     any ``u`` and depth.
 
-    The skin in front of the ear at the eyes' height is not in it: a smile pulls it towards the
-    mouth and an open jaw drags it (ICT-FaceKit's ground truth, a tuning subject: 1.8 and 0.9 mm
-    median motion beyond ``0.7 s`` at the eye corners' height, 0.8 and 0.25 mm from 0.1 s to
-    0.25 s above them).  What is left moves with the brows only (raised brows slide the
-    hairline's skin), so when an expression deforms the fixed upper face (brows lowered, a sneer
-    wrinkling the nose bridge) or the mid face (a smile lifting the cheekbones), it still holds
+    Few expressions move this skin much (the brows, the lids, the cheeks and the nose lie outside
+    it; a smile pulls the skin in front of the ears at the eyes' height towards the mouth, 1.8 mm
+    median on ICT-FaceKit's ground truth, and an open jaw drags it, 0.9 mm), so when an
+    expression deforms the fixed upper face (brows raised or lowered, a sneer wrinkling the nose
+    bridge) or the mid face (a smile lifting the cheekbones), it still holds
     the largest rigid consensus for the redescending kernel of
     :func:`refine_with_correspondence`.  Its depth is not used (the sides of a scan are seen
     obliquely, their depth is the noisiest).
