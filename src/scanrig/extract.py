@@ -593,7 +593,7 @@ def distrust_rims(valid: np.ndarray, *, min_area_px: float = 20000.0, rim_px: fl
     valid : (H, W) bool
     spare : (H, W) bool, optional
         Pixels kept wherever they are valid: where the correspondence is not
-        the flow's (a closing eye follows the landmarks' pre-warp,
+        the flow's (a closing eye and a tracked chin follow the pre-warp,
         :attr:`scanrig.correspond.Correspondence.follows_prewarp`), so the
         flow's distrust near a hole does not apply.
 

@@ -158,7 +158,8 @@ class Correspondence:
     follows_prewarp : (H, W) bool or None
         Where the correspondence is the pre-warp's, not the flow's: the
         closing eyes (:func:`scanrig.correspond.eye_closure_weight` at least
-        0.5); None when no eye closes.  Trusted there although the flow is not
+        0.5) and a tracked chin's patch (:meth:`ChinTrack.patch_weight` at least
+        0.5); None when neither applies.  Trusted there although the flow is not
         (:func:`scanrig.extract.distrust_rims` spares it).
 
     Convention
