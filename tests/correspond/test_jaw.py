@@ -159,3 +159,15 @@ def test_where_the_flow_fails_the_chin_keeps_its_track(neutral):
     err = np.linalg.norm(result.source_xy[ys, xs] - want, axis=-1)
     assert np.isfinite(err).all() and err.max() < 2.0, err.max()
     assert result.warped.valid[ys, xs].all() and result.follows_prewarp[ys, xs].all()
+
+
+def test_the_patch_weight_covers_the_tracked_patch_and_falls_off_outside():
+    """1 inside the convex hull of the chin's pre-warp points, a Gaussian of the falloff outside."""
+    square = np.array([[100.0, 100.0], [140.0, 100.0], [140.0, 140.0], [100.0, 140.0], [120.0, 120.0]])
+    chin = cs.ChinTrack(translation_mm=np.zeros(3), lip_motion_mm=np.zeros(3), residual_mm=0.0,
+                        inlier_fraction=1.0, target_xy=square, source_xy=square + 5.0)
+    weight = chin.patch_weight((256, 256), 8.0)
+    assert weight.shape == (256, 256) and weight.dtype == np.float32
+    assert weight[101:140, 101:140].min() == 1.0  # the whole patch, not only around its points
+    assert abs(weight[120, 148] - np.exp(-0.5)) < 0.05  # one falloff (8 px) past the edge
+    assert weight[120, 180] < 1e-5 and weight[10, 10] < 1e-6  # five falloffs out, and far away
