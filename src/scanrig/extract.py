@@ -30,7 +30,10 @@ mesh, in the neutral map).  Holes get the harmonic interpolation of the
 surrounding displacement on the mesh graph (a discrete Laplace equation with
 the known vertices as boundary values): smooth, and by the maximum principle
 never outside the range of the displacement around the hole, so no spikes.
-A hole region touching no known vertex at all gets zero displacement.
+A hole region touching no known vertex at all gets zero displacement.  The
+build then puts the filled vertices back onto the expression's own surface
+(:func:`onto_surface`): the interpolation decides where along the surface a
+hole's skin went, the scan where the surface is.
 """
 
 from __future__ import annotations
@@ -51,8 +54,8 @@ from .scans import uv_to_pixels
 
 __all__ = [
     "MIN_NOISE_MM", "NOISE_HIGH", "NOISE_LOW", "CleanShapes", "bake_texture", "clean_shapes", "distrust_rims",
-    "extract_shape", "fill_from_neutral", "fill_invalid", "flipped_faces", "harmonic_fill", "noise_weights",
-    "repair_folds",
+    "ONTO_SURFACE_MAX_MM", "extract_shape", "fill_from_neutral", "fill_invalid", "flipped_faces", "harmonic_fill",
+    "noise_weights", "onto_surface", "repair_folds",
 ]
 
 
@@ -164,6 +167,68 @@ def extract_shape(artist: ArtistMesh, warped) -> tuple[np.ndarray, np.ndarray]:
     if not ok.all():
         disp = harmonic_fill(artist, np.where(ok[:, None], disp, 0.0), ok)
     return artist.vertices + disp, ~ok
+
+
+#: :func:`onto_surface` leaves a vertex alone when the expression's surface along its ray is
+#: farther than this (mm): a hole in the scan, or skin the vertex does not belong to.
+ONTO_SURFACE_MAX_MM = 5.0
+
+
+def onto_surface(vertices: np.ndarray, which: np.ndarray, surface, cylinder, *, frame: np.ndarray | None = None,
+                 max_mm: float = ONTO_SURFACE_MAX_MM) -> np.ndarray:
+    """Vertices ``which`` moved along the expression surface's normal onto it (its tangent plane).
+
+    A hole's vertices (:func:`extract_shape`'s ``filled``) get a displacement interpolated from
+    around the hole, which takes them off the expression's surface wherever it bends between
+    the hole's rims (an open jaw's chin and jaw line: 1-3 mm).  The expression's own maps still
+    hold its surface there, measured, even where the correspondence is not trusted; only *where
+    on it* the vertex's skin went is unknown.  So the filled vertex keeps its place along the
+    surface and is put onto it: the expression's map is read on the vertex's own cylinder ray,
+    and the vertex moved along that point's normal onto its tangent plane.  Measured on the
+    population's tuning seeds 100-111 (neutral + jawOpen, smile and blink, quick): jawOpen 1.62
+    -> 1.59 mm mean (better or equal on all 12; 105 0.81 -> 0.71), smile 0.865 -> 0.859, blink
+    equal, pairs within target 12 -> 13 of 36.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+        The expression's artist-mesh vertices, head frame (mm).
+    which : (V,) bool
+        The vertices to move (the filled ones).
+    surface : FaceMaps
+        The expression unwrapped into ``cylinder`` (its own UV, not warped): ``position``,
+        ``normal`` (head frame, mm) and ``valid``.
+    cylinder : Cylinder
+        The unwrap cylinder of ``surface``.
+    frame : (4, 4) float, optional
+        Rigid motion from ``surface``'s head frame to the vertices' (the alignment's refinement
+        after the maps were made); identity when None.
+    max_mm : float
+        Vertices whose surface point along the ray is farther than this are left alone.
+
+    Returns
+    -------
+    (V, 3) float64
+        ``vertices`` with the moved ones replaced.
+    """
+    out = np.array(vertices, dtype=np.float64)
+    idx = np.flatnonzero(np.asarray(which, dtype=bool))
+    if idx.size == 0:
+        return out
+    m = np.eye(4) if frame is None else np.asarray(frame, dtype=np.float64)
+    inv = np.linalg.inv(m)
+    local = out[idx] @ inv[:3, :3].T + inv[:3, 3]
+    xy, _ = cylinder.to_map(local)
+    point, ok = sample_map_valid(surface.position, surface.valid, xy)
+    normal, _ = sample_map_valid(surface.normal, surface.valid, xy)
+    length = np.linalg.norm(normal, axis=1)
+    ok &= (length > 0.5) & (np.linalg.norm(point - local, axis=1) <= max_mm)
+    if not ok.any():
+        return out
+    n = normal[ok] / length[ok, None]
+    step = np.einsum("ij,ij->i", point[ok] - local[ok], n)[:, None] * n
+    out[idx[ok]] = (local[ok] + step) @ m[:3, :3].T + m[:3, 3]
+    return out
 
 
 # ---------------------------------------------------------------------------

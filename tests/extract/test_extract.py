@@ -563,3 +563,67 @@ def test_fill_neutral_holes_spans_small_enclosed_holes_only():
     err = np.linalg.norm(filled.position[holes] - position[holes], axis=1)
     assert err.max() < 0.5
     assert np.allclose(np.linalg.norm(filled.normal[holes], axis=1), 1.0, atol=1e-4)
+
+
+# ---------------------------------------------------------------------------
+# onto_surface: filled vertices put back onto the expression's surface
+# ---------------------------------------------------------------------------
+
+def _round_surface(radius_mm: float = 80.0, n: int = 256):
+    """A cylinder of ``radius_mm`` around the unwrap cylinder's own axis, unwrapped into it:
+    every map ray meets it at that radius, its normal pointing out along the ray."""
+    from scanrig.unwrap import Cylinder, FaceMaps
+
+    cyl = Cylinder(origin=np.zeros(3), rotation=np.eye(3), theta_range=(-1.0, 1.0), height_range=(-60.0, 60.0),
+                   resolution=n)
+    yy, xx = np.mgrid[0:n, 0:n].astype(np.float64)
+    xy = np.stack([xx, yy], axis=-1)
+    position = cyl.from_map(xy, np.full((n, n), radius_mm))
+    normal = position.copy()
+    normal[..., 1] = 0.0
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    valid = np.ones((n, n), bool)
+    valid[:, : n // 8] = False  # a hole in the scan: no surface on those rays
+    maps = FaceMaps(position=position.astype(np.float32), color=np.zeros((n, n, 3), np.float32),
+                    normal=normal.astype(np.float32), valid=valid)
+    return cyl, maps
+
+
+def test_onto_surface_moves_filled_vertices_along_the_normal_onto_the_surface():
+    from scanrig.extract import onto_surface
+
+    cyl, maps = _round_surface()
+    theta = np.array([-0.5, 0.0, 0.3, 0.6, -0.95])
+    height = np.array([-20.0, 0.0, 10.0, 30.0, 0.0])
+    radius = np.array([82.0, 78.5, 80.0, 90.0, 83.0])  # 2 mm out, 1.5 in, on it, 10 out, over the hole
+    vertices = np.stack([radius * np.sin(theta), height, radius * np.cos(theta)], axis=1)
+    which = np.array([True, True, True, True, True])
+    out = onto_surface(vertices, which, maps, cyl, max_mm=5.0)
+    r_out = np.hypot(out[:, 0], out[:, 2])
+    np.testing.assert_allclose(r_out[:3], 80.0, atol=0.02)  # onto the surface...
+    np.testing.assert_allclose(np.arctan2(out[:3, 0], out[:3, 2]), theta[:3], atol=1e-4)  # ...along the normal
+    np.testing.assert_allclose(out[:3, 1], height[:3], atol=1e-4)
+    np.testing.assert_array_equal(out[3:], vertices[3:])  # too far from it, or no surface: left alone
+    # vertices not asked for stay where they are
+    np.testing.assert_array_equal(onto_surface(vertices, ~which, maps, cyl), vertices)
+
+
+def test_onto_surface_works_in_the_vertices_frame():
+    """The maps were made before the alignment's refinement: ``frame`` takes their head frame to the
+    vertices'; the result is the same surface point, seen in the vertices' frame."""
+    from scipy.spatial.transform import Rotation
+
+    from scanrig.extract import onto_surface
+
+    cyl, maps = _round_surface()
+    theta, height = np.array([-0.4, 0.2]), np.array([-10.0, 25.0])
+    vertices = np.stack([82.0 * np.sin(theta), height, 82.0 * np.cos(theta)], axis=1)
+    frame = np.eye(4)
+    frame[:3, :3] = Rotation.from_rotvec([0.01, -0.02, 0.015]).as_matrix()
+    frame[:3, 3] = [0.8, -0.5, 1.2]
+    moved = vertices @ frame[:3, :3].T + frame[:3, 3]
+    out = onto_surface(moved, np.ones(2, bool), maps, cyl, frame=frame)
+    expected = onto_surface(vertices, np.ones(2, bool), maps, cyl) @ frame[:3, :3].T + frame[:3, 3]
+    np.testing.assert_allclose(out, expected, atol=1e-6)
+    back = (out - frame[:3, 3]) @ frame[:3, :3]
+    np.testing.assert_allclose(np.hypot(back[:, 0], back[:, 2]), 80.0, atol=0.02)

@@ -872,6 +872,7 @@ def solve_expression(prepared: PreparedExpression, neutral: NeutralStage, *, edi
     trusted = dataclasses.replace(corr.warped, valid=extract.distrust_rims(corr.warped.valid,
                                                                            spare=corr.follows_prewarp))
     shape_mm, filled = extract.extract_shape(neutral.artist, trusted)
+    shape_mm = extract.onto_surface(shape_mm, filled, maps, cyl, frame=delta)
     color, color_valid = extract.fill_from_neutral(corr.warped.color, corr.warped.valid, neutral.maps.color,
                                                    neutral.maps.valid)
     texture = extract.bake_texture(neutral.artist, color, size=opts.texture_size or opts.resolution,
