@@ -188,7 +188,7 @@ def onto_surface(vertices: np.ndarray, which: np.ndarray, surface, cylinder, *, 
     population's tuning seeds 100-111 (neutral + jawOpen, smile and blink, quick): jawOpen 1.62
     -> 1.59 mm mean (better or equal on all 12; 105 0.81 -> 0.71), smile 0.865 -> 0.859, blink
     equal, pairs within target 12 -> 13 of 36.  The build leaves the eyes out (a closing lid's
-    margin is lashes, eyeball and a gap in the scan; see ``scanrig.pipeline.build``).
+    margin is lashes, eyeball and a gap in the scan: :func:`scanrig.landmarks.near_the_eyes`).
 
     Parameters
     ----------

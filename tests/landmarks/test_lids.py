@@ -157,3 +157,22 @@ def test_pairs_use_refined_lids_only_where_both_scans_have_them(neutral):
     np.testing.assert_array_equal(tgt, pts)
     src, tgt, _ = paired_lids(None, lids, pts, pts)
     np.testing.assert_array_equal(tgt, pts)
+
+
+def test_near_the_eyes_covers_each_eye_and_nothing_between_or_below():
+    from scanrig.landmarks import near_the_eyes
+
+    lm = np.full((68, 2), np.nan)
+    # eyes 30 px wide, centres at (100, 100) and (200, 100); the eye's six points around its centre
+    for start, cx in ((36, 100.0), (42, 200.0)):
+        lm[start:start + 6] = [[cx - 15, 100], [cx - 5, 95], [cx + 5, 95], [cx + 15, 100], [cx + 5, 105],
+                               [cx - 5, 105]]
+    valid = np.isfinite(lm).all(axis=1)
+    points = np.array([[100, 100], [100, 125], [128, 100], [150, 100], [100, 140], [200, 80]], float)
+    assert near_the_eyes(points, lm, valid).tolist() == [True, True, True, False, False, True]
+    # the left eye misses its outer corner (a hole in the scan): the right eye's width stands in
+    valid[45] = False
+    near = near_the_eyes(np.array([[198.0, 125.0], [198.0, 140.0]]), lm, valid)
+    assert near.tolist() == [True, False]
+    # without an eye whose corners are known there is no zone
+    assert not near_the_eyes(points, lm, np.zeros(68, bool)).any()

@@ -15,7 +15,8 @@ the eye corners' distance then gives the scan's unit in millimetres.
 * :mod:`.outliers`: which of an expression's landmarks disagree with the others once aligned
   (:func:`landmark_outliers`);
 * :mod:`.lids`: the lid points refined on the unwrapped colour map from the sclera that shows
-  (:func:`refine_lids`, :func:`paired_lids`), so that a closing eye's pre-warp closes it.
+  (:func:`refine_lids`, :func:`paired_lids`), so that a closing eye's pre-warp closes it, and
+  the zone around the eyes (:func:`near_the_eyes`).
 
 The 68-point layout itself is :mod:`scanrig.core.face68`.
 """
@@ -58,14 +59,15 @@ from .frontal import (
     mean_normal,
     render_frontal,
 )
-from .lids import CLOSED_GAP_PX, MAX_HOLE_FRACTION, MIN_SEPARATION, MIN_THRESHOLD, Lids, paired_lids, refine_lids
+from .lids import (CLOSED_GAP_PX, EYE_ZONE, MAX_HOLE_FRACTION, MIN_SEPARATION, MIN_THRESHOLD, Lids, near_the_eyes,
+                   paired_lids, refine_lids)
 from .outliers import MAX_NEIGHBOUR_DEVIATION_MM, MAX_RIGID_DISPLACEMENT_MM, landmark_outliers
 from .search import MIN_VALID, NOSE_POINTS, REFINE_ANGLE_DEG, detect_in_view
 
 __all__ = [
     "MAX_NEIGHBOUR_DEVIATION_MM", "MAX_RIGID_DISPLACEMENT_MM", "landmark_outliers", "detect_in_reference_view",
     "CLOSED_GAP_PX", "HOLE_BRIDGE_FRACTION", "Lids", "MAX_HOLE_FRACTION", "MIN_SEPARATION", "MIN_THRESHOLD",
-    "paired_lids", "refine_lids",
+    "paired_lids", "refine_lids", "EYE_ZONE", "near_the_eyes",
     "COMMON_UNITS", "DlibDetector", "MESH_TO_IBUG68", "MeshDetector", "face_mesh_module", "face_mesh_points",
     "mediapipe_available",
     "quiet_native_stderr", "FACE_FILL", "FACE_FILL_RANGE", "FrontalView", "INNER_EYE_DISTANCE_MM",

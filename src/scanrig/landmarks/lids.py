@@ -40,8 +40,8 @@ import numpy as np
 
 from ..core import LEFT_EYE, RIGHT_EYE
 
-__all__ = ["CLOSED_GAP_PX", "Lids", "MAX_HOLE_FRACTION", "MIN_SEPARATION", "MIN_THRESHOLD", "paired_lids",
-           "refine_lids"]
+__all__ = ["CLOSED_GAP_PX", "EYE_ZONE", "Lids", "MAX_HOLE_FRACTION", "MIN_SEPARATION", "MIN_THRESHOLD",
+           "near_the_eyes", "paired_lids", "refine_lids"]
 
 #: The eyes (subject's right, then left), each as dlib's six points: outer corner, upper lid
 #: (two), inner corner, lower lid (two; ``eye[5]`` below ``eye[1]``, ``eye[4]`` below ``eye[2]``).
@@ -242,3 +242,35 @@ def _column_extent(hull: np.ndarray | None, x: float) -> tuple[float, float] | N
         if xa != xb and (xa - x) * (xb - x) <= 0:
             ys.append(ya + (x - xa) / (xb - xa) * (yb - ya))
     return (min(ys), max(ys)) if ys else None
+
+
+#: :func:`near_the_eyes`: within this many eye widths (corner to corner) of an eye's centre.
+EYE_ZONE = 1.0
+
+
+def near_the_eyes(points_xy: np.ndarray, landmarks_xy: np.ndarray, valid: np.ndarray, *,
+                  zone: float = EYE_ZONE) -> np.ndarray:
+    """(N,) bool: the points (``points_xy``, (N, 2), in the landmarks' pixels) within ``zone`` eye
+    widths of an eye's centre (the mean of its valid points; the width corner to corner, or the
+    other eye's where a corner is missing, a hole in the scan).
+
+    The build keeps its filled vertices there off :func:`scanrig.extract.onto_surface`: at a
+    closing lid's margin the scan's surface is lashes, eyeball and a gap, and on the tuning seeds
+    100-111 putting them onto it opened lids the pre-warp had closed (blink's lid closure, mean
+    over the eyes 0.47 -> 0.45, worst 0.05 -> -0.09; with the eyes left out, 0.47 and 0.05).
+    """
+    pts = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
+    lm = np.asarray(landmarks_xy, dtype=np.float64).reshape(-1, 2)
+    ok = np.asarray(valid, dtype=bool).reshape(-1) & np.isfinite(lm).all(axis=1)
+    near = np.zeros(len(pts), bool)
+    eyes = [np.array(eye) for eye in (RIGHT_EYE, LEFT_EYE)]
+    widths = [float(np.linalg.norm(lm[e[0]] - lm[e[3]])) for e in eyes if ok[[e[0], e[3]]].all()]
+    if not widths:
+        return near
+    for eye in eyes:
+        known = eye[ok[eye]]
+        if len(known) < 2:
+            continue
+        width = float(np.linalg.norm(lm[eye[0]] - lm[eye[3]])) if ok[[eye[0], eye[3]]].all() else max(widths)
+        near |= np.linalg.norm(pts - lm[known].mean(axis=0), axis=1) <= zone * width
+    return near

@@ -872,7 +872,7 @@ def solve_expression(prepared: PreparedExpression, neutral: NeutralStage, *, edi
     trusted = dataclasses.replace(corr.warped, valid=extract.distrust_rims(corr.warped.valid,
                                                                            spare=corr.follows_prewarp))
     shape_mm, filled = extract.extract_shape(neutral.artist, trusted)
-    off_the_eyes = ~_near_the_eyes(neutral.artist.map_xy, neutral.landmarks_xy, neutral.landmarks_valid)
+    off_the_eyes = ~landmarks.near_the_eyes(neutral.artist.map_xy, neutral.landmarks_xy, neutral.landmarks_valid)
     shape_mm = extract.onto_surface(shape_mm, filled & off_the_eyes, maps, cyl, frame=delta)
     color, color_valid = extract.fill_from_neutral(corr.warped.color, corr.warped.valid, neutral.maps.color,
                                                    neutral.maps.valid)
@@ -915,30 +915,6 @@ def solve_expression(prepared: PreparedExpression, neutral: NeutralStage, *, edi
                                 f"correspond_{k}_s": v / 1000.0
                                 for k, v in corr.stats.get("timings_ms", {}).items()}},
                             correspondence=corr)
-
-
-#: :func:`_near_the_eyes`: within this many eye widths (corner to corner, in the map) of an eye's centre.
-EYE_ZONE = 1.0
-
-
-def _near_the_eyes(map_xy: np.ndarray, landmarks_xy: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """(V,) bool: artist vertices (``map_xy``, neutral map pixels) within :data:`EYE_ZONE` eye widths
-    of an eye's centre.  Filled vertices there are not put onto the expression's surface: at a
-    closing lid's margin the scan's surface is lashes, eyeball and a gap, and on the tuning seeds
-    100-111 doing so opened lids the pre-warp had closed (blink's lid closure, mean over the eyes
-    0.47 -> 0.45, worst 0.05 -> -0.09)."""
-    near = np.zeros(len(map_xy), bool)
-    eyes = [np.array(eye) for eye in (RIGHT_EYE, LEFT_EYE)]
-    widths = [float(np.linalg.norm(landmarks_xy[e[0]] - landmarks_xy[e[3]])) for e in eyes if valid[[e[0], e[3]]].all()]
-    if not widths:
-        return near
-    for eye in eyes:  # an eye missing a corner (a hole in the scan) takes the other eye's width
-        known = eye[valid[eye]]
-        if len(known) >= 2:
-            width = (float(np.linalg.norm(landmarks_xy[eye[0]] - landmarks_xy[eye[3]])) if valid[[eye[0], eye[3]]].all()
-                     else max(widths))
-            near |= np.linalg.norm(map_xy - landmarks_xy[known].mean(axis=0), axis=1) <= EYE_ZONE * width
-    return near
 
 
 def _complete_landmarks(image_points: np.ndarray, map_xy: np.ndarray, valid: np.ndarray) -> np.ndarray:
