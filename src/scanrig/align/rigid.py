@@ -444,12 +444,13 @@ def _icp_kernels():
     def normal_equations(p, tgt_n, idx, use, res, c, a, b, centre):
         wsum = 0.0
         centre[:] = 0.0
+        weight = np.zeros(p.shape[0])
         for i in range(p.shape[0]):
             if use[i]:
-                w = 1.0 / (1.0 + (res[i] / c) ** 2)
-                wsum += w
+                weight[i] = 1.0 / (1.0 + (res[i] / c) ** 2)
+                wsum += weight[i]
                 for k in range(3):
-                    centre[k] += w * p[i, k]
+                    centre[k] += weight[i] * p[i, k]
         for k in range(3):
             centre[k] /= wsum
         a[:, :] = 0.0
@@ -458,7 +459,7 @@ def _icp_kernels():
         for i in range(p.shape[0]):
             if not use[i]:
                 continue
-            w = 1.0 / (1.0 + (res[i] / c) ** 2)
+            w = weight[i]
             j = idx[i]
             nx, ny, nz = tgt_n[j, 0], tgt_n[j, 1], tgt_n[j, 2]
             x0, x1, x2 = p[i, 0] - centre[0], p[i, 1] - centre[1], p[i, 2] - centre[2]
