@@ -26,7 +26,7 @@ from .livelink import (
     parse_json_message,
     parse_live_link,
 )
-from .pose import Pose, box_qp, pose_jacobian, sparse_box_qp
+from .pose import FocalEstimate, Pose, box_qp, pose_jacobian, sparse_box_qp
 from .render import RigRenderer, face_axes, head_rotation, inter_ocular_distance, render_rig
 from .run import PuppetResult, puppet, recording_glb, run_puppet, sys_stdin_interactive
 from .solver import (
@@ -54,7 +54,7 @@ from .weight_files import WeightTrack, read_weights
 from .weights import NameMap, Recorder, add_weights_animation, arkit_matrix, load_mapping, map_dict
 
 __all__ = [
-    "DLIB68", "MEDIAPIPE478", "TRACKERS", "DenseRefiner", "RigRenderer", "FrameResult", "FrameSource", "LANDMARK_WEIGHTS", "LIVE_LINK_NAMES", "LIVE_LINK_VERSION",
+    "DLIB68", "MEDIAPIPE478", "TRACKERS", "DenseRefiner", "FocalEstimate", "RigRenderer", "FrameResult", "FrameSource", "LANDMARK_WEIGHTS", "LIVE_LINK_NAMES", "LIVE_LINK_VERSION",
     "LandmarkCalibration", "LandmarkScheme", "LandmarkTracker", "MeshTracker", "LiveFrame", "LiveListener", "LiveSource", "NameMap", "NeutralAdapter",
     "OneEuroFilter", "Pose", "PoseExpressionSolver", "PuppetResult", "Recorder", "RestBaseline", "SourceFrame",
     "VideoPuppeteer", "VideoSource", "WeightFileSource", "WeightTrack", "add_weights_animation", "arkit_matrix",

@@ -273,6 +273,9 @@ class DenseRefiner:
         b_red = gw - hpw.T @ hpp_inv @ gp
         diag = np.maximum(np.diag(a_red), 1e-4 * max(float(np.diag(a_red).mean()), 1e-12))
         lam_t, lam_0 = s.smoothing * diag, s.damping * diag
+        if s.focal is not None:
+            self._measure_focal(pose, pts, r_dense.reshape(-1), cd, jp[:len(cd)], jw[:len(cd)],
+                                hpp, hpw, hww + np.diag(lam_t + lam_0), gp, gw)
         w_prev = s.w_prev
         h = a_red + np.diag(lam_t + lam_0)
         g = b_red + a_red @ w_cur + lam_t * w_prev
@@ -285,6 +288,28 @@ class DenseRefiner:
         s.pose, s.w_obs = pose, w_new
         self.last_points = len(pick)
         return True
+
+    def _measure_focal(self, pose, pts: np.ndarray, r: np.ndarray, cw: np.ndarray, jp: np.ndarray,
+                       jw: np.ndarray, hpp: np.ndarray, hpw: np.ndarray, hww: np.ndarray, gp: np.ndarray,
+                       gw: np.ndarray) -> None:
+        """Add this frame's evidence on the focal length to ``solver.focal``.
+
+        The flow's residuals ``r`` (2n,) at the render's points ``pts`` (n, 3), weights ``cw``
+        (2n,), give the Gauss-Newton gradient and information on ``log focal`` (at a fixed
+        ``scale``, ``kappa = scale / focal``), with this frame's pose and weights solved out by
+        their normal equations (``hpp``, ``hpw``, ``hww``, ``gp``, ``gw``: the whole frame's, the
+        landmarks' rows included; ``jp``, ``jw``: the flow's rows).
+        """
+        _, j7, _ = pose_jacobian(pose, pts, perspective=True)
+        jf = -pose.kappa * j7[:, :, 6].reshape(-1)  # d proj / d log focal
+        cf = cw * jf
+        h_af = np.concatenate([jp.T @ cf, jw.T @ cf])
+        h_aa = np.block([[hpp, hpw], [hpw.T, hww]])
+        try:
+            sol = np.linalg.solve(h_aa, np.stack([h_af, np.concatenate([gp, gw])], axis=1))
+        except np.linalg.LinAlgError:
+            return
+        self.solver.focal.update(float(cf @ r - h_af @ sol[:, 1]), float(cf @ jf - h_af @ sol[:, 0]))
 
     @staticmethod
     def _jacobian(pose, pts: np.ndarray, dpts: np.ndarray):

@@ -3,7 +3,9 @@
 The pieces both video solvers stand on: :class:`scanrig.puppet.PoseExpressionSolver`
 (landmarks) and :class:`scanrig.puppet.DenseRefiner` (optical flow) take
 Gauss-Newton steps on a :class:`Pose` with :func:`pose_jacobian` and solve
-the expression weights exactly in the unit box with :func:`box_qp`.
+the expression weights exactly in the unit box with :func:`box_qp`.  The camera's
+focal length, which every frame's perspective depends on, is one number for the
+whole take: :class:`FocalEstimate` gathers it over the frames.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Pose", "box_qp", "pose_jacobian", "sparse_box_qp"]
+__all__ = ["FOCAL_MEMORY", "FOCAL_STEP", "FocalEstimate", "Pose", "box_qp", "pose_jacobian", "sparse_box_qp"]
 
 
 def box_qp(h: np.ndarray, g: np.ndarray, x0: np.ndarray | None = None, *, max_iter: int = 50) -> np.ndarray:
@@ -100,6 +102,70 @@ class Pose:
         pitch = math.degrees(math.atan2(r[2, 1], r[2, 2]))
         roll = math.degrees(math.atan2(r[1, 0], r[0, 0]))
         return yaw, pitch, roll
+
+
+#: :class:`FocalEstimate`'s memory: the information of each frame decays by this factor per frame
+#: (about 100 frames, 3-4 s of video, in full).
+FOCAL_MEMORY = 0.997
+#: The largest change of the focal length one frame may make (log units: 5 %).
+FOCAL_STEP = 0.05
+
+
+@dataclass
+class FocalEstimate:
+    """The camera's focal length (pixels), estimated over a take's frames.
+
+    A frame's perspective (:attr:`Pose.kappa`, one over the head's distance) is
+    ``scale / focal``: the head's distance and size are per frame, the focal
+    length belongs to the camera.  A single frame tells the two apart only by
+    how points at different depths shift (the nose against the cheeks), which a
+    model that is not the person's face exactly confuses with its expressions:
+    on the subject-video benchmark's tuning seeds the per-frame fit of ``kappa``
+    put the focal length anywhere between 0.6 and 2 times the truth, so that a
+    turned head looked like ``jawForward``.  Each frame instead adds its Gauss-
+    Newton gradient and information on ``log focal`` (with the pose and weights
+    solved out, :meth:`update`) to a running recursive estimate.
+
+    Attributes
+    ----------
+    log_px : float
+        Natural log of the focal length, pixels.
+    information : float
+        The frames' accumulated Gauss-Newton information on ``log_px`` (decayed by
+        :data:`FOCAL_MEMORY` per frame).
+    bounds_px : (2,) tuple of float
+        The focal lengths allowed (a horizontal field of view from 100 to 20 degrees).
+    """
+
+    log_px: float
+    information: float = 0.0
+    bounds_px: tuple[float, float] = (1.0, 1e9)
+
+    @classmethod
+    def from_field_of_view(cls, width_px: int, hfov_deg: float = 60.0) -> FocalEstimate:
+        """The starting estimate for images ``width_px`` wide: a webcam's ``hfov_deg`` field of view."""
+        def focal(deg: float) -> float:
+            return 0.5 * width_px / math.tan(math.radians(deg) / 2.0)
+        return cls(log_px=math.log(focal(hfov_deg)), bounds_px=(focal(100.0), focal(20.0)))
+
+    @property
+    def px(self) -> float:
+        """The focal length, pixels."""
+        return math.exp(self.log_px)
+
+    def kappa(self, scale: float) -> float:
+        """:attr:`Pose.kappa` for a pose of this ``scale`` (pixels per rig unit), one over rig units."""
+        return float(scale) / self.px
+
+    def update(self, gradient: float, hessian: float) -> None:
+        """One frame's Gauss-Newton gradient and information on ``log_px`` (the frame's other unknowns
+        solved out): a recursive Gauss-Newton step, at most :data:`FOCAL_STEP`."""
+        if not (np.isfinite(gradient) and np.isfinite(hessian)) or hessian <= 0.0:
+            return
+        self.information = FOCAL_MEMORY * self.information + float(hessian)
+        step = float(np.clip(gradient / self.information, -FOCAL_STEP, FOCAL_STEP))
+        lo, hi = (math.log(b) for b in self.bounds_px)
+        self.log_px = float(np.clip(self.log_px + step, lo, hi))
 
 
 def pose_jacobian(pose: Pose, points: np.ndarray, *, perspective: bool = True):

@@ -21,7 +21,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -31,7 +31,7 @@ from ..core import InputError, rotation_from_vector
 from ..rig import Rig
 from .calibration import LandmarkCalibration, calibrate_landmarks
 from .dense import DenseRefiner
-from .pose import Pose, pose_jacobian, sparse_box_qp
+from .pose import FocalEstimate, Pose, pose_jacobian, sparse_box_qp
 from .render import face_axes
 from .tracking import DLIB68, OneEuroFilter, eye_frame, make_tracker
 
@@ -111,7 +111,8 @@ class PoseExpressionSolver:
         below this fraction of the inter-ocular distance cannot be seen in 2D
         landmarks: it is held at 0 (:attr:`observable`).
     perspective : bool
-        Estimate the perspective strength (``Pose.kappa``) along with the pose.
+        Estimate the perspective strength (``Pose.kappa``) along with each frame's pose; with
+        :attr:`focal` set, each frame's perspective is ``scale / focal`` instead.
     iterations : int
         Pose / weights alternations per frame.
     landmark_weights : (N,) array, optional
@@ -136,6 +137,9 @@ class PoseExpressionSolver:
     combination_pull : (Ko,) float64
         The extra L1 pull of each observable expression that the others explain together
         (:func:`combination_shares`), on top of the sparsity (both solves add it).
+    focal : FocalEstimate or None
+        The camera's focal length gathered over the frames (:class:`VideoPuppeteer` sets it
+        when the flow refinement measures it); None: the perspective is fitted per frame.
     """
 
     def __init__(self, rig: Rig, *, masks: bool = True, smoothing: float = 0.05, damping: float = 0.01,
@@ -197,6 +201,7 @@ class PoseExpressionSolver:
         self.l1 = self.sparsity + self.combination_pull
         self.relax = RELAX
         self.perspective = bool(perspective)
+        self.focal: FocalEstimate | None = None
         self.pose: Pose | None = None
         self.w_obs = np.zeros(int(self.observable.sum()))
         self.w_prev = self.w_obs.copy()
@@ -241,16 +246,19 @@ class PoseExpressionSolver:
     def _refine_pose(self, pose: Pose, X: np.ndarray, x: np.ndarray, iters: int = 3,
                      kappa_prev: float | None = None) -> Pose:
         cw = np.repeat(self.c, 2)
-        n = 7 if self.perspective else 6
+        free_kappa = self.perspective and self.focal is None
+        n = 7 if free_kappa else 6
         for _ in range(iters):
-            proj, j, _ = pose_jacobian(pose, X, perspective=self.perspective)
+            if self.focal is not None:
+                pose = replace(pose, kappa=self.focal.kappa(pose.scale))
+            proj, j, _ = pose_jacobian(pose, X, perspective=free_kappa)
             y = (X - pose.origin) @ pose.rotation.T
             res = (x - proj).reshape(-1)
             jj = j.reshape(-1, n)
             h = jj.T @ (jj * cw[:, None])
             reg = np.full(n, 1e-6) * np.diag(h).mean()
             g = jj.T @ (res * cw)
-            if self.perspective:
+            if free_kappa:
                 # kappa: weakly held at its previous value (the camera does not change)
                 kp = pose.kappa if kappa_prev is None else kappa_prev
                 reg[6] = 1e-3 * h[6, 6] + 1e-12
@@ -259,11 +267,13 @@ class PoseExpressionSolver:
             rot = rotation_from_vector(dlt[:3]) @ pose.rotation
             u, _, vt = np.linalg.svd(rot)
             kappa = pose.kappa
-            if self.perspective:
+            if free_kappa:
                 zmax = float(np.abs(y[:, 2]).max()) + 1e-9
                 kappa = float(np.clip(kappa + dlt[6], 0.0, 0.4 / zmax))
             pose = Pose(rotation=u @ vt, scale=float(pose.scale * math.exp(float(np.clip(dlt[3], -0.5, 0.5)))),
                         translation=pose.translation + dlt[4:6], kappa=kappa, origin=self.origin)
+        if self.focal is not None:
+            pose = replace(pose, kappa=self.focal.kappa(pose.scale))
         return pose
 
     def _solve_weights(self, pose: Pose, X: np.ndarray, x: np.ndarray, w_cur: np.ndarray,
@@ -552,6 +562,9 @@ class VideoPuppeteer:
             self.filter.reset()
             self.solver.reset()
             return FrameResult(index, t, None, None, None, detected, time.perf_counter() - t0)
+        if self.dense is not None and self.solver.focal is None:
+            # the flow measures the camera's focal length over the frames (FocalEstimate)
+            self.solver.focal = FocalEstimate.from_field_of_view(gray.shape[1])
         c, iod = eye_frame(pts, self.scheme)
         # smooth the face's shape (landmarks relative to the eyes), not the head's motion: no lag on head moves
         smooth = self.filter((pts - c) / iod, t) * iod + c
