@@ -269,6 +269,8 @@ def test_retargeting_a_video_of_the_rig_itself(photo_dir, tmp_path):
     assert res.frames == 90 and res.frames_without_face == 0
     assert res.detections <= 3  # tracked, not detected, frame to frame
     assert "cheekPuff" not in res.observable  # moves the cheeks out of the face plane only
+    # the take's camera (render_rig's framing: 896 px at 640 px wide), found from a webcam's 554 (measured: 839)
+    assert abs(np.log(res.focal_px / 896.0)) < 0.15
     obs = [rig.names.index(n) for n in res.observable]
     err = np.abs(res.weights[30:, obs] - truth[30:, obs])  # scored on the 60 frames that act
     print(f"retargeting MAE {err.mean():.3f} over {res.observable}, {res.fps:.0f} frames/s")
@@ -280,6 +282,7 @@ def test_retargeting_a_video_of_the_rig_itself(photo_dir, tmp_path):
     alone = run_puppet(photo_dir, video=video, dense=False)
     err_alone = np.abs(alone.weights[30:, obs] - truth[30:, obs]).mean()
     assert err.mean() < 0.8 * err_alone
+    assert alone.focal_px is None  # without the flow, each frame's perspective is its own
 
 
 def test_tracking_ahead_on_a_worker_gives_the_same_weights(photo_dir, tmp_path, monkeypatch):

@@ -99,6 +99,9 @@ class PuppetResult:
         which no face was found.
     observable : list of str
         Video sources: the expressions the landmarks can see.
+    focal_px : float or None
+        Video sources with the flow refinement: the camera's focal length found over the
+        frames, pixels (:class:`scanrig.puppet.FocalEstimate`).
     outputs : list of Path
         The recording's files (``OUT.glb``, ``OUT.csv``), when recording.
     """
@@ -112,6 +115,7 @@ class PuppetResult:
     detections: int = 0
     frames_without_face: int = 0
     observable: list[str] = field(default_factory=list)
+    focal_px: float | None = None
     outputs: list[Path] = field(default_factory=list)
 
 
@@ -295,7 +299,7 @@ def run_puppet(rig_dir: str | Path, *, video: str | Path | None = None, camera: 
         fps=(1.0 / float(np.median(intervals)) if from_video and intervals and np.median(intervals) > 0 else
              len(times) / weights_seconds if weights_seconds > 0 else float("inf")),
         detections=source.detections, frames_without_face=source.frames_without_face,
-        observable=source.observable)
+        observable=source.observable, focal_px=source.focal_px)
     if recorder is not None:
         try:
             glb = recording_glb(rig_dir, rig, masks=masks) if recorder.rows else b""
@@ -400,6 +404,7 @@ def puppet(rig_dir: Path, *, video: Path | None = None, camera: int | None = Non
     if res is not None:
         print(f"puppet: {res.frames} frames, {res.fps:.1f} frames/s processing"
               + (f", face detection on {res.detections} frames" if video is not None or camera is not None else "")
+              + (f", camera focal length {res.focal_px:.0f} px" if res.focal_px is not None else "")
               + (f"; stopped by {stop.signal_name}" if stop.signal_name else ""), flush=True)
         for p in res.outputs:
             print(f"recorded: {p}", flush=True)

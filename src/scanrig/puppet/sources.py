@@ -108,6 +108,12 @@ class FrameSource:
         """Frames on which no face was found and the previous weights were repeated (video sources)."""
         return 0
 
+    @property
+    def focal_px(self) -> float | None:
+        """Video sources with the flow refinement: the camera's focal length found over the frames
+        (pixels, :class:`scanrig.puppet.FocalEstimate`); None otherwise."""
+        return None
+
     def pending(self, frame: SourceFrame) -> int:
         """How many frames, from ``frame`` (just yielded) on, have already been received: what a
         stop request still records.  0 for media read on demand (a file, a camera: ``frame`` is
@@ -232,6 +238,11 @@ class VideoSource(FrameSource):
     @property
     def frames_without_face(self) -> int:
         return self.puppeteer.lost
+
+    @property
+    def focal_px(self) -> float | None:
+        focal = self.puppeteer.solver.focal
+        return None if focal is None else focal.px
 
     def close(self) -> None:
         if self._pool is not None:  # a frame still being read and tracked ahead (the loop ended early)
