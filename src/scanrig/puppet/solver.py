@@ -496,7 +496,10 @@ class VideoPuppeteer:
     the landmarks at face value against the rig's landmark vertices, which are dlib's: the
     tracker is then dlib.  A frame without a face repeats the previous weights (or zeros before
     any).  With ``rest_baseline`` (the default) the weights given out have each expression's rest
-    level removed (:class:`RestBaseline`); :attr:`solver` keeps the weights as solved.
+    level removed (:class:`RestBaseline`); :attr:`solver` keeps the weights as solved.  With the
+    flow refinement, the camera's focal length is gathered over the frames (``solver.focal``, a
+    :class:`scanrig.puppet.FocalEstimate` started at a webcam's 60 degrees on the first frame;
+    a face lost and found again keeps it: the camera has not changed).
     ``calibration_cache``: a folder where the landmark calibration is kept for the next start
     (:func:`scanrig.puppet.calibrate_landmarks`).
     """
