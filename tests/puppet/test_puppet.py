@@ -499,3 +499,28 @@ def test_the_flow_finds_the_cameras_focal_length(photo_dir):
     assert abs(np.log(start / focal)) > 0.45
     # measured: 870 px for the 896 (3 %)
     assert abs(np.log(solver.focal.px / focal)) < 0.08, (solver.focal.px, focal)
+
+
+def test_the_focal_estimate_moves_by_bounded_steps_within_its_field_of_view():
+    """One frame's evidence moves the focal length by at most FOCAL_STEP, evidence that is not a
+    number or carries no information is ignored, and the estimate stays between a 100-degree and
+    a 20-degree field of view however long the evidence pushes."""
+    from scanrig.puppet import FocalEstimate
+    from scanrig.puppet.pose import FOCAL_STEP
+
+    focal = FocalEstimate.from_field_of_view(640)
+    start = focal.px
+    assert abs(start - 320.0 / np.tan(np.radians(30.0))) < 1e-6  # 554 px: a webcam's 60 degrees
+    focal.update(gradient=1e6, hessian=1.0)
+    assert abs(np.log(focal.px / start) - FOCAL_STEP) < 1e-9
+    before = focal.px
+    for gradient, hessian in ((np.nan, 1.0), (1.0, np.inf), (1.0, 0.0), (1.0, -2.0)):
+        focal.update(gradient, hessian)
+    assert focal.px == before
+    for _ in range(200):
+        focal.update(gradient=1e6, hessian=1.0)
+    assert abs(focal.px - 320.0 / np.tan(np.radians(10.0))) < 1e-6  # 20 degrees
+    for _ in range(200):
+        focal.update(gradient=-1e6, hessian=1.0)
+    assert abs(focal.px - 320.0 / np.tan(np.radians(50.0))) < 1e-6  # 100 degrees
+    assert abs(focal.kappa(2.0 * focal.px) - 2.0) < 1e-12
