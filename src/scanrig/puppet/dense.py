@@ -29,6 +29,11 @@ This is analysis by synthesis, with the flow as the data term: unlike the
 landmarks, it has no detector bias to calibrate, since the render and the
 frame show the same skin.
 
+The same step measures the camera: how the flow's points would move if the
+focal length changed (at the frame's scale, the nose against the cheeks), with
+the pose and weights solved out, is one frame's evidence on the focal length,
+which :class:`scanrig.puppet.FocalEstimate` gathers over the take.
+
 Convention: image coordinates in pixels, ``(x, y) = (col, row)``, pixel
 centres at integers; rig coordinates in rig units; :class:`scanrig.retarget.Pose`
 maps one to the other.
