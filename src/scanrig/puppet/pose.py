@@ -105,7 +105,9 @@ class Pose:
 
 
 #: :class:`FocalEstimate`'s memory: the information of each frame decays by this factor per frame
-#: (about 100 frames, 3-4 s of video, in full).
+#: (about 330 frames, 11 s at 30 frames/s).  Chosen on the subject-video benchmark's tuning seeds
+#: 100-105 (moving / static columns' MAE): 0.99 gave 0.034 / 0.046, 0.997 0.033 / 0.043 (the
+#: per-frame fit: 0.037 / 0.058).
 FOCAL_MEMORY = 0.997
 #: The largest change of the focal length one frame may make (log units: 5 %).
 FOCAL_STEP = 0.05
