@@ -447,6 +447,42 @@ def test_dense_refinement_ignores_what_moves_beyond_the_rigs_outline(photo_dir):
     assert np.sqrt((offset ** 2).sum(1).mean()) < 1.0  # px
 
 
+def test_dense_refinement_ignores_the_rigs_stretched_triangles(photo_dir, monkeypatch):
+    """An open mouth stretches the rig's triangles across the lips' gap (the photo rig's jawOpen:
+    up to 5.6 times their neutral area), their texture the lips' drawn out, where a person's
+    mouth shows its dark inside: the flow is not measured on triangles stretched beyond
+    ``DENSE_MAX_STRETCH`` by the weights so far, and is where the limit is lifted."""
+    from scanrig.puppet import DenseRefiner, PoseExpressionSolver
+    from scanrig.puppet import dense
+
+    rig = Rig.load(photo_dir)
+    truth = np.zeros(len(rig.names))
+    truth[rig.names.index("jawOpen")] = 0.9
+    truth[rig.names.index("mouthSmile_L")] = 0.4
+    faces = rig.faces.astype(np.int64)
+    stretch = (dense._doubled_areas(rig.evaluate(truth).astype(np.float64), faces)
+               / dense._doubled_areas(rig.neutral.astype(np.float64), faces))
+    stretched = stretch > dense.DENSE_MAX_STRETCH
+    assert stretched.sum() > 50
+    gray = cv2.cvtColor(render_rig(rig, truth, face_width=0.35, distance_iod=1e4), cv2.COLOR_RGB2GRAY)
+    exact = _landmarks_as_rendered(rig, truth, yaw=0.0, pitch=0.0, roll=0.0)
+
+    def measured_faces():
+        solver = PoseExpressionSolver(rig, smoothing=0.0, damping=0.0, perspective=False)
+        for _ in range(3):
+            solver.solve(exact)
+        solver.w_obs = truth[solver.observable].copy()
+        refiner = DenseRefiner(rig, solver, samples=4000)
+        assert refiner.refine(gray, exact)
+        return refiner.last_faces
+
+    kept_off = measured_faces()
+    assert len(kept_off) > 1000 and not stretched[kept_off].any()
+    monkeypatch.setattr(dense, "DENSE_MAX_STRETCH", np.inf)
+    everywhere = measured_faces()
+    assert stretched[everywhere].sum() > 20  # the gap is in view and textured: the limit decides
+
+
 def test_pose_only_solve_keeps_the_weights_that_the_flow_moves(photo_dir):
     """With the flow refinement, the landmark solve moves the pose only (``weights=False``): the
     weights go on from the previous frame's, and a full solve would have moved them."""
@@ -524,3 +560,8 @@ def test_the_focal_estimate_moves_by_bounded_steps_within_its_field_of_view():
         focal.update(gradient=-1e6, hessian=1.0)
     assert abs(focal.px - 320.0 / np.tan(np.radians(50.0))) < 1e-6  # 100 degrees
     assert abs(focal.kappa(2.0 * focal.px) - 2.0) < 1e-12
+
+
+
+
+

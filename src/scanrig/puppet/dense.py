@@ -29,6 +29,12 @@ This is analysis by synthesis, with the flow as the data term: unlike the
 landmarks, it has no detector bias to calibrate, since the render and the
 frame show the same skin.
 
+Where the render cannot show the person's skin, the flow is not read: within a
+patch's width of the rig's outline (a patch there sees past the face) and on
+the triangles the weights stretch beyond :data:`DENSE_MAX_STRETCH` times their
+neutral area (an open mouth spanned by the lips' drawn-out texture, where the
+person shows the inside of the mouth).
+
 The same step measures the camera: how the flow's points would move if the
 focal length changed (at the frame's scale, the nose against the cheeks), with
 the pose and weights solved out, is one frame's evidence on the focal length,
@@ -52,7 +58,7 @@ from ..rig import Rig
 from ..scans import uv_to_pixels
 from .pose import pose_jacobian, sparse_box_qp
 
-__all__ = ["DENSE_RELAX", "DENSE_SPARSITY", "DenseRefiner"]
+__all__ = ["DENSE_MAX_STRETCH", "DENSE_PULL_EXPONENT", "DENSE_RELAX", "DENSE_SPARSITY", "DenseRefiner"]
 
 #: Scale of the flow's robust (Cauchy) weights, frame pixels: a point whose flow is this long
 #: counts half.  2, 4 and 8 gave the same mean weight error on the subject-video benchmark's
@@ -96,6 +102,52 @@ FLOW_PATCH_PX = 8
 #: loses no correlation anywhere.
 DENSE_SPARSITY = 0.15
 DENSE_RELAX = 1.0
+#: How the flow solve's L1 pull on each expression follows that expression's evidence in the
+#: frame (its information ``a_k``, the pose solved out): the pull is ``sparsity * a_k ** e *
+#: mean(a) ** (1 - e)``.  With 1 every expression's pull is relative to its own evidence, so
+#: one the camera hardly sees (jawForward: the chin 8 mm forward and 3 mm down; on tuning seed
+#: 104 its information is a 45th of jawOpen's, median over the frames) is as free to act as one
+#: it sees well, and the rig's mismatch with the person is what it then explains (jawForward
+#: firing with jawOpen and puff).  Below 1 a
+#: weakly seen expression needs more evidence to act.  On the subject-video benchmark's tuning
+#: seeds 100-105 (moving / static columns' MAE, the lowest correlation of blink, jawOpen, smile
+#: and browsUp per subject):
+#:
+#: ========  ======  ======  =====================================
+#: exponent  moving  static  lowest r on 100 / 101 / 102 / 103 / 104 / 105
+#: ========  ======  ======  =====================================
+#: 1         0.031   0.040   0.87 / 0.96 / 0.93 / 0.99 / 0.70 / 0.90
+#: 0.9       0.029   0.036   0.90 / 0.96 / 0.87 / 0.98 / 0.70 / 0.91
+#: 0.85      0.028   0.033   0.82 / 0.96 / 0.87 / 0.98 / 0.75 / 0.90
+#: **0.8**   0.028   0.028   0.92 / 0.96 / 0.85 / 0.97 / 0.76 / 0.89
+#: 0.75      0.027   0.024   0.91 / 0.96 / 0.71 / 0.97 / 0.61 / 0.89
+#: 0.5       0.028   0.008   blink 0.43-0.68 on five of the six
+#: ========  ======  ======  =====================================
+#:
+#: Blink is the other weakly seen expression (the lids are a small part of the face: its
+#: information on 104 is about jawForward's): 0.8 is the lowest exponent that takes no
+#: subject's four correlations under 0.8 (104's blink was under it already, and rises).
+DENSE_PULL_EXPONENT = 0.8
+#: The flow is not measured on the rig's triangles stretched to more than this many times their
+#: area in the neutral by the weights so far.  The build's open mouth spans the lips' gap with
+#: such triangles, their texture the lips' drawn out, where the person's mouth shows its dark
+#: inside: the flow there says more about the rig than about the face, and on the subject-video
+#: benchmark's tuning seeds 100-105 it made jawForward fire with jawOpen and puff.  Mean weight
+#: error, moving / static columns: all points 0.032 / 0.045; without those stretched more than
+#: 1.5x 0.031 / 0.040, 2x 0.031 / 0.040 (seed 100's static columns 0.045 -> 0.028), 3x
+#: 0.032 / 0.043.
+DENSE_MAX_STRETCH = 2.0
+
+
+def _doubled_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F,) twice the area of each of ``faces`` (F, 3) on ``vertices`` (V, 3) (the cross product's
+    length, written out: ``np.cross`` costs three times as much on the rig's 24k triangles)."""
+    a = vertices[faces[:, 0]]
+    e1, e2 = vertices[faces[:, 1]] - a, vertices[faces[:, 2]] - a
+    c0 = e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]
+    c1 = e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]
+    c2 = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    return np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
 
 
 def _blend(base: np.ndarray, weights: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -132,8 +184,17 @@ class DenseRefiner:
         Weight of all the flow points together relative to all the landmarks.
     sparsity, relax : float, optional
         The weights' L1 pull towards 0 (as :class:`PoseExpressionSolver`'s ``sparsity``, plus the
-        solver's :attr:`~PoseExpressionSolver.combination_pull`) and how much of its shrinkage the
-        expressions that act take back (default :data:`DENSE_SPARSITY`, :data:`DENSE_RELAX`).
+        solver's :attr:`~PoseExpressionSolver.combination_pull`; stronger, relative to its
+        evidence, on an expression the frame shows less: :data:`DENSE_PULL_EXPONENT`) and how much
+        of its shrinkage the expressions that act take back (default :data:`DENSE_SPARSITY`,
+        :data:`DENSE_RELAX`).
+
+    Attributes
+    ----------
+    last_points : int
+        Surface points the last refinement measured the flow at.
+    last_faces : (last_points,) int64
+        The rig's triangle under each of them (none stretched beyond :data:`DENSE_MAX_STRETCH`).
     """
 
     def __init__(self, rig: Rig, solver, *, masks: bool = True, face_px: int = 160, samples: int = 1500,
@@ -161,6 +222,7 @@ class DenseRefiner:
         self.dt = np.stack(dt) if dt else np.zeros((0, size, size), np.float32)
         self.uvp = uv_to_pixels(rig.uv, size, size).astype(np.float32)
         self.neutral = rig.neutral.astype(np.float64)
+        self.neutral_area2 = _doubled_areas(self.neutral, self.faces)
         dv = rig.deltas[obs].astype(np.float64)
         if masks and rig.masks is not None:
             dv = dv * rig.vertex_masks()[obs][..., None]
@@ -172,6 +234,7 @@ class DenseRefiner:
         self.rng = np.random.default_rng(0)
         self.face_width = 2.5 * solver.iod  # rig units
         self.last_points = 0
+        self.last_faces = np.zeros(0, np.int64)
 
     # ---------------------------------------------------------------- rendering
 
@@ -246,8 +309,12 @@ class DenseRefiner:
         if len(cand) < 50:
             return False
         pick = self.rng.choice(cand, size=min(self.samples, len(cand)), replace=False)
+        fid = gb.face.ravel()[pick]
+        stretch = _doubled_areas(verts, self.faces[fid]) / np.maximum(self.neutral_area2[fid], 1e-30)
+        pick, fid = pick[stretch <= DENSE_MAX_STRETCH], fid[stretch <= DENSE_MAX_STRETCH]
+        if len(pick) < 50:
+            return False
         rows, cols = np.divmod(pick, width)
-        fid = gb.face[rows, cols]
         bc = gb.bary[rows, cols].astype(np.float64)  # (n, 3)
         tri = self.faces[fid]  # (n, 3)
         pts = np.einsum("nj,njc->nc", bc, verts[tri])
@@ -284,14 +351,15 @@ class DenseRefiner:
         w_prev = s.w_prev
         h = a_red + np.diag(lam_t + lam_0)
         g = b_red + a_red @ w_cur + lam_t * w_prev
-        w_new = sparse_box_qp(h, g, self.l1 * diag, w_cur, relax=self.relax)
+        pull = self.l1 * diag ** DENSE_PULL_EXPONENT * float(diag.mean()) ** (1.0 - DENSE_PULL_EXPONENT)
+        w_new = sparse_box_qp(h, g, pull, w_cur, relax=self.relax)
         dp = hpp_inv @ (gp - hpw @ (w_new - w_cur))
         rot = rotation_from_vector(dp[:3]) @ pose.rotation
         u, _, vt = np.linalg.svd(rot)
         pose = type(pose)(rotation=u @ vt, scale=float(pose.scale * math.exp(float(np.clip(dp[3], -0.2, 0.2)))),
                           translation=pose.translation + dp[4:6], kappa=pose.kappa, origin=pose.origin)
         s.pose, s.w_obs = pose, w_new
-        self.last_points = len(pick)
+        self.last_points, self.last_faces = len(pick), fid
         return True
 
     def _measure_focal(self, pose, pts: np.ndarray, r: np.ndarray, cw: np.ndarray, jp: np.ndarray,
