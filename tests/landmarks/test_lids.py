@@ -9,6 +9,8 @@ eye half closed, closed but for a sliver, and closed.
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import pytest
 
@@ -118,6 +120,32 @@ def test_an_expression_eye_the_detector_lost_is_read_where_the_neutral_has_it(ne
     assert expr.points[38, 0] == lids.points[38, 0]  # and the lost lid point is read in the neutral's column
     # the same on the neutral itself is not refined: it has nobody to borrow the outline from
     assert not refine_lids(eye_map(10.0)[0], valid, pts, usable).refined[0]
+
+
+@pytest.mark.parametrize("rim", [False, True], ids=["light skin", "light skin, glasses rim"])
+def test_a_faint_sclera_beside_a_dark_iris_is_split_from_the_skin_alone(monkeypatch, rim):
+    """Light skin with a sclera barely lighter than it (and, with glasses, a dark rim round the eye):
+    Otsu's split over the whole eye falls between the dark iris (and rim) and everything else,
+    under :data:`MIN_THRESHOLD`, and the eye was left as detected.  Split again over the pixels
+    lighter or less saturated than the skin, the lids land on the opening all the same."""
+    from scanrig.landmarks import lids as lid_module
+
+    monkeypatch.setattr(sys.modules[__name__], "SKIN", (0.80, 0.68, 0.60))
+    monkeypatch.setattr(sys.modules[__name__], "SCLERA", (0.86, 0.79, 0.74))
+    color, valid, lid = eye_map(10.0)
+    if rim:
+        yy, xx = np.mgrid[0:valid.shape[0], 0:valid.shape[1]].astype(np.float64)
+        r = np.hypot((xx - CENTRE[0]) / (HALF_WIDTH + 4.0), (yy - CENTRE[1]) / 14.0)
+        color[(r >= 1.0) & (r <= 1.15)] = (0.06, 0.05, 0.05)
+    pts, usable = detected()
+    refined = refine_lids(color, valid, pts, usable)
+    assert refined.refined[0]
+    for u, d in zip(UPPER, LOWER):
+        x = refined.points[u, 0]
+        assert abs(refined.points[u, 1] - lid(x, -1)) < 1.5
+        assert abs(refined.points[d, 1] - lid(x, +1)) < 1.5
+    monkeypatch.setattr(lid_module, "LIGHT_MIN_THRESHOLD", np.inf)  # the whole eye's split alone
+    assert not refine_lids(color, valid, pts, usable).refined[0]
 
 
 def test_eyes_left_as_detected_when_nothing_can_be_seen(neutral):

@@ -7,9 +7,10 @@ measured on the rig's vertices nearest the truth's lid vertices
 closed 4-6 % of the way on this subject (the truth: 77 %); with the lids refined on the maps
 (:func:`scanrig.landmarks.refine_lids`) 50-58 %.  Since the map makes room below the chin for an
 open jaw (:data:`scanrig.unwrap.CHIN_ROOM`), its rows are 20 % coarser, and this subject's right
-eye no longer passes the neutral's sclera test (its threshold 0.78 is under
-:data:`scanrig.landmarks.MIN_THRESHOLD`, 1.0): it closes on the detector's points, 36 % (47 % of
-the truth's), the left 52 % (68 %).
+eye no longer passed the neutral's first sclera test (its threshold 0.78 is under
+:data:`scanrig.landmarks.MIN_THRESHOLD`, 1.0): it closed on the detector's points, 36 % (47 % of
+the truth's).  Split again over the pixels lighter than the skin
+(:data:`scanrig.landmarks.LIGHT_MIN_THRESHOLD`) it is refined: 52 % of the truth's; the left 69 %.
 """
 
 from __future__ import annotations
@@ -25,8 +26,8 @@ from scanrig.synth import draw_variation, synthesize_variation
 pytestmark = pytest.mark.slow
 
 SEED = 101
-#: Each closing eye closes at least this share of the truth's closure (today 0.47 and 0.68).
-MIN_SHARE = 0.42
+#: Each closing eye closes at least this share of the truth's closure (today 0.52 and 0.69).
+MIN_SHARE = 0.49  # 0.47 on the right eye before its second sclera split
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,8 @@ the iris between) is tall.
 :func:`refine_lids` scores each pixel around an eye by how sclera-like it is
 against the skin ring around that eye (lightness up, chroma down, each in
 units of the ring's own spread), separates sclera from lid on the neutral by
-Otsu's threshold, and moves the four lid points onto the top and bottom of the
+Otsu's threshold (over the eye, or, where that split comes out dark against
+light, over its pixels lighter or less saturated than the skin), and moves the four lid points onto the top and bottom of the
 convex hull of the sclera found, in their own columns; where no sclera shows
 in a column the upper lid meets the lower.  An expression is read with the
 neutral's threshold (same subject, same skin), so a blink whose eyeball is
@@ -25,7 +26,8 @@ one's.
 An eye is left as detected when its six points are not all usable, when more
 than :data:`MAX_HOLE_FRACTION` of it is a hole of the scan (a sensor's miss on
 the wet eyeball: nothing to see there), or, on the neutral, when the sclera
-does not stand out from the lid (:data:`MIN_SEPARATION`, :data:`MIN_THRESHOLD`).
+does not stand out from the lid (:data:`MIN_SEPARATION`, :data:`MIN_THRESHOLD`;
+:data:`LIGHT_MIN_SEPARATION`, :data:`LIGHT_MIN_THRESHOLD` for the second split).
 
 Convention: map pixels ``(x, y) = (column, row)``, pixel centres at integers
 (:mod:`scanrig.unwrap`).
@@ -40,8 +42,8 @@ import numpy as np
 
 from ..core import LEFT_EYE, RIGHT_EYE
 
-__all__ = ["CLOSED_GAP_PX", "EYE_ZONE", "Lids", "MAX_HOLE_FRACTION", "MIN_SEPARATION", "MIN_THRESHOLD",
-           "near_the_eyes", "paired_lids", "refine_lids"]
+__all__ = ["CLOSED_GAP_PX", "EYE_ZONE", "LIGHT_MIN_SEPARATION", "LIGHT_MIN_THRESHOLD", "Lids", "MAX_HOLE_FRACTION",
+           "MIN_SEPARATION", "MIN_THRESHOLD", "near_the_eyes", "paired_lids", "refine_lids"]
 
 #: The eyes (subject's right, then left), each as dlib's six points: outer corner, upper lid
 #: (two), inner corner, lower lid (two; ``eye[5]`` below ``eye[1]``, ``eye[4]`` below ``eye[2]``).
@@ -55,6 +57,20 @@ MAX_HOLE_FRACTION = 0.15
 #: light-skinned eye whose lids it put 15-30 % of the eye's width off).
 MIN_SEPARATION = 2.0
 MIN_THRESHOLD = 1.0
+#: Where that test fails, the eye is split again over its pixels lighter or less saturated than
+#: the skin only (score > 0), with these bounds: the iris, the lashes, a glasses rim or a shadow,
+#: darker than the skin, otherwise draw Otsu's threshold between dark and light instead of between
+#: sclera and skin (on the tuning subjects 100-111, 9 of 24 eyes failed the first test with the
+#: sclera plainly showing, thresholds -0.37 to 0.83; a light skin's faint sclera beside a dark
+#: iris does it too).  Neutral + blink builds of those subjects, each closing eye's share of the
+#: truth's closure, median / mean / worst: 0.54 / 0.47 / 0.05 without this second split, **0.56 /
+#: 0.55 / 0.06** with it (105's right eye 0.12 -> 0.55, 107's 0.23 / 0.26 -> 0.55 / 0.56, 110's
+#: 0.21 / 0.42 -> 0.60 / 0.56; blink's error unchanged, 0.19-1.6 mm mean), 0.56 / 0.54 / 0.06 with
+#: every eye split this way (102's and 111's eyes, which passed the first test, closing less);
+#: without the bounds, 108's eyes 0.06 / 0.26 -> 0.19 / 0.19.  The refined points there are within
+#: 4 px (at 512) of the truth's, the detector's up to 11 px off.
+LIGHT_MIN_SEPARATION = 1.5
+LIGHT_MIN_THRESHOLD = 1.0
 #: The eye's outline grown by this share of its width: the lids' search area.
 GROW = 0.2
 #: A closed eye's upper lid point stays this far (map pixels) above the lower one.
@@ -145,11 +161,10 @@ def refine_lids(color: np.ndarray, valid: np.ndarray, points_xy: np.ndarray, usa
         score = _sclera_score(lab[..., 0], np.hypot(lab[..., 1], lab[..., 2]), ring)
         inside = inner & ok
         if neutral is None:
-            t = _otsu(score[inside])
+            t = _sclera_threshold(score, inside, MIN_THRESHOLD, MIN_SEPARATION)
+            if t is None:  # the whole eye's split may be dark against light: sclera against skin only
+                t = _sclera_threshold(score, inside & (score > 0), LIGHT_MIN_THRESHOLD, LIGHT_MIN_SEPARATION)
             if t is None:
-                continue
-            above, below = score[inside & (score > t)], score[inside & (score <= t)]
-            if t < MIN_THRESHOLD or len(above) < 5 or above.mean() - below.mean() < MIN_SEPARATION:
                 continue
         else:
             t = float(neutral.thresholds[e])
@@ -198,6 +213,20 @@ def _sclera_score(lightness: np.ndarray, chroma: np.ndarray, ring: np.ndarray) -
     l_spread = 1.4826 * np.median(np.abs(lightness[ring] - l_skin)) + 0.5
     c_spread = 1.4826 * np.median(np.abs(chroma[ring] - c_skin)) + 0.5
     return (lightness - l_skin) / l_spread + (c_skin - chroma) / c_spread
+
+
+def _sclera_threshold(score: np.ndarray, pixels: np.ndarray, min_threshold: float,
+                      min_separation: float) -> float | None:
+    """Otsu's threshold of ``score`` over ``pixels``, or None where the class above it does not
+    stand out (threshold under ``min_threshold``, fewer than 5 pixels above it, or the classes'
+    means less than ``min_separation`` apart)."""
+    t = _otsu(score[pixels])
+    if t is None or t < min_threshold:
+        return None
+    above, below = score[pixels & (score > t)], score[pixels & (score <= t)]
+    if len(above) < 5 or above.mean() - below.mean() < min_separation:
+        return None
+    return t
 
 
 def _otsu(values: np.ndarray) -> float | None:
