@@ -141,7 +141,7 @@ DENSE_MAX_STRETCH = 2.0
 
 def _doubled_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(F,) twice the area of each of ``faces`` (F, 3) on ``vertices`` (V, 3) (the cross product's
-    length, written out: ``np.cross`` costs three times as much on the rig's 24k triangles)."""
+    length, written out: with ``np.cross`` it takes 2.5 times as long on a rig's 24k triangles)."""
     a = vertices[faces[:, 0]]
     e1, e2 = vertices[faces[:, 1]] - a, vertices[faces[:, 2]] - a
     c0 = e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]
@@ -222,7 +222,7 @@ class DenseRefiner:
         self.dt = np.stack(dt) if dt else np.zeros((0, size, size), np.float32)
         self.uvp = uv_to_pixels(rig.uv, size, size).astype(np.float32)
         self.neutral = rig.neutral.astype(np.float64)
-        self.neutral_area2 = _doubled_areas(self.neutral, self.faces)
+        self.neutral_doubled_areas = _doubled_areas(self.neutral, self.faces)
         dv = rig.deltas[obs].astype(np.float64)
         if masks and rig.masks is not None:
             dv = dv * rig.vertex_masks()[obs][..., None]
@@ -310,7 +310,7 @@ class DenseRefiner:
             return False
         pick = self.rng.choice(cand, size=min(self.samples, len(cand)), replace=False)
         fid = gb.face.ravel()[pick]
-        stretch = _doubled_areas(verts, self.faces[fid]) / np.maximum(self.neutral_area2[fid], 1e-30)
+        stretch = _doubled_areas(verts, self.faces[fid]) / np.maximum(self.neutral_doubled_areas[fid], 1e-30)
         pick, fid = pick[stretch <= DENSE_MAX_STRETCH], fid[stretch <= DENSE_MAX_STRETCH]
         if len(pick) < 50:
             return False
