@@ -375,7 +375,7 @@ def test_cli_command(recordings, tmp_path):
     assert r.exit_code == 2 and "nowhere" in r.output
 
 
-def _write_realsense_recording(frames: Path, out: Path, n: int) -> None:
+def _write_realsense_recording(frames: Path, out: Path, n: int, *, skip=()) -> None:
     """Record frames through a pyrealsense2 software device (what a RealSense recording holds)."""
     import time
 
@@ -407,6 +407,8 @@ def _write_realsense_recording(frames: Path, out: Path, n: int) -> None:
         s.start(q)
     keep = []
     for i in range(n):
+        if i in skip:  # a frame the camera never delivered
+            continue
         d = cv2.imread(str(frames / "depth" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
         c = cv2.cvtColor(cv2.imread(str(frames / "color" / f"{i:06d}.png")), cv2.COLOR_BGR2RGB)
         for s, p, img, bpp in ((sensors[0], profiles[0], d, 2), (sensors[1], profiles[1], c, 3)):
@@ -432,7 +434,8 @@ def test_realsense_recording(recordings, detector, tmp_path):
     require_module("pyrealsense2")
     frames, truth = recordings["structure"]
     rec = tmp_path / "smile.db3"  # SDK 2.56+ records ROS2 sqlite bags; older ones .bag
-    _write_realsense_recording(frames, rec, N_FRAMES)
+    _write_realsense_recording(frames, rec, N_FRAMES, skip=(4,))
     res = C.capture_frames(rec, tmp_path / "scans" / "smile.obj", detector=detector)
+    # frames are named by the camera's frame counter: the missing frame 4 renames none of the later ones
     assert {r.name for r in res.rejected} >= {f"{i:06d}" for i in WRONG}
     assert sensor_score.surface_error(res.vertices, truth, 0)["rms_mm"] < 1.0

@@ -97,7 +97,7 @@ def read_bag(path: Path, *, max_frames: int | None = None) -> ArrayFrames:
         except RuntimeError:
             identity = False
         align = None if same and identity else rs.align(rs.stream.color)
-        colors, depths = [], []
+        colors, depths, numbers = [], [], []
         intr = None
         while max_frames is None or len(colors) < max_frames:
             try:
@@ -124,6 +124,7 @@ def read_bag(path: Path, *, max_frames: int | None = None) -> ArrayFrames:
                 raise InputError(path, f"colour stream format {fmt} is not supported (record rgb8 or bgr8)")
             colors.append(np.ascontiguousarray(img))
             depths.append(np.asanyarray(d.get_data()).astype(np.uint16, copy=True))
+            numbers.append(int(c.get_frame_number()))
     finally:
         pipe.stop()
     if intr is None:
@@ -131,4 +132,7 @@ def read_bag(path: Path, *, max_frames: int | None = None) -> ArrayFrames:
     if not any(d.any() for d in depths[:: max(1, len(depths) // 10)]):
         why = " after aligning them to colour (are the depth-to-colour extrinsics recorded?)" if align else ""
         raise InputError(path, f"its depth frames are empty{why}")
-    return ArrayFrames(path, intr, colors, depths, layout="realsense-bag")
+    # frames are named by the camera's frame counter, as the recording has it (a frame the recorder
+    # dropped leaves a gap instead of renaming every later one); by their order where it repeats
+    names = [f"{n:06d}" for n in numbers] if len(set(numbers)) == len(numbers) else None
+    return ArrayFrames(path, intr, colors, depths, names=names, layout="realsense-bag")
