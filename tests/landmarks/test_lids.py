@@ -3,7 +3,9 @@
 A map of skin with one eye drawn in: an elliptical opening of sclera with an iris in it.  The
 detector's lid points are put where dlib puts them on the scans (the upper ones on the crease,
 above the lid), and the refinement must bring them onto the ellipse, to 1.5 px (the hull of
-the sclera pixels, whose edge is half a pixel out, and a noisy skin pixel beside it).  Expressions are the same
+the sclera pixels, whose edge is half a pixel out, and a noisy skin pixel beside it): the lower
+lid onto its edge, the upper one :data:`scanrig.landmarks.UPPER_LID_INSET` of the eye's width
+above it (a real margin lies above the sclera that shows, under the lashes' shade).  Expressions are the same
 eye half closed, closed but for a sliver, and closed.
 """
 
@@ -15,7 +17,7 @@ import numpy as np
 import pytest
 
 from scanrig.core import LEFT_EYE, RIGHT_EYE
-from scanrig.landmarks import CLOSED_GAP_PX, paired_lids, refine_lids
+from scanrig.landmarks import CLOSED_GAP_PX, UPPER_LID_INSET, paired_lids, refine_lids
 
 SKIN = (0.72, 0.52, 0.42)
 SCLERA = (0.90, 0.88, 0.86)
@@ -23,6 +25,8 @@ IRIS = (0.35, 0.22, 0.12)
 CENTRE = (150.0, 100.0)  # (x, y) map pixels
 HALF_WIDTH = 30.0
 UPPER, LOWER = (37, 38), (41, 40)  # right eye: lower[i] is below upper[i]
+#: Where the refined upper lid sits above the sclera's top (map pixels).
+INSET = UPPER_LID_INSET * 2.0 * HALF_WIDTH
 
 
 def eye_map(half_height: float, *, seed: int = 0, centre_y: float = CENTRE[1]):
@@ -74,21 +78,24 @@ def test_neutral_lids_land_on_the_opening(neutral):
     assert np.isfinite(lids.thresholds[0]) and np.isnan(lids.thresholds[1])
     for u, d in zip(UPPER, LOWER):
         x = lids.points[u, 0]
-        assert abs(lids.points[u, 1] - lid(x, -1)) < 1.5, (u, lids.points[u], lid(x, -1))
+        assert abs(lids.points[u, 1] - (lid(x, -1) - INSET)) < 1.5, (u, lids.points[u], lid(x, -1))
         assert abs(lids.points[d, 1] - lid(x, +1)) < 1.5, (d, lids.points[d], lid(x, +1))
     untouched = np.setdiff1d(np.arange(68), list(UPPER + LOWER))
     pts, _ = detected()
     np.testing.assert_array_equal(lids.points[untouched], pts[untouched])
 
 
-@pytest.mark.parametrize("half_height, expected", [(10.0, 1.0), (5.0, 0.5), (1.5, 0.15)])
-def test_an_expression_opening_is_measured_against_the_neutral(neutral, half_height, expected):
+@pytest.mark.parametrize("half_height", [10.0, 5.0, 1.5])
+def test_an_expression_opening_is_measured_against_the_neutral(neutral, half_height):
     """The dlib-like points stay where an open eye's would be; the refined opening follows the eye."""
     lids, _ = neutral
     color, valid, _ = eye_map(half_height, seed=1)
     pts, usable = detected()
     expr = refine_lids(color, valid, pts, usable, neutral=lids)
     assert expr.refined[0]
+    # the opening at the lid points' columns (x = +-10 of the centre), the inset on both
+    edge = np.sqrt(1.0 - (10.0 / HALF_WIDTH) ** 2)
+    expected = (2.0 * half_height * edge + INSET) / (20.0 * edge + INSET)
     assert abs(opening(expr.points) / opening(lids.points) - expected) < 0.12
 
 
@@ -142,7 +149,7 @@ def test_a_faint_sclera_beside_a_dark_iris_is_split_from_the_skin_alone(monkeypa
     assert refined.refined[0]
     for u, d in zip(UPPER, LOWER):
         x = refined.points[u, 0]
-        assert abs(refined.points[u, 1] - lid(x, -1)) < 1.5
+        assert abs(refined.points[u, 1] - (lid(x, -1) - INSET)) < 1.5
         assert abs(refined.points[d, 1] - lid(x, +1)) < 1.5
     monkeypatch.setattr(lid_module, "LIGHT_MIN_THRESHOLD", np.inf)  # the whole eye's split alone
     assert not refine_lids(color, valid, pts, usable).refined[0]

@@ -10,7 +10,9 @@ open jaw (:data:`scanrig.unwrap.CHIN_ROOM`), its rows are 20 % coarser, and this
 eye no longer passed the neutral's first sclera test (its threshold 0.78 is under
 :data:`scanrig.landmarks.MIN_THRESHOLD`, 1.0): it closed on the detector's points, 36 % (47 % of
 the truth's).  Split again over the pixels lighter than the skin
-(:data:`scanrig.landmarks.LIGHT_MIN_THRESHOLD`) it is refined: 52 % of the truth's; the left 69 %.
+(:data:`scanrig.landmarks.LIGHT_MIN_THRESHOLD`) it is refined: 52 % of the truth's, the left 69 %;
+with the upper margin above the sclera that shows (:data:`scanrig.landmarks.UPPER_LID_INSET`) 66 % and
+68 %.
 """
 
 from __future__ import annotations
@@ -26,8 +28,9 @@ from scanrig.synth import draw_variation, synthesize_variation
 pytestmark = pytest.mark.slow
 
 SEED = 101
-#: Each closing eye closes at least this share of the truth's closure (today 0.52 and 0.69).
-MIN_SHARE = 0.49  # 0.47 on the right eye before its second sclera split
+#: Each closing eye closes at least this share of the truth's closure (today 0.66 and 0.68; the right
+#: eye 0.47 without its second sclera split, 0.52 without the inset).
+MIN_SHARE = 0.55
 
 
 @pytest.fixture(scope="module")

@@ -43,7 +43,7 @@ import numpy as np
 from ..core import LEFT_EYE, RIGHT_EYE
 
 __all__ = ["CLOSED_GAP_PX", "EYE_ZONE", "LIGHT_MIN_SEPARATION", "LIGHT_MIN_THRESHOLD", "Lids", "MAX_HOLE_FRACTION",
-           "MIN_SEPARATION", "MIN_THRESHOLD", "near_the_eyes", "paired_lids", "refine_lids"]
+           "MIN_SEPARATION", "MIN_THRESHOLD", "UPPER_LID_INSET", "near_the_eyes", "paired_lids", "refine_lids"]
 
 #: The eyes (subject's right, then left), each as dlib's six points: outer corner, upper lid
 #: (two), inner corner, lower lid (two; ``eye[5]`` below ``eye[1]``, ``eye[4]`` below ``eye[2]``).
@@ -68,9 +68,19 @@ MIN_THRESHOLD = 1.0
 #: 0.21 / 0.42 -> 0.60 / 0.56; blink's error unchanged, 0.19-1.6 mm mean), 0.56 / 0.54 / 0.06 with
 #: every eye split this way (102's and 111's eyes, which passed the first test, closing less);
 #: without the bounds, 108's eyes 0.06 / 0.26 -> 0.19 / 0.19.  The refined points there are within
-#: 4 px (at 512) of the truth's, the detector's up to 11 px off.
+#: 6 px (at 512) of the truth's, the detector's up to 11.5 px off.
 LIGHT_MIN_SEPARATION = 1.5
 LIGHT_MIN_THRESHOLD = 1.0
+#: The upper lid's margin lies this share of the eye's width (corner to corner) above the top of
+#: the sclera seen: the lashes shade the sclera's upper band, and the margin has a thickness.
+#: Measured against the truth's lid points on the tuning subjects 100-111 (neutrals, every eye
+#: refined): the sclera's top 0 to 9 px (at 512) below the upper lid points, median 2.9 px, 0.06
+#: of the eye's width; the lower lid's edge median 1.3 px outside.  The same inset is taken on
+#: every scan, so an expression's opening is measured like the neutral's.  Neutral + blink builds
+#: of those subjects, each closing eye's share of the truth's closure (median / mean): 0.56 /
+#: 0.55 without it, 0.66 / 0.60 with 0.06, 0.65 / 0.59 with 0.09 (blink's error worse there:
+#: 109's p95 1.27 -> 2.18 mm).
+UPPER_LID_INSET = 0.06
 #: The eye's outline grown by this share of its width: the lids' search area.
 GROW = 0.2
 #: A closed eye's upper lid point stays this far (map pixels) above the lower one.
@@ -173,7 +183,8 @@ def refine_lids(color: np.ndarray, valid: np.ndarray, points_xy: np.ndarray, usa
             top = _column_extent(hull, local[up, 0])
             bottom = _column_extent(hull, local[down, 0])
             if top is not None and bottom is not None:
-                pts[idx[up], 1] = top[0] - 0.5 + lo[1]  # the hull's pixel centres; the edge is half a pixel out
+                # the hull's pixel centres (the edge is half a pixel out), the upper margin above it
+                pts[idx[up], 1] = top[0] - 0.5 - UPPER_LID_INSET * width + lo[1]
                 pts[idx[down], 1] = bottom[1] + 0.5 + lo[1]
             else:  # no sclera in this column: the lids meet, on the neutral's lower lid if known
                 if neutral is not None:
