@@ -12,9 +12,11 @@ the iris between) is tall.
 against the skin ring around that eye (lightness up, chroma down, each in
 units of the ring's own spread), separates sclera from lid on the neutral by
 Otsu's threshold (over the eye, or, where that split comes out dark against
-light, over its pixels lighter or less saturated than the skin), and moves the four lid points onto the top and bottom of the
-convex hull of the sclera found, in their own columns; where no sclera shows
-in a column the upper lid meets the lower.  An expression is read with the
+light, over its pixels lighter or less saturated than the skin), and moves the
+four lid points onto the top and bottom of the convex hull of the sclera found,
+in their own columns, the upper ones :data:`UPPER_LID_INSET` higher (the
+lashes shade the sclera's upper band); where no sclera shows in a column the
+upper lid meets the lower.  An expression is read with the
 neutral's threshold (same subject, same skin), so a blink whose eyeball is
 hidden scores as closed instead of re-thresholding its skin; where its lids
 meet, they meet on the neutral's lower lid (a closing eye's lower lid hardly
