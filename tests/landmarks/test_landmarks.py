@@ -303,6 +303,44 @@ def test_dlib_detector_chooses_the_face_not_the_first_box():
     assert detector.detect(np.zeros((300, 300, 3), np.uint8)) is None
 
 
+@pytest.mark.parametrize("face_width", [130, 250, 330])
+def test_dlib_min_face_search_finds_what_the_full_search_finds(face_width, base_landmarks):
+    """Starting dlib's HOG search down its pyramid (``min_face_px``) must find the boxes, scores
+    and landmarks of the full search: on faces larger than the minimum (found there), smaller
+    (found by the fallback to the full pyramid) and on a frontal render of a scan."""
+    import cv2
+
+    face = photo()[CROP[0]:CROP[1], CROP[2]:CROP[3]]
+    scale = face_width / face.shape[1]
+    face = cv2.resize(face, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    canvas = np.full((512, 512, 3), 70, np.uint8)
+    top, left = (512 - face.shape[0]) // 3, (512 - face.shape[1]) // 2
+    canvas[top:top + face.shape[0], left:left + face.shape[1]] = face[:512 - top]
+    full, fast = L.DlibDetector(), L.DlibDetector(min_face_px=160)
+    hog, predictor = fast._models()
+    searched = []  # the image sizes the fast detector's HOG search ran on
+
+    class Recording:
+        def run(self, image, *args):
+            searched.append(image.shape[1])
+            return hog.run(image, *args)
+
+    fast._models = lambda: (Recording(), predictor)
+    for image in (canvas, base_landmarks.view.image):
+        searched.clear()
+        a, b = full.detect_all(image, upsample=(0,)), fast.detect_all(image, upsample=(0,))
+        assert len(a) >= 1 and len(a) == len(b)
+        for x, y in zip(a, b):
+            assert x["box"] == y["box"] and x["score"] == y["score"]
+            np.testing.assert_array_equal(x["points"], y["points"])
+        box_width = a[0]["box"][2] - a[0]["box"][0] + 1
+        # four levels down dlib's pyramid (512 -> 245 px): faces of 151 px and more
+        assert searched[0] == 245
+        assert (len(searched) == 1) == (box_width >= 151), (box_width, searched)
+    with pytest.raises(ValueError, match="min_face_px"):
+        L.DlibDetector(min_face_px=-1)
+
+
 def test_shape_plausibility(photo_truth):
     p = L.DlibDetector().detect(photo())
     assert L.shape_plausibility(p) == 1.0

@@ -209,6 +209,11 @@ REFINE_ROLL_DEG = 5.0
 #: takes a ball painted with blobs for a face (0.10-0.12 there; 0.42-0.80 on the tuning
 #: subjects' scans).
 MESH_MIN_NOSE_DEPTH = 0.25
+#: :class:`DlibDetector`'s ``min_face_px`` on this stage's renders: the face fills most of a
+#: frontal render (its HOG box 258-372 px wide in a 512-px render on the tuning subjects), so
+#: the HOG search starts four pyramid levels down (boxes of 151 px and more) and falls back to
+#: the whole pyramid only where that finds nothing; it finds the same boxes either way.
+RENDER_MIN_FACE_PX = 160
 
 
 def detect_landmarks(scan: Scan, *, detector: LandmarkDetector | None = None, size: int = 512) -> Landmarks:
@@ -242,7 +247,7 @@ def detect_landmarks(scan: Scan, *, detector: LandmarkDetector | None = None, si
     if manual.is_file():
         return _use_manual(scan, manual, size)
     default = detector is None
-    detector = DlibDetector() if default else detector
+    detector = DlibDetector(min_face_px=RENDER_MIN_FACE_PX) if default else detector
     name = str(getattr(detector, "name", type(detector).__name__))
 
     found, tried, rejected = _search(scan, detector, size)
@@ -326,7 +331,7 @@ def detect_in_reference_view(scan: Scan, to_reference: np.ndarray, view_rotation
     """
     m = np.asarray(to_reference, dtype=np.float64)
     moved = dataclasses.replace(scan, vertices=transform_points(m, scan.vertices))
-    detector = DlibDetector() if detector is None else detector
+    detector = DlibDetector(min_face_px=RENDER_MIN_FACE_PX) if detector is None else detector
     view = render_frontal(moved, size=size, view_rotation=view_rotation, frame_points=frame_points)
     # framed as the neutral's face was, the face is large: the detector's cheap variant suffices
     found = detect_in_view(moved, view, getattr(detector, "detect_fast", detector.detect),
