@@ -58,7 +58,7 @@ class LandmarkScheme:
         (:func:`eye_frame`).
     confidence : (N,) float64
         The solver's weight per landmark: 1 for points on the skin that a detector places
-        well; low for silhouette contours (they slide over the face as the head turns, which no
+        well (2 for Face Mesh's eye contours, :data:`MESH_LID_CONFIDENCE`); low for silhouette contours (they slide over the face as the head turns, which no
         fixed 3D landmark model follows); 0 for points that are not skin (irises: the gaze is
         not in the rig).
     """
@@ -85,12 +85,20 @@ _MESH_LEFT_EYE = np.array([249, 263, 362, 373, 374, 380, 381, 382, 384, 385, 386
 _MESH_OVAL = np.array([10, 21, 54, 58, 67, 93, 103, 109, 127, 132, 136, 148, 149, 150, 152, 162, 172, 176, 234,
                        251, 284, 288, 297, 323, 332, 338, 356, 361, 365, 377, 378, 379, 389, 397, 400, 454])
 _MESH_IRISES = np.arange(468, 478)
+#: The Face Mesh eye contours' confidence.  The lids are 32 of the 478 points and blink's only
+#: evidence besides the flow; at 1 a blink shared its weight with everything that moves the
+#: lower lids a little (smile).  Chosen on the subject-video benchmark's tuning seeds 100-105
+#: (1 / 1.5 / 2 / 3 / 4: the worst subject's blink correlation 0.81 / 0.85 / 0.86 / 0.83 / 0.70,
+#: static columns' MAE 0.027 / 0.029 / 0.026 / 0.026 / 0.032, moving 0.026 / 0.025 / 0.026 /
+#: 0.023 / 0.024).
+MESH_LID_CONFIDENCE = 2.0
 
 
 def _mediapipe478() -> LandmarkScheme:
     confidence = np.ones(478)
     confidence[_MESH_OVAL] = 0.02  # as dlib's jaw contour
     confidence[_MESH_IRISES] = 0.0
+    confidence[_MESH_RIGHT_EYE] = confidence[_MESH_LEFT_EYE] = MESH_LID_CONFIDENCE
     return LandmarkScheme("mediapipe478", 478, _MESH_RIGHT_EYE, _MESH_LEFT_EYE, confidence)
 
 
