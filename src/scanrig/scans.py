@@ -16,13 +16,14 @@ integers, see :mod:`scanrig.core.raster`).
 from __future__ import annotations
 
 import re
+import types
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .core import InputError, atomic_path, interpolate, read_image, sample_texture, write_png
+from .core import InputError, atomic_path, interpolate, lazy_kernels, read_image, sample_texture, write_png
 
 #: File suffixes recognised as scans in a scans folder.
 SCAN_SUFFIXES = (".obj", ".ply", ".glb", ".gltf")
@@ -220,6 +221,132 @@ _NEEDS = {"v": "a vertex needs 3 numbers", "vt": "a texture coordinate needs 1 t
 _SIMPLE_OBJ_OTHER = ("#", "mtllib ", "usemtl ", "o ", "g ", "s ")
 
 
+@lazy_kernels
+def _obj_kernels() -> types.SimpleNamespace:
+    """The OBJ reader's number parser, compiled on first use (cached on disk).
+
+    ``parse_numbers(buf, start, end, out, integers)`` reads the whitespace-separated numbers of
+    the bytes ``buf[start:end]`` (``v`` / ``vt`` / ``f`` lines: their keywords are skipped, and
+    ``/`` separates a face corner's indices) into ``out`` and returns how many it read, or -1
+    where a token is outside what it reads exactly: then the caller reads the block with
+    numpy.  Why not ``np.fromstring``: it holds the GIL, 0.25-0.5 s for a 30 MB photogrammetry
+    scan, while the other expression of ``scanrig build --jobs 2`` waits; this runs without it.
+    Exact: a decimal of at most 15 significant digits and a power of ten within 1e+-22 is one
+    correctly rounded product or quotient of two exactly represented doubles (Clinger's fast
+    path, the one strtod takes first), so it equals what numpy and Python's ``float`` read;
+    anything else (more digits, larger exponents, ``nan``, ``//``) returns -1.
+    """
+    import numba  # heavy: numba compiles on first use
+
+    powers = np.array([10.0 ** k for k in range(23)])  # 1e0 .. 1e22: every one exact in float64
+
+    @numba.njit(cache=True, nogil=True)
+    def parse_numbers(buf, start, end, out, integers):
+        n, i, line_start = 0, start, True
+        while i < end:
+            c = buf[i]
+            if c == 32 or c == 9 or c == 10 or c == 13:  # space, tab, newline, carriage return
+                line_start = line_start or c == 10
+                i += 1
+                continue
+            if c == 47:  # "/" between a corner's indices, in faces only, never two together
+                if not integers or (i + 1 < end and buf[i + 1] == 47):
+                    return -1
+                i += 1
+                continue
+            if 97 <= c <= 122:  # a record's keyword: letters first on a line, then a space
+                if not line_start:
+                    return -1
+                while i < end and 97 <= buf[i] <= 122:
+                    i += 1
+                if i < end and buf[i] != 32 and buf[i] != 9:
+                    return -1
+                line_start = False
+                continue
+            line_start = False
+            negative = c == 45
+            if c == 45 or c == 43:
+                i += 1
+            mantissa, significant, exponent, digits = 0, 0, 0, 0
+            while i < end and 48 <= buf[i] <= 57:
+                d = buf[i] - 48
+                if mantissa > 0 or d > 0:
+                    significant += 1
+                mantissa = mantissa * 10 + d
+                digits += 1
+                i += 1
+            if i < end and buf[i] == 46:  # "."
+                if integers:
+                    return -1
+                i += 1
+                while i < end and 48 <= buf[i] <= 57:
+                    d = buf[i] - 48
+                    if mantissa > 0 or d > 0:
+                        significant += 1
+                    mantissa = mantissa * 10 + d
+                    exponent -= 1
+                    digits += 1
+                    i += 1
+            if digits == 0 or significant > 15:
+                return -1
+            if i < end and (buf[i] == 101 or buf[i] == 69):  # "e", "E"
+                if integers:
+                    return -1
+                i += 1
+                sign = 1
+                if i < end and (buf[i] == 45 or buf[i] == 43):
+                    sign = -1 if buf[i] == 45 else 1
+                    i += 1
+                e, e_digits = 0, 0
+                while i < end and 48 <= buf[i] <= 57 and e_digits < 5:
+                    e = e * 10 + (buf[i] - 48)
+                    e_digits += 1
+                    i += 1
+                if e_digits == 0:
+                    return -1
+                exponent += sign * e
+            if i < end and not (buf[i] == 32 or buf[i] == 9 or buf[i] == 10 or buf[i] == 13 or buf[i] == 47):
+                return -1
+            if n >= out.shape[0]:
+                return -1
+            if mantissa == 0:
+                value = 0.0
+            elif exponent >= 0:
+                if exponent > 22:
+                    return -1
+                value = mantissa * powers[exponent]
+            else:
+                if exponent < -22:
+                    return -1
+                value = mantissa / powers[-exponent]
+            out[n] = -value if negative else value
+            n += 1
+        return n
+
+    return types.SimpleNamespace(parse_numbers=parse_numbers)
+
+
+def _obj_numbers(data: bytes, buf: np.ndarray, span: tuple[int, int], count: int, *, keyword: bytes,
+                 integers: bool = False) -> np.ndarray | None:
+    """The ``count`` numbers of one OBJ block (``data[span[0]:span[1]]``, every line ``keyword``
+    records): float64, or int64 with ``integers`` (face corners, ``/``-separated); None where
+    numpy cannot read them either (a token that is not a number, ``//``)."""
+    out = np.empty(count, np.float64)
+    if _obj_kernels().parse_numbers(buf, span[0], span[1], out, integers) == count:
+        return out.astype(np.int64) if integers else out
+    block = data[span[0]:span[1]].replace(keyword + b" ", b" ")  # numpy's reader, holding the GIL
+    if integers:
+        if b"//" in block:
+            return None
+        block = block.replace(b"/", b" ")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # where a record stops parsing numpy warns or raises
+            return np.fromstring(block, dtype=np.int64 if integers else np.float64, sep=" ")
+    except ValueError:  # a record that is not numbers: trimesh's path names the line
+        return None
+
+
 def _read_simple_obj(path: Path, text: str):
     """A textured OBJ in the common one-index layout, read with numpy: (vertices, faces, uv, texture) or None.
 
@@ -263,22 +390,19 @@ def _read_simple_obj(path: Path, text: str):
             return None
         objects += line.startswith(("o ", "g "))
         materials += line.startswith("usemtl ")
-    blocks, counts = {}, {}
+    spans, counts = {}, {}
     for kind, is_kind in kinds.items():
         rows = np.flatnonzero(is_kind)
         if len(rows) == 0 or rows[-1] - rows[0] + 1 != len(rows):  # missing, or not in one run of lines
             return None
-        blocks[kind] = data[starts[rows[0]]:ends[rows[-1]]].replace(f"{kind} ".encode(), b" ")
+        spans[kind] = (int(starts[rows[0]]), int(ends[rows[-1]]))
         counts[kind] = len(rows)
-    if objects > 1 or materials != 1 or counts["vt"] != counts["v"] or b"//" in blocks["f"]:
+    if objects > 1 or materials != 1 or counts["vt"] != counts["v"]:
         return None
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # where a record stops parsing numpy warns or raises
-            vertices = np.fromstring(blocks["v"], dtype=np.float64, sep=" ")
-            uv = np.fromstring(blocks["vt"], dtype=np.float64, sep=" ")
-            corners = np.fromstring(blocks["f"].replace(b"/", b" "), dtype=np.int64, sep=" ")
-    except ValueError:  # a record that is not numbers: trimesh's path names the line
+    vertices = _obj_numbers(data, buf, spans["v"], 3 * counts["v"], keyword=b"v")
+    uv = _obj_numbers(data, buf, spans["vt"], 2 * counts["vt"], keyword=b"vt")
+    corners = _obj_numbers(data, buf, spans["f"], 6 * counts["f"], keyword=b"f", integers=True)
+    if any(a is None for a in (vertices, uv, corners)):
         return None
     if vertices.size != 3 * counts["v"] or uv.size != 2 * counts["vt"] or corners.size != 6 * counts["f"]:
         return None

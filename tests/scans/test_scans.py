@@ -197,3 +197,37 @@ def test_obj_reader_fast_path_equals_trimesh_and_declines_other_layouts(tmp_path
         a, b = getattr(got, key), getattr(want, key)
         assert a.dtype == b.dtype and np.array_equal(a, b), key
     assert got.vertices.shape[0] >= 120 * 120
+
+
+def test_obj_number_parser_reads_what_python_reads_or_declines():
+    """The OBJ reader's GIL-free parser: every number it reads equals Python's ``float`` (and
+    so numpy's) bit for bit; what it cannot read exactly it declines (-1) for numpy to read."""
+    from scanrig import scans
+
+    parse = scans._obj_kernels().parse_numbers
+    rng = np.random.default_rng(7)
+    x = rng.standard_normal(3000) * 10.0 ** rng.integers(-9, 9, 3000)
+    for fmt in ("%.6f", "%.9g", "%.3e", "%.8E", "%+.4f"):  # what scanners write: read in one pass
+        tokens = [fmt % v for v in x]
+        text = ("v " + " ".join(tokens) + "\r\n").encode()
+        out = np.empty(len(tokens))
+        assert parse(np.frombuffer(text, np.uint8), 0, len(text), out, False) == len(tokens), fmt
+        assert np.array_equal(out.view(np.int64), np.array([float(t) for t in tokens]).view(np.int64)), fmt
+    read = 0
+    for token in ("%.15g" % v for v in x):  # 15 digits: read where 10 ** exponent is exact
+        out = np.empty(1)
+        if parse(np.frombuffer(token.encode(), np.uint8), 0, len(token), out, False) == 1:
+            read += 1
+            assert out.view(np.int64)[0] == np.float64(float(token)).view(np.int64), token
+    assert read > 0.8 * len(x)
+    for token in ("1.2345678901234567", "1e300", "nan", "1.5e", "-", "1,5", "3x"):
+        text = f"v {token} 0 0".encode()
+        assert parse(np.frombuffer(text, np.uint8), 0, len(text), np.empty(3), False) == -1, token
+    faces = b"f 1/1 2/2 3/3\nf 3/3 2/2 4/4\n"
+    out = np.empty(12)
+    assert parse(np.frombuffer(faces, np.uint8), 0, len(faces), out, True) == 12
+    assert out.tolist() == [1, 1, 2, 2, 3, 3, 3, 3, 2, 2, 4, 4]
+    for bad in (b"f 1//1 2//2 3//3", b"f 1.5/1 2/2 3/3"):
+        assert parse(np.frombuffer(bad, np.uint8), 0, len(bad), np.empty(6), True) == -1
+    too_many = b"v 1 2 3 4"
+    assert parse(np.frombuffer(too_many, np.uint8), 0, len(too_many), np.empty(3), False) == -1
