@@ -238,10 +238,12 @@ def _obj_kernels() -> types.SimpleNamespace:
     """
     import numba  # heavy: numba compiles on first use
 
-    powers = np.array([10.0 ** k for k in range(23)])  # 1e0 .. 1e22: every one exact in float64
-
     @numba.njit(cache=True, nogil=True)
     def parse_numbers(buf, start, end, out, integers):
+        powers = np.empty(23)  # 1e0 .. 1e22, each exact in float64 (and so each product by 10)
+        powers[0] = 1.0
+        for k in range(1, 23):
+            powers[k] = powers[k - 1] * 10.0
         n, i, line_start = 0, start, True
         while i < end:
             c = buf[i]
