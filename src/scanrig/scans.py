@@ -229,8 +229,9 @@ def _obj_kernels() -> types.SimpleNamespace:
     the bytes ``buf[start:end]`` (``v`` / ``vt`` / ``f`` lines: their keywords are skipped, and
     ``/`` separates a face corner's indices) into ``out`` and returns how many it read, or -1
     where a token is outside what it reads exactly: then the caller reads the block with
-    numpy.  Why not ``np.fromstring``: it holds the GIL, 0.25-0.5 s for a 30 MB photogrammetry
-    scan, while the other expression of ``scanrig build --jobs 2`` waits; this runs without it.
+    numpy.  Why not ``np.fromstring``: it holds the GIL (with the blocks' copies, most of a 30 MB
+    photogrammetry scan's 0.64 s load against 0.27 s with this), while the other expression of
+    ``scanrig build --jobs 2`` waits; this runs without it.
     Exact: a decimal of at most 15 significant digits and a power of ten within 1e+-22 is one
     correctly rounded product or quotient of two exactly represented doubles (Clinger's fast
     path, the one strtod takes first), so it equals what numpy and Python's ``float`` read;
