@@ -108,8 +108,10 @@ _DLIB_MODELS: dict[str, tuple] = {}
 _DLIB_RUN_LOCK = threading.Lock()
 
 
-#: dlib's HOG image pyramid: each level is the previous one resized by 5/6 (``pyramid_down<6>``).
+#: dlib's HOG image pyramid: each level is the previous one resized by 5/6 (``pyramid_down<6>``),
+#: so a face one level down is 6/5 times as large as the finest level's.
 _HOG_PYRAMID_RATE = 6
+_HOG_LEVEL_RATIO = _HOG_PYRAMID_RATE / (_HOG_PYRAMID_RATE - 1)
 #: Width and height (px) of the frontal face detector's box at the pyramid level it was found at:
 #: its 80-px window less the padding, mapped back from HOG cells.  A box found on an image dlib's
 #: pyramid has already shrunk ``k`` times is mapped back through this level box, exactly as dlib
@@ -190,9 +192,9 @@ class DlibDetector:
         if min_face_px < 0:
             raise ValueError(f"min_face_px must be >= 0, got {min_face_px}")
         self.min_face_px = int(min_face_px)
-        ratio = _HOG_PYRAMID_RATE / (_HOG_PYRAMID_RATE - 1)
         # pyramid levels that only find faces smaller than min_face_px
-        self._skip_levels = max(0, int(np.floor(np.log(max(self.min_face_px, 1) / _HOG_LEVEL_BOX_PX) / np.log(ratio))))
+        self._skip_levels = max(0, int(np.floor(np.log(max(self.min_face_px, 1) / _HOG_LEVEL_BOX_PX)
+                                                / np.log(_HOG_LEVEL_RATIO))))
 
     def _models(self) -> tuple:
         if self._predictor_path is None:
@@ -295,8 +297,7 @@ def _hog_box_up(pyramid, rect, levels: int):
     image's pixels as dlib's own search maps it: from its box at the level it was found at
     (:data:`_HOG_LEVEL_BOX_PX` wide), up through all the levels at once.  ``None`` if no level
     holds that box (another detector model: the caller then searches the full pyramid)."""
-    ratio = _HOG_PYRAMID_RATE / (_HOG_PYRAMID_RATE - 1)
-    guess = int(round(np.log(max(rect.width(), 1) / _HOG_LEVEL_BOX_PX) / np.log(ratio)))
+    guess = int(round(np.log(max(rect.width(), 1) / _HOG_LEVEL_BOX_PX) / np.log(_HOG_LEVEL_RATIO)))
     for j in (guess, guess - 1, guess + 1):
         if j < 0:
             continue

@@ -311,7 +311,8 @@ class DenseRefiner:
         pick = self.rng.choice(cand, size=min(self.samples, len(cand)), replace=False)
         fid = gb.face.ravel()[pick]
         stretch = _doubled_areas(verts, self.faces[fid]) / np.maximum(self.neutral_doubled_areas[fid], 1e-30)
-        pick, fid = pick[stretch <= DENSE_MAX_STRETCH], fid[stretch <= DENSE_MAX_STRETCH]
+        keep = stretch <= DENSE_MAX_STRETCH
+        pick, fid = pick[keep], fid[keep]
         if len(pick) < 50:
             return False
         rows, cols = np.divmod(pick, width)
