@@ -608,6 +608,35 @@ def test_eye_closure_weight_covers_a_closing_eye_and_its_lid_only():
     assert eye_closure_weight(src, unknown, usable, shape=(512, 512)) is None
 
 
+def test_a_closing_eyes_corners_prewarp_where_the_neutral_has_them():
+    from scanrig.correspond import closing_eyes, pin_closing_corners
+
+    tgt = _face_landmarks()
+    src = tgt + [1.5, -0.5]  # an expression whose eyes do not close: nothing moves
+    usable = np.ones(68, bool)
+    out, ok = pin_closing_corners(src, tgt, usable)
+    np.testing.assert_array_equal(out, src)
+    np.testing.assert_array_equal(ok, usable)
+    # the left eye closes; its detected corners slid along the lashes, one of them left out
+    src[[43, 44]] = src[[47, 46]] - [0.0, 1.0]
+    src[42] += [6.0, 3.0]
+    src[45] += [-5.0, 4.0]
+    usable[45] = False
+    assert closing_eyes(src, tgt, usable) == (False, True)
+    out, ok = pin_closing_corners(src, tgt, usable)
+    np.testing.assert_array_equal(out[[42, 45]], tgt[[42, 45]])
+    assert ok[45] and ok.sum() == 68
+    np.testing.assert_array_equal(np.delete(out, [42, 45], axis=0), np.delete(src, [42, 45], axis=0))
+    # a corner the neutral lacks stays the expression's, and as usable as it was
+    unknown = tgt.copy()
+    unknown[45] = np.nan
+    out, ok = pin_closing_corners(src, unknown, usable)
+    np.testing.assert_array_equal(out[45], src[45])
+    assert not ok[45] and np.array_equal(out[42], tgt[42])
+    # the input arrays are not changed
+    assert usable.sum() == 67
+
+
 def test_closed_lids_meet_without_crossing_so_the_prewarp_keeps_them():
     from scanrig.correspond import CLOSED_LID_GAP_PX, uncross_lids
 

@@ -20,9 +20,12 @@ from .flow import NEUTRAL_GREY, dense_flow, flow_image, normalised_grey, push_pu
 from .jaw import ChinTrack, track_chin
 from .prewarp import (
     CLOSED_LID_GAP_PX,
+    CLOSING_EYE_RATIO,
     DETECTED_LID_BAND,
     LID_BAND,
+    closing_eyes,
     eye_closure_weight,
+    pin_closing_corners,
     prewarp,
     prewarp_field,
     uncross_lids,
@@ -30,9 +33,9 @@ from .prewarp import (
 from .warp import warp_maps
 
 __all__ = [
-    "CLOSED_LID_GAP_PX", "ChinTrack",
-    "Correspondence", "DETECTED_LID_BAND", "EDITS_SUFFIX", "Edits", "LID_BAND", "NEUTRAL_GREY", "correspond",
-    "dense_flow", "eye_closure_weight",
+    "CLOSED_LID_GAP_PX", "CLOSING_EYE_RATIO", "ChinTrack",
+    "Correspondence", "DETECTED_LID_BAND", "EDITS_SUFFIX", "Edits", "LID_BAND", "NEUTRAL_GREY", "closing_eyes",
+    "correspond", "dense_flow", "eye_closure_weight", "pin_closing_corners",
     "find_edits", "flow_image", "load_edits", "parse_edits", "normalised_grey", "prewarp", "prewarp_field", "push_pull",
     "track_chin", "uncross_lids", "warp_maps",
 ]

@@ -68,7 +68,7 @@ from ..unwrap import FaceMaps
 from .edits import Edits, _draw_dots, _polygon_mask
 from .flow import _flow_pass, flow_image, pin_bumps
 from .jaw import track_chin
-from .prewarp import _vet_landmarks, eye_closure_weight, prewarp, uncross_lids
+from .prewarp import _vet_landmarks, eye_closure_weight, pin_closing_corners, prewarp, uncross_lids
 from .warp import _kernels, _remap, warp_maps
 
 __all__ = ["Correspondence", "correspond"]
@@ -180,7 +180,7 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
                edits: Edits | None = None, method: str = "both", anchors=8, finest_scale: int | None = None,
                passes: int = 1, min_confidence: float = 0.2, sigma: float | None = None,
                jaw_contour: bool | None = None, refined_eyes=(False, False),
-               target_bridged: np.ndarray | None = None) -> Correspondence:
+               target_bridged: np.ndarray | None = None, pin_corners: bool = True) -> Correspondence:
     """Dense correspondence of an expression (source) to the neutral (target).
 
     Parameters
@@ -233,6 +233,10 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
         with the wet eyeball, and a lid whose margin had no correspondence
         would close only as far as the smooth fill of the skin around it (the
         population's tuning subject 109: 0-1 % of the truth's closure).
+    pin_corners : bool
+        A closing eye's corners pre-warp where the neutral has them
+        (:func:`scanrig.correspond.pin_closing_corners`), not where the
+        expression's detector put them; False keeps landmarks a person placed.
 
     Returns
     -------
@@ -268,6 +272,8 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
     lm_ok = lm_ok & np.isfinite(src_lm).all(1) & np.isfinite(tgt_lm).all(1)
     if len(lm_ok) == N_LANDMARKS:
         src_lm = uncross_lids(src_lm, lm_ok, width=w)
+        if pin_corners:
+            src_lm, lm_ok = pin_closing_corners(src_lm, tgt_lm, lm_ok)
     edits = edits if edits is not None else Edits()
     pins_px = np.asarray(edits.pins, dtype=np.float64).reshape(-1, 2, 2) * np.array([w, h], dtype=np.float64) - 0.5
     n_pins = len(pins_px)

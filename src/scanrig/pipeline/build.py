@@ -853,7 +853,7 @@ def solve_expression(prepared: PreparedExpression, neutral: NeutralStage, *, edi
     tgt_xy = np.where(neutral.landmarks_valid[:, None], tgt_xy, np.nan)  # what the neutral lacks is unknown
     corr = correspond.correspond(maps, neutral.maps, src_xy, tgt_xy, prepared.usable, edits=edits,
                                  method=opts.correspondence, refined_eyes=refined_eyes,
-                                 target_bridged=neutral.bridged)
+                                 target_bridged=neutral.bridged, pin_corners=lm.source != "manual")
     timings["correspond_s"] = time.perf_counter() - t
 
     # rigid refinement from the texture correspondence (ICP on the forehead is blind to yaw, roll, slide)
