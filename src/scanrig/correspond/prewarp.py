@@ -357,9 +357,9 @@ def pin_closing_corners(source_pts: np.ndarray, target_pts: np.ndarray, usable: 
     5.1 px off the true corners' motion on average and up to 12 px, where
     the true corners moved under 2.6 px; pinned, 1.3 px off.  A corner off
     the skull's place drags the lid skin along the eye in the pre-warp, and
-    the closed lids meet askew (the same blinks' lid closure, mean over the
-    eyes: 57 % of the truth's as detected, 60 % pinned; blink's error 0.594
-    -> 0.586 mm).
+    the closed lids meet askew (the quick population's tuning builds, lid
+    closure mean over the eyes: 57 % of the truth's as detected, 60 %
+    pinned; blink's error 0.594 -> 0.586 mm).
 
     Parameters
     ----------
