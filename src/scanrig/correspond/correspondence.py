@@ -190,7 +190,8 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
     source_landmarks, target_landmarks : (68, 2) float
         Landmarks in map pixels ``(x, y)``; NaN where unknown.  A closing
         eye's upper lid points are kept above the lower ones
-        (:func:`scanrig.correspond.uncross_lids`).
+        (:func:`scanrig.correspond.uncross_lids`), and its corners are the
+        neutral's (``pin_corners``).
     valid : (68,) bool
         Landmarks found in both maps; only these are used.
     edits : Edits, optional

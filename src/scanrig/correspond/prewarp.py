@@ -433,7 +433,8 @@ def eye_closure_weight(source_pts: np.ndarray, target_pts: np.ndarray, usable: n
     usable = np.asarray(usable, bool)
     weight = np.zeros(shape, np.float32)
     closing = False
-    for (eye, brow), refined, closes in zip(_EYES, refined_eyes, closing_eyes(src, tgt, usable, max_ratio=max_ratio)):
+    closes_now = closing_eyes(src, tgt, usable, max_ratio=max_ratio)
+    for (eye, brow), refined, closes in zip(_EYES, refined_eyes, closes_now):
         band = LID_BAND if refined else DETECTED_LID_BAND
         corners, upper, lower = eye[[0, 3]], eye[[1, 2]], eye[[5, 4]]  # lower[i] is below upper[i]
         if not closes or not np.isfinite(tgt[corners]).all():

@@ -58,9 +58,9 @@ class LandmarkScheme:
         (:func:`eye_frame`).
     confidence : (N,) float64
         The solver's weight per landmark: 1 for points on the skin that a detector places
-        well (2 for Face Mesh's eye contours, :data:`MESH_LID_CONFIDENCE`); low for silhouette contours (they slide over the face as the head turns, which no
-        fixed 3D landmark model follows); 0 for points that are not skin (irises: the gaze is
-        not in the rig).
+        well (2 for Face Mesh's eye contours, :data:`MESH_LID_CONFIDENCE`); low for silhouette
+        contours (they slide over the face as the head turns, which no fixed 3D landmark model
+        follows); 0 for points that are not skin (irises: the gaze is not in the rig).
     """
 
     name: str
