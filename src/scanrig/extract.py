@@ -268,9 +268,12 @@ class CleanShapes:
         Each vertex's noise level, in the input unit.
     flips_before, flips_after : (K,) int64
         Triangles whose normal points against the neutral's before the
-        cleaning and after it (0 unless the repair ran out of rounds).
+        cleaning and after it (0 unless the repair ran out of rounds), the
+        ``collapsing`` ones not counted after.
     repaired : (K, V) bool
         Vertices whose delta the fold repair changed.
+    collapsed : (K,) int64
+        The ``collapsing`` triangles left folded (a closed eye's opening).
     """
 
     vertices: np.ndarray
@@ -279,6 +282,7 @@ class CleanShapes:
     flips_before: np.ndarray
     flips_after: np.ndarray
     repaired: np.ndarray
+    collapsed: np.ndarray
 
 
 def flipped_faces(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray) -> np.ndarray:
@@ -400,7 +404,8 @@ def noise_weights(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
 def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *,
                  source_index: np.ndarray | None = None, keep: np.ndarray | None = None, keep_rounds: int = 30,
                  rings: int = 1, steps: int = 4, smooth_rounds: int = 30,
-                 max_rounds: int = 60, patch_rounds: int = 8) -> tuple[np.ndarray, np.ndarray]:
+                 max_rounds: int = 60, patch_rounds: int = 8,
+                 collapsing: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``vertices`` with its folded triangles (:func:`flipped_faces`) unfolded.
 
     Folds come from noise in the delta (``vertices - neutral``) at the scale
@@ -445,6 +450,10 @@ def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *
         Copies of one vertex (UV seams) share a source index and move together.
     keep : (V,) bool, optional
         Vertices the first ``keep_rounds`` smoothing rounds leave alone where they can (see above).
+    collapsing : (F,) bool, optional
+        Triangles left folded: a closing eye's opening (the neutral's eyeball between the lids),
+        which collapses to the lids' contact, where its triangles fold over by any noise.  Unfolding
+        them moves the lids apart again.
 
     Returns
     -------
@@ -466,8 +475,13 @@ def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *
         np.logical_or.at(kept, node, np.asarray(keep, dtype=bool))
     region = np.zeros(m, bool)  # nodes changed so far
     n0 = _face_normals(neutral, faces)
+    free = np.ones(len(faces), bool) if collapsing is None else ~np.asarray(collapsing, dtype=bool)
+
+    def folded(d: np.ndarray) -> np.ndarray:
+        return _folded(n0, faces, neutral + d[node]) & free
+
     for rnd in range(max_rounds):
-        bad = _folded(n0, faces, neutral + delta[node])
+        bad = folded(delta)
         if not bad.any():
             break
         tri = node[faces[bad]]  # (B, 3)
@@ -492,11 +506,11 @@ def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *
         delta[hit] = total[hit] / count[hit, None]
         region |= hit
     patch = np.zeros(m, bool)
-    best = (int(_folded(n0, faces, neutral + delta[node]).sum()), delta.copy(), region.copy())
+    best = (int(folded(delta).sum()), delta.copy(), region.copy())
     for _ in range(patch_rounds):  # the last resort: patches moved as one piece, grown until no fold is left
         if best[0] == 0:
             break
-        bad = _folded(n0, faces, neutral + delta[node])
+        bad = folded(delta)
         patch[node[faces[bad]].ravel()] = True
         patch |= (adj @ patch.astype(np.float64)) > 0
         _, label = connected_components(adj[patch][:, patch], directed=False)
@@ -505,7 +519,7 @@ def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *
         np.add.at(mean, label, delta[inside])
         delta[inside] = (mean / np.bincount(label)[:, None])[label]  # the neutral's patch, translated: no fold inside
         region |= patch
-        folds = int(_folded(n0, faces, neutral + delta[node]).sum())
+        folds = int(folded(delta).sum())
         if folds < best[0]:
             best = (folds, delta.copy(), region.copy())
     _, delta, region = best  # never worse than before the last resort
@@ -517,7 +531,7 @@ def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *
 def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
                  source_index: np.ndarray | None = None, low: float = NOISE_LOW, high: float = NOISE_HIGH,
                  min_noise: float = MIN_NOISE_MM, radius: float = 3.0, max_rounds: int = 60,
-                 jobs: int = 1) -> CleanShapes:
+                 collapsing: np.ndarray | None = None, jobs: int = 1) -> CleanShapes:
     """Clean deltas: each shape exactly zero where its skin does not move, and free of folds.
 
     The deltas are multiplied by :func:`noise_weights` (zero below the
@@ -537,6 +551,9 @@ def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
         Each expression's vertices, same frame and unit.
     source_index : (V,) int, optional
         :attr:`ArtistMesh.source_index`: copies of one vertex are one node.
+    collapsing : (F,) bool, optional
+        Triangles the repair leaves folded (:func:`repair_folds`): the eyes' openings, which a
+        closing eye collapses.
     jobs : int
         Shapes repaired at once (threads: the repair is sparse and array work).
 
@@ -550,13 +567,15 @@ def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
     if k == 0:
         empty = np.zeros((0, len(neutral)))
         return CleanShapes(shapes.copy(), empty, np.full(len(neutral), float(min_noise)), np.zeros(0, np.int64),
-                           np.zeros(0, np.int64), empty.astype(bool))
+                           np.zeros(0, np.int64), empty.astype(bool), np.zeros(0, np.int64))
     weight, noise = noise_weights(neutral, faces, shapes, source_index=source_index, low=low, high=high,
                                   min_noise=min_noise, radius=radius)
     out = np.empty_like(shapes)
     repaired = np.zeros((k, len(neutral)), bool)
     before = np.zeros(k, np.int64)
     after = np.zeros(k, np.int64)
+    collapsed = np.zeros(k, np.int64)
+    free = np.ones(len(faces), bool) if collapsing is None else ~np.asarray(collapsing, dtype=bool)
 
     def clean(i: int) -> None:
         before[i] = int(flipped_faces(neutral, faces, shapes[i]).sum())
@@ -566,11 +585,14 @@ def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
         # the large motions held while the noise around them is smoothed; no patch moved as one
         # piece yet (it would give a kept motion, the jaw, the mean of its still surroundings)
         out[i], repaired[i] = repair_folds(neutral, faces, cleaned, source_index=source_index, keep=large,
-                                           max_rounds=max_rounds, patch_rounds=0)
-        if flipped_faces(neutral, faces, out[i]).any():  # folds the kept motion pins: relax them as any other
-            out[i], again = repair_folds(neutral, faces, out[i], source_index=source_index, max_rounds=max_rounds)
+                                           max_rounds=max_rounds, patch_rounds=0, collapsing=collapsing)
+        if (flipped_faces(neutral, faces, out[i]) & free).any():  # folds the kept motion pins: relax them as any other
+            out[i], again = repair_folds(neutral, faces, out[i], source_index=source_index, max_rounds=max_rounds,
+                                         collapsing=collapsing)
             repaired[i] |= again
-        after[i] = int(flipped_faces(neutral, faces, out[i]).sum())
+        folds = flipped_faces(neutral, faces, out[i])
+        after[i] = int((folds & free).sum())
+        collapsed[i] = int((folds & ~free).sum())
 
     if jobs > 1 and k > 1:
         with ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="scanrig-clean") as pool:
@@ -578,7 +600,7 @@ def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
     else:
         for i in range(k):
             clean(i)
-    return CleanShapes(out, weight, noise, before, after, repaired)
+    return CleanShapes(out, weight, noise, before, after, repaired, collapsed)
 
 
 # ---------------------------------------------------------------------------

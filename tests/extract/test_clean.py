@@ -191,3 +191,48 @@ def test_clean_shapes_of_no_expressions():
     v, f = grid(5)
     res = clean_shapes(v, f, np.zeros((0, len(v), 3)))
     assert res.vertices.shape == (0, len(v), 3) and res.weight.shape == (0, len(v))
+
+
+def closing_eye(v, rng):
+    """A blink on the grid: an eye opening (an ellipse 24 x 8 mm around the origin) whose upper
+    lid comes down onto the lower one, the eyeball's vertices squeezed onto their contact with a
+    tenth of a millimetre of jitter, so the opening's triangles fold.  Returns the shape, the
+    opening's vertices and the upper lid's margin (the row above the opening)."""
+    half = 4.0 * np.sqrt(np.clip(1 - (v[:, 0] / 12.0) ** 2, 0, None))  # half the opening's height at x
+    opening = np.abs(v[:, 1]) < half
+    above = (v[:, 1] >= half) & (np.abs(v[:, 0]) < 12.0)
+    shape = v.copy()
+    lift = v[:, 1] - half  # how far above the opening
+    shape[above, 1] -= 2 * half[above] * np.exp(-(lift[above] / 6.0) ** 2)  # the upper lid onto the lower
+    shape[opening, 1] = -half[opening] + rng.normal(0.0, 0.1, opening.sum())
+    margin = above & (lift < SPACING)
+    return shape, opening, margin
+
+
+def test_clean_shapes_leaves_a_closed_eye_closed():
+    """The folds of a closed eye's opening are left (``collapsing``): unfolded, they pushed the
+    lids apart again.  Folds elsewhere are still repaired."""
+    v, f = grid(41)
+    shape, opening, margin = closing_eye(v, np.random.default_rng(3))
+    elsewhere = int(np.argmin(np.linalg.norm(v[:, :2] - (20.0, -24.0), axis=1)))
+    shape[elsewhere, 0] += 1.6 * SPACING  # a fold of noise, away from the eye
+    collapsing = opening[f].any(axis=1)
+    folds = flipped_faces(v, f, shape)
+    assert folds[collapsing].sum() > 5 and folds[~collapsing].any()
+
+    def gap(s):  # the upper lid's margin above the lower lid, mean, mm
+        return float(np.mean(s[margin, 1] + 4.0 * np.sqrt(1 - (v[margin, 0] / 12.0) ** 2)))
+
+    closed = gap(shape)
+    assert closed < 0.8
+
+    opened = clean_shapes(v, f, shape[None])
+    assert gap(opened.vertices[0]) > 1.6 * closed  # without: the repair opens the eye again
+
+    kept = clean_shapes(v, f, shape[None], collapsing=collapsing)
+    out = kept.vertices[0]
+    assert not kept.repaired[0][margin].any() and gap(out) < closed + 0.02  # the lids as given (the noise floor aside)
+    left = flipped_faces(v, f, out)
+    assert not left[~collapsing].any() and kept.flips_after[0] == 0
+    assert kept.collapsed[0] == left[collapsing].sum() > 0
+    assert abs(out[elsewhere, 0] - v[elsewhere, 0]) < SPACING  # the other fold repaired

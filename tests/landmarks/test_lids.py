@@ -194,15 +194,20 @@ def test_pairs_use_refined_lids_only_where_both_scans_have_them(neutral):
     np.testing.assert_array_equal(tgt, pts)
 
 
-def test_near_the_eyes_covers_each_eye_and_nothing_between_or_below():
-    from scanrig.landmarks import near_the_eyes
-
+def two_eyes():
+    """(68, 2) landmarks with only the eyes known: 30 px wide, 10 px open, centres (100, 100) and
+    (200, 100); and their validity."""
     lm = np.full((68, 2), np.nan)
-    # eyes 30 px wide, centres at (100, 100) and (200, 100); the eye's six points around its centre
     for start, cx in ((36, 100.0), (42, 200.0)):
         lm[start:start + 6] = [[cx - 15, 100], [cx - 5, 95], [cx + 5, 95], [cx + 15, 100], [cx + 5, 105],
                                [cx - 5, 105]]
-    valid = np.isfinite(lm).all(axis=1)
+    return lm, np.isfinite(lm).all(axis=1)
+
+
+def test_near_the_eyes_covers_each_eye_and_nothing_between_or_below():
+    from scanrig.landmarks import near_the_eyes
+
+    lm, valid = two_eyes()
     points = np.array([[100, 100], [100, 125], [128, 100], [150, 100], [100, 140], [200, 80]], float)
     assert near_the_eyes(points, lm, valid).tolist() == [True, True, True, False, False, True]
     # the left eye misses its outer corner (a hole in the scan): the right eye's width stands in
@@ -211,3 +216,15 @@ def test_near_the_eyes_covers_each_eye_and_nothing_between_or_below():
     assert near.tolist() == [True, False]
     # without an eye whose corners are known there is no zone
     assert not near_the_eyes(points, lm, np.zeros(68, bool)).any()
+
+
+def test_in_the_eye_openings_is_inside_each_eyes_six_points():
+    from scanrig.landmarks import in_the_eye_openings
+
+    lm, valid = two_eyes()
+    # inside each eye; on the lid skin above and below; beyond a corner; between the eyes
+    points = np.array([[100, 100], [95, 103], [200, 98], [100, 92], [100, 108], [84, 100], [150, 100]], float)
+    assert in_the_eye_openings(points, lm, valid).tolist() == [True, True, True, False, False, False, False]
+    # an eye with an unusable point has no opening (its outline is not known)
+    valid[38] = False
+    assert in_the_eye_openings(points, lm, valid).tolist() == [False, False, True, False, False, False, False]

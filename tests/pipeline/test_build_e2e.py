@@ -61,21 +61,33 @@ def test_rig_glb_passes_the_khronos_validator(built):
 
 
 def test_targets_are_clean_and_rig_glb_plays_what_the_viewer_plays(built):
-    """Every target: no folded triangle, still outside its region; rig.glb's morph targets are
-    ``Rig.evaluate({name: 1})`` (the masks applied), as the viewer and recordings play them."""
+    """Every target: no folded triangle but in a closed eye's opening, still outside its region;
+    rig.glb's morph targets are ``Rig.evaluate({name: 1})`` (the masks applied), as the viewer and
+    recordings play them."""
     import pygltflib
 
+    from scanrig.core import LEFT_EYE, RIGHT_EYE
     from scanrig.extract import flipped_faces
 
     root, rig, _ = built
+    lm = rig.neutral[rig.landmark_vertices]
+    near_eye = np.zeros(len(rig.neutral), bool)
+    for eye in (RIGHT_EYE, LEFT_EYE):
+        width = np.linalg.norm(lm[eye[0]] - lm[eye[3]])
+        near_eye |= np.linalg.norm(rig.neutral - lm[list(eye)].mean(axis=0), axis=1) < 0.75 * width
     masked = {n: rig.evaluate({n: 1.0}) for n in rig.names}
     for k, name in enumerate(rig.names):
-        assert not flipped_faces(rig.neutral, rig.faces, rig.shapes[k]).any(), name
-        assert not flipped_faces(rig.neutral, rig.faces, masked[name]).any(), name
+        quality = rig.metadata["quality"][name]
+        folded = flipped_faces(rig.neutral, rig.faces, rig.shapes[k])
+        assert near_eye[rig.faces[folded]].all(), name
+        assert folded.sum() == quality["folds_in_closed_eyes"], name
+        assert near_eye[rig.faces[flipped_faces(rig.neutral, rig.faces, masked[name])]].all(), name
         outside = rig.masks.vertex[k] == 0.0
         moved = np.linalg.norm(masked[name] - rig.neutral, axis=1) > 0.1
         assert not moved[outside].any(), name
-        assert rig.metadata["quality"][name]["folds"] == 0
+        assert quality["folds"] == 0
+        if "blink" not in name.lower():
+            assert quality["folds_in_closed_eyes"] == 0, name
     gltf = pygltflib.GLTF2().load(str(root / "rig" / "rig.glb"))
     assert gltf.asset.extras["deltas"] == "masked"
     blob = gltf.binary_blob()

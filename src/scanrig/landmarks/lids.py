@@ -45,7 +45,8 @@ import numpy as np
 from ..core import LEFT_EYE, RIGHT_EYE
 
 __all__ = ["CLOSED_GAP_PX", "EYE_ZONE", "LIGHT_MIN_SEPARATION", "LIGHT_MIN_THRESHOLD", "Lids", "MAX_HOLE_FRACTION",
-           "MIN_SEPARATION", "MIN_THRESHOLD", "UPPER_LID_INSET", "near_the_eyes", "paired_lids", "refine_lids"]
+           "MIN_SEPARATION", "MIN_THRESHOLD", "UPPER_LID_INSET", "in_the_eye_openings", "near_the_eyes", "paired_lids",
+           "refine_lids"]
 
 #: The eyes (subject's right, then left), each as dlib's six points: outer corner, upper lid
 #: (two), inner corner, lower lid (two; ``eye[5]`` below ``eye[1]``, ``eye[4]`` below ``eye[2]``).
@@ -284,6 +285,27 @@ def _column_extent(hull: np.ndarray | None, x: float) -> tuple[float, float] | N
         if xa != xb and (xa - x) * (xb - x) <= 0:
             ys.append(ya + (x - xa) / (xb - xa) * (yb - ya))
     return (min(ys), max(ys)) if ys else None
+
+
+def in_the_eye_openings(points_xy: np.ndarray, landmarks_xy: np.ndarray, usable: np.ndarray) -> np.ndarray:
+    """(N,) bool: the points (``points_xy``, (N, 2), in the landmarks' pixels) inside an eye's
+    opening, the polygon of its six points (corner, upper lid, corner, lower lid), for each eye
+    whose six points are all usable.
+
+    The build lets the triangles there fold (:func:`scanrig.extract.clean_shapes`
+    ``collapsing``): in the neutral they span the eyeball between the lids, and a closing eye
+    collapses them onto the lids' contact.
+    """
+    from skimage.measure import points_in_poly
+
+    pts = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
+    lm = np.asarray(landmarks_xy, dtype=np.float64).reshape(-1, 2)
+    ok = np.asarray(usable, dtype=bool).reshape(-1) & np.isfinite(lm).all(axis=1)
+    inside = np.zeros(len(pts), bool)
+    for eye in EYES:
+        if ok[list(eye)].all():
+            inside |= points_in_poly(pts, lm[list(eye)])
+    return inside
 
 
 #: :func:`near_the_eyes`: within this many eye widths (corner to corner) of an eye's centre.

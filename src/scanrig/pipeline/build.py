@@ -596,12 +596,14 @@ def _assemble(neutral: NeutralStage, results: list[ExpressionResult], opts: Buil
     shapes_mm = np.stack([r.vertices_mm for r in results]).astype(np.float64)
     cleaning = {}
     if opts.clean_deltas:
+        eyes = neutral.lids.points if neutral.lids is not None else neutral.landmarks_xy
+        collapsing = landmarks.in_the_eye_openings(art.map_xy, eyes, neutral.landmarks_valid)[art.faces].any(axis=1)
         clean = extract.clean_shapes(art.vertices, art.faces, shapes_mm, source_index=art.source_index,
-                                     jobs=opts.jobs)
+                                     collapsing=collapsing, jobs=opts.jobs)
         shapes_mm = clean.vertices
         for k, name in enumerate(names):
             cleaning[name] = {"folds_before_cleaning": int(clean.flips_before[k]),
-                              "folds": int(clean.flips_after[k]),
+                              "folds": int(clean.flips_after[k]), "folds_in_closed_eyes": int(clean.collapsed[k]),
                               "still_share": round(float(np.mean(clean.weight[k] == 0.0)), 4)}
     disp = np.linalg.norm(shapes_mm - art.vertices[None], axis=2)
     for k, name in enumerate(names):  # on the rig's mesh as written (not the maps)
