@@ -551,9 +551,9 @@ def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
         Each expression's vertices, same frame and unit.
     source_index : (V,) int, optional
         :attr:`ArtistMesh.source_index`: copies of one vertex are one node.
-    collapsing : (F,) bool, optional
-        Triangles the repair leaves folded (:func:`repair_folds`): the eyes' openings, which a
-        closing eye collapses.
+    collapsing : (F,) or (K, F) bool, optional
+        Triangles the repair leaves folded (:func:`repair_folds`), for every shape or per shape:
+        the openings of the eyes a shape closes, which it collapses.
     jobs : int
         Shapes repaired at once (threads: the repair is sparse and array work).
 
@@ -575,7 +575,9 @@ def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
     before = np.zeros(k, np.int64)
     after = np.zeros(k, np.int64)
     collapsed = np.zeros(k, np.int64)
-    free = np.ones(len(faces), bool) if collapsing is None else ~np.asarray(collapsing, dtype=bool)
+    keep_folded = np.zeros((k, len(faces)), bool)
+    if collapsing is not None:
+        keep_folded[:] = np.asarray(collapsing, dtype=bool)
 
     def clean(i: int) -> None:
         before[i] = int(flipped_faces(neutral, faces, shapes[i]).sum())
@@ -584,15 +586,16 @@ def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
         large = np.linalg.norm(cleaned - neutral, axis=1) > KEEP_NOISE * noise  # kept by the fold repair
         # the large motions held while the noise around them is smoothed; no patch moved as one
         # piece yet (it would give a kept motion, the jaw, the mean of its still surroundings)
+        folding = keep_folded[i]
         out[i], repaired[i] = repair_folds(neutral, faces, cleaned, source_index=source_index, keep=large,
-                                           max_rounds=max_rounds, patch_rounds=0, collapsing=collapsing)
-        if (flipped_faces(neutral, faces, out[i]) & free).any():  # folds the kept motion pins: relax them as any other
+                                           max_rounds=max_rounds, patch_rounds=0, collapsing=folding)
+        if (flipped_faces(neutral, faces, out[i]) & ~folding).any():  # folds the kept motion pins: relax them too
             out[i], again = repair_folds(neutral, faces, out[i], source_index=source_index, max_rounds=max_rounds,
-                                         collapsing=collapsing)
+                                         collapsing=folding)
             repaired[i] |= again
         folds = flipped_faces(neutral, faces, out[i])
-        after[i] = int((folds & free).sum())
-        collapsed[i] = int((folds & ~free).sum())
+        after[i] = int((folds & ~folding).sum())
+        collapsed[i] = int((folds & folding).sum())
 
     if jobs > 1 and k > 1:
         with ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="scanrig-clean") as pool:

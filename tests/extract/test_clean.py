@@ -236,3 +236,11 @@ def test_clean_shapes_leaves_a_closed_eye_closed():
     assert not left[~collapsing].any() and kept.flips_after[0] == 0
     assert kept.collapsed[0] == left[collapsing].sum() > 0
     assert abs(out[elsewhere, 0] - v[elsewhere, 0]) < SPACING  # the other fold repaired
+    # per shape: an open eye's fold in the same opening is repaired, the closed one's kept
+    open_eye = v.copy()
+    inner = int(np.argmin(np.linalg.norm(v[:, :2] - (0.0, 0.0), axis=1)))
+    open_eye[inner, 0] += 1.6 * SPACING
+    assert flipped_faces(v, f, open_eye)[collapsing].any()
+    both = clean_shapes(v, f, np.stack([shape, open_eye]), collapsing=np.stack([collapsing, np.zeros_like(collapsing)]))
+    assert both.collapsed[0] > 0 and both.collapsed[1] == 0 and both.flips_after.tolist() == [0, 0]
+    assert not flipped_faces(v, f, both.vertices[1]).any()

@@ -224,7 +224,10 @@ def test_in_the_eye_openings_is_inside_each_eyes_six_points():
     lm, valid = two_eyes()
     # inside each eye; on the lid skin above and below; beyond a corner; between the eyes
     points = np.array([[100, 100], [95, 103], [200, 98], [100, 92], [100, 108], [84, 100], [150, 100]], float)
-    assert in_the_eye_openings(points, lm, valid).tolist() == [True, True, True, False, False, False, False]
+    right, left = in_the_eye_openings(points, lm, valid).tolist()
+    assert right == [True, True, False, False, False, False, False]
+    assert left == [False, False, True, False, False, False, False]
     # an eye with an unusable point has no opening (its outline is not known)
     valid[38] = False
-    assert in_the_eye_openings(points, lm, valid).tolist() == [False, False, True, False, False, False, False]
+    right, left = in_the_eye_openings(points, lm, valid)
+    assert not right.any() and left.tolist() == [False, False, True, False, False, False, False]

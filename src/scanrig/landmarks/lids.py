@@ -288,23 +288,23 @@ def _column_extent(hull: np.ndarray | None, x: float) -> tuple[float, float] | N
 
 
 def in_the_eye_openings(points_xy: np.ndarray, landmarks_xy: np.ndarray, usable: np.ndarray) -> np.ndarray:
-    """(N,) bool: the points (``points_xy``, (N, 2), in the landmarks' pixels) inside an eye's
-    opening, the polygon of its six points (corner, upper lid, corner, lower lid), for each eye
-    whose six points are all usable.
+    """(2, N) bool: per eye (subject's right, left), the points (``points_xy``, (N, 2), in the
+    landmarks' pixels) inside its opening, the polygon of its six points (corner, upper lid,
+    corner, lower lid); all False for an eye whose six points are not all usable.
 
-    The build lets the triangles there fold (:func:`scanrig.extract.clean_shapes`
-    ``collapsing``): in the neutral they span the eyeball between the lids, and a closing eye
-    collapses them onto the lids' contact.
+    The build lets the triangles there fold where an expression closes that eye
+    (:func:`scanrig.extract.clean_shapes` ``collapsing``): in the neutral they span the eyeball
+    between the lids, and a closing eye collapses them onto the lids' contact.
     """
     from skimage.measure import points_in_poly
 
     pts = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
     lm = np.asarray(landmarks_xy, dtype=np.float64).reshape(-1, 2)
     ok = np.asarray(usable, dtype=bool).reshape(-1) & np.isfinite(lm).all(axis=1)
-    inside = np.zeros(len(pts), bool)
-    for eye in EYES:
+    inside = np.zeros((2, len(pts)), bool)
+    for e, eye in enumerate(EYES):
         if ok[list(eye)].all():
-            inside |= points_in_poly(pts, lm[list(eye)])
+            inside[e] = points_in_poly(pts, lm[list(eye)])
     return inside
 
 

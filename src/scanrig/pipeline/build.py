@@ -596,8 +596,7 @@ def _assemble(neutral: NeutralStage, results: list[ExpressionResult], opts: Buil
     shapes_mm = np.stack([r.vertices_mm for r in results]).astype(np.float64)
     cleaning = {}
     if opts.clean_deltas:
-        eyes = neutral.lids.points if neutral.lids is not None else neutral.landmarks_xy
-        collapsing = landmarks.in_the_eye_openings(art.map_xy, eyes, neutral.landmarks_valid)[art.faces].any(axis=1)
+        collapsing = _closed_eye_faces(neutral, shapes_mm)
         clean = extract.clean_shapes(art.vertices, art.faces, shapes_mm, source_index=art.source_index,
                                      collapsing=collapsing, jobs=opts.jobs)
         shapes_mm = clean.vertices
@@ -627,6 +626,38 @@ def _assemble(neutral: NeutralStage, results: list[ExpressionResult], opts: Buil
                uv=art.uv.astype(np.float32), neutral_texture=to_uint8(neutral.texture), textures=textures,
                unit=landmarks.unit_name(s), mm_per_unit=float(s), masks=maskset,
                landmark_vertices=lm_vertices), cleaning
+
+
+#: An expression closes an eye, for the fold repair (:func:`_closed_eye_faces`), where the
+#: distance between its lid vertices is under this share of the neutral's.  On the quick
+#: population's tuning seeds 100-111, 0.6 (the pre-warp's ``CLOSING_EYE_RATIO``) left 110's
+#: right eye out (its lid vertices, on the lid skin above the margin, close less than the
+#: margin): closure 0.78 -> 0.65 of the truth's.
+NARROWED_EYE = 0.8
+
+
+def _closed_eye_faces(neutral: NeutralStage, shapes_mm: np.ndarray) -> np.ndarray:
+    """(K, F) bool: per expression, the triangles of the neutral's openings of the eyes it closes.
+
+    An eye closes in an expression where its lids' vertices (those nearest the neutral's lid
+    points, refined where they are) come closer than :data:`NARROWED_EYE` of their distance in
+    the neutral.  The fold repair leaves these triangles folded
+    (:func:`scanrig.extract.clean_shapes`): open-eyed expressions have theirs repaired.
+    """
+    art = neutral.artist
+    eyes_xy = neutral.lids.points if neutral.lids is not None else neutral.landmarks_xy
+    openings = landmarks.in_the_eye_openings(art.map_xy, eyes_xy, neutral.landmarks_valid)
+    lids = _landmark_vertices(art.map_xy, eyes_xy, neutral.landmarks_valid)
+    out = np.zeros((len(shapes_mm), len(art.faces)), bool)
+    for opening, eye in zip(openings, (RIGHT_EYE, LEFT_EYE)):
+        pairs = [(lids[eye[a]], lids[eye[b]]) for a, b in ((1, 5), (2, 4)) if lids[eye[a]] >= 0 and lids[eye[b]] >= 0]
+        if not opening.any() or not pairs:
+            continue
+        up, down = np.array(pairs).T
+        apart = np.linalg.norm(art.vertices[up] - art.vertices[down], axis=1).mean()
+        gaps = np.linalg.norm(shapes_mm[:, up] - shapes_mm[:, down], axis=2).mean(axis=1)  # (K,)
+        out[gaps < NARROWED_EYE * apart] |= opening[art.faces].any(axis=1)
+    return out
 
 
 def _landmark_vertices(map_xy: np.ndarray, landmarks_xy: np.ndarray, valid: np.ndarray,
