@@ -565,3 +565,29 @@ def test_the_focal_estimate_moves_by_bounded_steps_within_its_field_of_view():
 
 
 
+
+
+def test_aperture_rows_are_the_lids_openings():
+    """Each facing lid pair gives the lower point's rows less the upper point's: a motion both
+    points share (the face moving, the tracker drifting) cancels; a pair with a point off the rig
+    gives none."""
+    from scanrig.puppet import DLIB68, aperture_rows
+
+    rng = np.random.default_rng(0)
+    valid = np.ones(68, bool)
+    valid[44] = False  # one of the left eye's upper lid points is not on the rig
+    n = int(valid.sum())
+    pos = np.cumsum(valid) - 1  # landmark -> row among the valid ones
+    conf = rng.uniform(0.5, 2.0, n)
+    r_lmk = rng.normal(size=(n, 2))
+    jp, jw = rng.normal(size=(2 * n, 6)), rng.normal(size=(2 * n, 4))
+    r, jp_a, jw_a, weight = aperture_rows(DLIB68.lid_pairs, valid, conf, r_lmk, jp, jw)
+    assert r.shape == (6,) and jp_a.shape == (6, 6) and jw_a.shape == (6, 4) and weight.shape == (6,)
+    for q, (up, down) in enumerate([(37, 41), (38, 40), (43, 47)]):  # (44, 46) left out
+        u, d = pos[up], pos[down]
+        np.testing.assert_allclose(r[2 * q:2 * q + 2], r_lmk[d] - r_lmk[u])
+        np.testing.assert_allclose(jw_a[2 * q:2 * q + 2], jw[2 * d:2 * d + 2] - jw[2 * u:2 * u + 2])
+        np.testing.assert_allclose(jp_a[2 * q:2 * q + 2], jp[2 * d:2 * d + 2] - jp[2 * u:2 * u + 2])
+        assert weight[2 * q] == pytest.approx(0.5 * (conf[u] + conf[d]))
+    shifted, *_ = aperture_rows(DLIB68.lid_pairs, valid, conf, r_lmk + [3.0, -2.0], jp, jw)
+    np.testing.assert_allclose(shifted, r)

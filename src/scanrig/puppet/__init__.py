@@ -15,7 +15,7 @@
 """
 
 from .calibration import LandmarkCalibration, calibrate_landmarks, calibration_weights
-from .dense import DenseRefiner
+from .dense import DENSE_APERTURE_WEIGHT, DenseRefiner, aperture_rows
 from .livelink import (
     LIVE_LINK_NAMES,
     LIVE_LINK_VERSION,
@@ -54,7 +54,7 @@ from .weight_files import WeightTrack, read_weights
 from .weights import NameMap, Recorder, add_weights_animation, arkit_matrix, load_mapping, map_dict
 
 __all__ = [
-    "DLIB68", "MEDIAPIPE478", "TRACKERS", "DenseRefiner", "FocalEstimate", "RigRenderer", "FrameResult", "FrameSource", "LANDMARK_WEIGHTS", "LIVE_LINK_NAMES", "LIVE_LINK_VERSION",
+    "DENSE_APERTURE_WEIGHT", "DLIB68", "MEDIAPIPE478", "TRACKERS", "DenseRefiner", "aperture_rows", "FocalEstimate", "RigRenderer", "FrameResult", "FrameSource", "LANDMARK_WEIGHTS", "LIVE_LINK_NAMES", "LIVE_LINK_VERSION",
     "LandmarkCalibration", "LandmarkScheme", "LandmarkTracker", "MeshTracker", "LiveFrame", "LiveListener", "LiveSource", "NameMap", "NeutralAdapter",
     "OneEuroFilter", "Pose", "PoseExpressionSolver", "PuppetResult", "Recorder", "RestBaseline", "SourceFrame",
     "VideoPuppeteer", "VideoSource", "WeightFileSource", "WeightTrack", "add_weights_animation", "arkit_matrix",

@@ -8,7 +8,8 @@ renders the rig at the landmark solve's pose and the weights so far (grey, at
 a reduced scale, only around the face), measures the optical flow from that
 render to the frame, and takes one Gauss-Newton step of the pose and the
 weights against a thousand or so textured surface points whose projections
-should move by the flow, together with the landmark residuals and the
+should move by the flow, together with the landmark residuals, the eyes'
+apertures (the facing lid points' differences, :func:`aperture_rows`) and the
 solver's temporal prior.  The pose is eliminated (Schur complement) so that
 the weights stay an exact box-constrained QP (:func:`scanrig.retarget.box_qp`).
 
@@ -58,7 +59,8 @@ from ..rig import Rig
 from ..scans import uv_to_pixels
 from .pose import pose_jacobian, sparse_box_qp
 
-__all__ = ["DENSE_MAX_STRETCH", "DENSE_PULL_EXPONENT", "DENSE_RELAX", "DENSE_SPARSITY", "DenseRefiner"]
+__all__ = ["DENSE_APERTURE_WEIGHT", "DENSE_MAX_STRETCH", "DENSE_PULL_EXPONENT", "DENSE_RELAX", "DENSE_SPARSITY",
+           "DenseRefiner", "aperture_rows"]
 
 #: Scale of the flow's robust (Cauchy) weights, frame pixels: a point whose flow is this long
 #: counts half.  2, 4 and 8 gave the same mean weight error on the subject-video benchmark's
@@ -128,6 +130,28 @@ DENSE_RELAX = 1.0
 #: information on 104 is about jawForward's): 0.8 is the lowest exponent that takes no
 #: subject's four correlations under 0.8 (104's blink was under it already, and rises).
 DENSE_PULL_EXPONENT = 0.8
+#: The weight of the eyes' apertures in the flow step (:func:`aperture_rows`), times their lid
+#: points' own.  The lid points' positions carry a blink, but also whatever the pose and the
+#: tracker's coupling move them by; the distance between facing lid points is what a blink
+#: changes and little else.  On tuning seed 110 an isolated blink of 0.87 read 0.00 for 12
+#: frames, and MediaPipe saw it (the aperture 0.39 -> 0.16 of the eye's width).  On the
+#: subject-video benchmark's tuning seeds 100-111 (rigs with three held-out expressions), moving
+#: / static columns' weight error and blink's correlation (mean over the subjects where it
+#: fires; lowest):
+#:
+#: ========  ======  ======  ==============================
+#: weight    moving  static  blink r (mean, lowest)
+#: ========  ======  ======  ==============================
+#: 0         0.0256  0.0284  0.870, 0.64 (110; 108 never)
+#: 4         0.0241  0.0261  0.900, 0.62 (108)
+#: **10**    0.0236  0.0257  0.923, 0.83 (108)
+#: 20        0.0240  0.0242  0.910, 0.84 (106: 0.96 -> 0.84)
+#: ========  ======  ======  ==============================
+#:
+#: (these with every pair weighted by the middle lid points' mean confidence; the landed rows
+#: take each pair's own, the README's figures).  With 10 one subject has one of blink, jawOpen,
+#: smile, browsUp under 0.8 (108's browsUp, 0.70), against three without.
+DENSE_APERTURE_WEIGHT = 10.0
 #: The flow is not measured on the rig's triangles stretched to more than this many times their
 #: area in the neutral by the weights so far.  The build's open mouth spans the lips' gap with
 #: such triangles, their texture the lips' drawn out, where the person's mouth shows its dark
@@ -332,10 +356,11 @@ class DenseRefiner:
         j_p_l, j_w_l = self._jacobian(pose, lmk, s.dL)
         cl = np.repeat(s.c, 2)
         cd = np.repeat(c, 2) * self.dense_weight * float(s.c.sum()) / max(float(c.sum()), 1e-9)
-        jp = np.concatenate([j_p_d, j_p_l])
-        jw = np.concatenate([j_w_d, j_w_l])
-        r = np.concatenate([r_dense.reshape(-1), r_lmk.reshape(-1)])
-        cw = np.concatenate([cd, cl])
+        r_ap, j_p_a, j_w_a, c_ap = aperture_rows(s.scheme.lid_pairs, s.valid, s.c, r_lmk, j_p_l, j_w_l)
+        jp = np.concatenate([j_p_d, j_p_l, j_p_a])
+        jw = np.concatenate([j_w_d, j_w_l, j_w_a])
+        r = np.concatenate([r_dense.reshape(-1), r_lmk.reshape(-1), r_ap])
+        cw = np.concatenate([cd, cl, DENSE_APERTURE_WEIGHT * c_ap])
         hpp = jp.T @ (jp * cw[:, None])
         hpw = jp.T @ (jw * cw[:, None])
         hww = jw.T @ (jw * cw[:, None])
@@ -391,3 +416,40 @@ class DenseRefiner:
         _, jp, jx = pose_jacobian(pose, pts, perspective=False)
         jw = np.einsum("nij,knj->nik", jx, dpts)  # (n, 2, Ko)
         return jp.reshape(-1, 6), jw.reshape(-1, dpts.shape[0])
+
+
+def aperture_rows(lid_pairs: np.ndarray, valid: np.ndarray, confidence: np.ndarray, r_lmk: np.ndarray,
+                  j_pose: np.ndarray, j_weights: np.ndarray):
+    """The eyes' apertures as rows of the flow step's least squares: for each facing pair of lid
+    points (``lid_pairs``, (P, 2) upper, lower, in the tracker's numbering), the residual and
+    Jacobians of the lower point less the upper one.
+
+    A common motion of both points (a translation of the face, the tracker's drift) cancels in
+    the difference; what remains is the lids' opening, which a blink changes.
+
+    Parameters
+    ----------
+    valid : (N,) bool
+        The tracker's landmarks on the rig; ``confidence``, ``r_lmk``, ``j_pose`` and ``j_weights``
+        are over these (n of them).
+    confidence : (n,) float
+    r_lmk : (n, 2) float
+        Landmark residuals, frame pixels.
+    j_pose, j_weights : (2n, 6), (2n, K) float
+        Their Jacobians (x and y rows interleaved).
+
+    Returns
+    -------
+    r : (2Q,), j_pose : (2Q, 6), j_weights : (2Q, K), weight : (2Q,)
+        Q the pairs with both points valid; the weight is the two points' mean confidence.
+    """
+    pos = np.full(len(valid), -1, np.int64)
+    pos[np.flatnonzero(valid)] = np.arange(int(np.count_nonzero(valid)))
+    pairs = pos[np.asarray(lid_pairs, np.int64).reshape(-1, 2)]
+    pairs = pairs[(pairs >= 0).all(axis=1)]
+    up, down = pairs[:, 0], pairs[:, 1]
+    rows_up = np.stack([2 * up, 2 * up + 1], axis=1).ravel()
+    rows_down = np.stack([2 * down, 2 * down + 1], axis=1).ravel()
+    r = (np.asarray(r_lmk)[down] - np.asarray(r_lmk)[up]).reshape(-1)
+    weight = np.repeat(0.5 * (np.asarray(confidence)[up] + np.asarray(confidence)[down]), 2)
+    return r, j_pose[rows_down] - j_pose[rows_up], j_weights[rows_down] - j_weights[rows_up], weight

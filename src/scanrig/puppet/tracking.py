@@ -61,6 +61,9 @@ class LandmarkScheme:
         well (2 for Face Mesh's eye contours, :data:`MESH_LID_CONFIDENCE`); low for silhouette
         contours (they slide over the face as the head turns, which no fixed 3D landmark model
         follows); 0 for points that are not skin (irises: the gaze is not in the rig).
+    lid_pairs : (P, 2) int array
+        Facing points of the upper and lower lids, (upper, lower) per row: the eyes' apertures
+        (:class:`scanrig.puppet.DenseRefiner`).
     """
 
     name: str
@@ -68,6 +71,7 @@ class LandmarkScheme:
     right_eye: np.ndarray
     left_eye: np.ndarray
     confidence: np.ndarray
+    lid_pairs: np.ndarray
 
 
 def _dlib68() -> LandmarkScheme:
@@ -75,7 +79,8 @@ def _dlib68() -> LandmarkScheme:
     # the jaw contour counts 1/50 (in the retargeting benchmark, 0.5 (the chin 1) gave a mean weight
     # error of 0.145 with landmarks alone, 0.1 gave 0.113, 0.02 gave 0.107); the lips see the jaw open
     confidence[0:17] = 0.02
-    return LandmarkScheme("dlib68", 68, np.arange(36, 42), np.arange(42, 48), confidence)
+    return LandmarkScheme("dlib68", 68, np.arange(36, 42), np.arange(42, 48), confidence,
+                          np.array([[37, 41], [38, 40], [43, 47], [44, 46]]))
 
 
 #: Face Mesh points (the topology of ``mediapipe.solutions.face_mesh_connections``): the eye
@@ -85,6 +90,9 @@ _MESH_LEFT_EYE = np.array([249, 263, 362, 373, 374, 380, 381, 382, 384, 385, 386
 _MESH_OVAL = np.array([10, 21, 54, 58, 67, 93, 103, 109, 127, 132, 136, 148, 149, 150, 152, 162, 172, 176, 234,
                        251, 284, 288, 297, 323, 332, 338, 356, 361, 365, 377, 378, 379, 389, 397, 400, 454])
 _MESH_IRISES = np.arange(468, 478)
+#: Facing upper and lower lid points of the Face Mesh eye contours, three per eye (the middle and
+#: either side of it).
+_MESH_LID_PAIRS = np.array([[159, 145], [158, 153], [160, 144], [386, 374], [385, 380], [387, 373]])
 #: The Face Mesh eye contours' confidence.  The lids are 32 of the 478 points and blink's only
 #: evidence besides the flow; at 1 a blink shared its weight with everything that moves the
 #: lower lids a little (smile).  Chosen on the subject-video benchmark's tuning seeds 100-105
@@ -99,7 +107,7 @@ def _mediapipe478() -> LandmarkScheme:
     confidence[_MESH_OVAL] = 0.02  # as dlib's jaw contour
     confidence[_MESH_IRISES] = 0.0
     confidence[_MESH_RIGHT_EYE] = confidence[_MESH_LEFT_EYE] = MESH_LID_CONFIDENCE
-    return LandmarkScheme("mediapipe478", 478, _MESH_RIGHT_EYE, _MESH_LEFT_EYE, confidence)
+    return LandmarkScheme("mediapipe478", 478, _MESH_RIGHT_EYE, _MESH_LEFT_EYE, confidence, _MESH_LID_PAIRS)
 
 
 DLIB68 = _dlib68()
