@@ -29,6 +29,8 @@ INNER_EYE_CORNERS = (39, 42)
 #: The four eye corners in index order (36, 39, 42, 45).
 EYE_CORNERS = (36, 39, 42, 45)
 MOUTH_CORNERS = (48, 54)
+#: Facing upper and lower lid points, ``(upper, lower)``: the right eye's two pairs, then the left's.
+LID_PAIRS = ((37, 41), (38, 40), (43, 47), (44, 46))
 MOUTH_AND_CHIN = OUTER_LIPS + INNER_LIPS + CHIN
 #: The layout's contours, ``(indices in order, closed)``: the jaw line, each brow, the nose bridge,
 #: the nostrils' line, each eye and each lip line (the eyes and lips are closed loops).
@@ -36,6 +38,6 @@ CONTOURS = ((JAW, False), (RIGHT_BROW, False), (LEFT_BROW, False), (NOSE_BRIDGE,
             (RIGHT_EYE, True), (LEFT_EYE, True), (OUTER_LIPS, True), (INNER_LIPS, True))
 
 __all__ = ["BROWS", "CHIN", "CONTOURS", "EYE_CORNERS", "INNER_EYE_CORNERS", "INNER_LIPS", "JAW", "LEFT_BROW",
-           "LEFT_EYE",
+           "LEFT_EYE", "LID_PAIRS",
            "MOUTH_AND_CHIN", "MOUTH_CORNERS", "NOSE_BOTTOM", "NOSE_BRIDGE", "NOSE_TIP", "N_LANDMARKS",
            "OUTER_EYE_CORNERS", "OUTER_LIPS", "RIGHT_BROW", "RIGHT_EYE"]

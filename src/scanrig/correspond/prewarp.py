@@ -326,7 +326,8 @@ def closing_eyes(source_pts: np.ndarray, target_pts: np.ndarray, usable: np.ndar
     Parameters
     ----------
     source_pts, target_pts : (68, 2) float
-        Expression and neutral landmarks, map pixels ``(x, y)``.
+        Expression and neutral landmarks, map pixels ``(x, y)`` (or any (68, D) points: the build
+        asks it of the rig's lid vertices, in mm).
     usable : (68,) bool
     """
     src = np.asarray(source_pts, np.float64)

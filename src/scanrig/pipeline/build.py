@@ -641,22 +641,20 @@ def _closed_eye_faces(neutral: NeutralStage, shapes_mm: np.ndarray) -> np.ndarra
 
     An eye closes in an expression where its lids' vertices (those nearest the neutral's lid
     points, refined where they are) come closer than :data:`NARROWED_EYE` of their distance in
-    the neutral.  The fold repair leaves these triangles folded
-    (:func:`scanrig.extract.clean_shapes`): open-eyed expressions have theirs repaired.
+    the neutral (:func:`scanrig.correspond.closing_eyes` on those vertices).  The fold repair
+    leaves these triangles folded (:func:`scanrig.extract.clean_shapes`): open-eyed expressions
+    have theirs repaired.
     """
     art = neutral.artist
     eyes_xy = neutral.lids.points if neutral.lids is not None else neutral.landmarks_xy
-    openings = landmarks.in_the_eye_openings(art.map_xy, eyes_xy, neutral.landmarks_valid)
+    openings = landmarks.in_the_eye_openings(art.map_xy, eyes_xy, neutral.landmarks_valid)  # (2, V)
+    opening_faces = openings[:, art.faces].any(axis=2)  # (2, F)
     lids = _landmark_vertices(art.map_xy, eyes_xy, neutral.landmarks_valid)
+    known, at = lids >= 0, lids.clip(0)
     out = np.zeros((len(shapes_mm), len(art.faces)), bool)
-    for opening, eye in zip(openings, (RIGHT_EYE, LEFT_EYE)):
-        pairs = [(lids[eye[a]], lids[eye[b]]) for a, b in ((1, 5), (2, 4)) if lids[eye[a]] >= 0 and lids[eye[b]] >= 0]
-        if not opening.any() or not pairs:
-            continue
-        up, down = np.array(pairs).T
-        apart = np.linalg.norm(art.vertices[up] - art.vertices[down], axis=1).mean()
-        gaps = np.linalg.norm(shapes_mm[:, up] - shapes_mm[:, down], axis=2).mean(axis=1)  # (K,)
-        out[gaps < NARROWED_EYE * apart] |= opening[art.faces].any(axis=1)
+    for k, shape in enumerate(shapes_mm):
+        closes = correspond.closing_eyes(shape[at], art.vertices[at], known, max_ratio=NARROWED_EYE)
+        out[k] = (opening_faces & np.array(closes)[:, None]).any(axis=0)
     return out
 
 

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..core import InputError
+from ..core import LID_PAIRS, InputError
 from ..landmarks import (
     face_mesh_module,
     face_mesh_points,
@@ -79,8 +79,7 @@ def _dlib68() -> LandmarkScheme:
     # the jaw contour counts 1/50 (in the retargeting benchmark, 0.5 (the chin 1) gave a mean weight
     # error of 0.145 with landmarks alone, 0.1 gave 0.113, 0.02 gave 0.107); the lips see the jaw open
     confidence[0:17] = 0.02
-    return LandmarkScheme("dlib68", 68, np.arange(36, 42), np.arange(42, 48), confidence,
-                          np.array([[37, 41], [38, 40], [43, 47], [44, 46]]))
+    return LandmarkScheme("dlib68", 68, np.arange(36, 42), np.arange(42, 48), confidence, np.array(LID_PAIRS))
 
 
 #: Face Mesh points (the topology of ``mediapipe.solutions.face_mesh_connections``): the eye
