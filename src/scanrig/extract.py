@@ -55,7 +55,7 @@ from .scans import uv_to_pixels
 __all__ = [
     "MIN_NOISE_MM", "NOISE_HIGH", "NOISE_LOW", "CleanShapes", "bake_texture", "clean_shapes", "distrust_rims",
     "ONTO_SURFACE_MAX_MM", "extract_shape", "fill_from_neutral", "fill_invalid", "flipped_faces", "harmonic_fill",
-    "noise_weights", "onto_surface", "repair_folds",
+    "noise_weights", "onto_surface", "POOL_HIGH", "POOL_LOW", "pooled_neutral", "repair_folds",
 ]
 
 
@@ -246,6 +246,13 @@ NOISE_HIGH = 2.0
 #: Displacements over this many times a vertex's noise level are motion the fold repair keeps
 #: (:func:`repair_folds` ``keep``): a closing lid stays closed, the still skin it covers follows it.
 KEEP_NOISE = 4.0
+#: A vertex takes part in the pooled neutral (:func:`pooled_neutral`) with an expression where its
+#: motion there is under ``POOL_LOW`` noise levels, not at all over ``POOL_HIGH``: the neutral is
+#: a mean, so a vertex let in for reading still when it moves a little costs less there than in
+#: the shapes.  Chosen on the quick population's tuning seeds 100-111 (mean error 1.018 mm without
+#: pooling; 0.979 with the shapes' 1 / 2, 0.958 with 2 / 3.5, 0.967 with 3 / 5).
+POOL_LOW = 2.0
+POOL_HIGH = 3.5
 #: The smallest noise level any vertex gets (mm): even an exact scan is rounded to a map pixel.
 MIN_NOISE_MM = 0.05
 #: The weight is smoothed over this many times the smoothing radius, then cut to exact 0 and 1 at these values.
@@ -274,6 +281,9 @@ class CleanShapes:
         Vertices whose delta the fold repair changed.
     collapsed : (K,) int64
         The ``collapsing`` triangles left folded (a closed eye's opening).
+    neutral : (V, 3) float64
+        The neutral the shapes are cleaned against: the input's, or with ``pool_neutral`` the
+        neutral measured again by every scan where it is still (:func:`pooled_neutral`).
     """
 
     vertices: np.ndarray
@@ -283,6 +293,40 @@ class CleanShapes:
     flips_after: np.ndarray
     repaired: np.ndarray
     collapsed: np.ndarray
+    neutral: np.ndarray
+
+
+def pooled_neutral(neutral: np.ndarray, shapes: np.ndarray, weight: np.ndarray, *,
+                   observed: np.ndarray | None = None) -> np.ndarray:
+    """The neutral measured by every scan where the skin is still, (V, 3) float64.
+
+    Each scan's residual error (the sensor's noise, its fusion drift) is its
+    own, but the skin an expression leaves still is the neutral's skin: the
+    scans' readings of it, through the correspondence, are repeated
+    measurements of one surface.  Each vertex's neutral becomes the mean of the
+    neutral scan's reading and every expression's, each weighted by how still
+    the vertex is in that expression (``1 - weight``); a vertex that moves in
+    every expression keeps the neutral scan's reading.
+
+    Parameters
+    ----------
+    neutral : (V, 3) float
+        The neutral scan's vertices.
+    shapes : (K, V, 3) float
+        The expressions' vertices, same frame and unit.
+    weight : (K, V) float in [0, 1]
+        :func:`noise_weights`' weight: 0 where the vertex is still in that expression.
+    observed : (K, V) bool, optional
+        Vertices each expression's scan saw (not filled from their neighbours); the others
+        take no part.
+    """
+    neutral = np.asarray(neutral, dtype=np.float64)
+    shapes = np.asarray(shapes, dtype=np.float64).reshape(-1, *neutral.shape)
+    still = 1.0 - np.asarray(weight, dtype=np.float64).reshape(len(shapes), len(neutral))
+    if observed is not None:
+        still = still * np.asarray(observed, dtype=bool).reshape(still.shape)
+    total = neutral + np.einsum("kv,kvc->vc", still, shapes)
+    return total / (1.0 + still.sum(axis=0))[:, None]
 
 
 def flipped_faces(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray) -> np.ndarray:
@@ -531,7 +575,8 @@ def repair_folds(neutral: np.ndarray, faces: np.ndarray, vertices: np.ndarray, *
 def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
                  source_index: np.ndarray | None = None, low: float = NOISE_LOW, high: float = NOISE_HIGH,
                  min_noise: float = MIN_NOISE_MM, radius: float = 3.0, max_rounds: int = 60,
-                 collapsing: np.ndarray | None = None, jobs: int = 1) -> CleanShapes:
+                 collapsing: np.ndarray | None = None, pool_neutral: bool = False,
+                 observed: np.ndarray | None = None, jobs: int = 1) -> CleanShapes:
     """Clean deltas: each shape exactly zero where its skin does not move, and free of folds.
 
     The deltas are multiplied by :func:`noise_weights` (zero below the
@@ -554,6 +599,14 @@ def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
     collapsing : (F,) or (K, F) bool, optional
         Triangles the repair leaves folded (:func:`repair_folds`), for every shape or per shape:
         the openings of the eyes a shape closes, which it collapses.
+    pool_neutral : bool
+        Measure the neutral again from every scan where it is still (:func:`pooled_neutral`) and
+        clean the shapes against that (:attr:`CleanShapes.neutral`): a still vertex of an
+        expression takes the pooled neutral, a moving one keeps its own scan's reading.  Which
+        readings are still enough to pool is :func:`noise_weights` with ``POOL_LOW`` and
+        ``POOL_HIGH`` (not ``low`` and ``high``).
+    observed : (K, V) bool, optional
+        With ``pool_neutral``: the vertices each expression's scan saw (see :func:`pooled_neutral`).
     jobs : int
         Shapes repaired at once (threads: the repair is sparse and array work).
 
@@ -567,9 +620,13 @@ def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
     if k == 0:
         empty = np.zeros((0, len(neutral)))
         return CleanShapes(shapes.copy(), empty, np.full(len(neutral), float(min_noise)), np.zeros(0, np.int64),
-                           np.zeros(0, np.int64), empty.astype(bool), np.zeros(0, np.int64))
+                           np.zeros(0, np.int64), empty.astype(bool), np.zeros(0, np.int64), neutral.copy())
     weight, noise = noise_weights(neutral, faces, shapes, source_index=source_index, low=low, high=high,
                                   min_noise=min_noise, radius=radius)
+    if pool_neutral:
+        moving, _ = noise_weights(neutral, faces, shapes, source_index=source_index, low=POOL_LOW, high=POOL_HIGH,
+                                  min_noise=min_noise, radius=radius)
+        neutral = pooled_neutral(neutral, shapes, moving, observed=observed)
     out = np.empty_like(shapes)
     repaired = np.zeros((k, len(neutral)), bool)
     before = np.zeros(k, np.int64)
@@ -603,7 +660,7 @@ def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
     else:
         for i in range(k):
             clean(i)
-    return CleanShapes(out, weight, noise, before, after, repaired, collapsed)
+    return CleanShapes(out, weight, noise, before, after, repaired, collapsed, neutral)
 
 
 # ---------------------------------------------------------------------------

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scanrig.extract import clean_shapes, flipped_faces, noise_weights, repair_folds
+from scanrig.extract import clean_shapes, flipped_faces, noise_weights, pooled_neutral, repair_folds
 
 SPACING = 2.0  # mm between grid vertices
 SIGMA = 0.1  # mm, per-axis scan noise of the known inputs
@@ -191,6 +191,58 @@ def test_clean_shapes_of_no_expressions():
     v, f = grid(5)
     res = clean_shapes(v, f, np.zeros((0, len(v), 3)))
     assert res.vertices.shape == (0, len(v), 3) and res.weight.shape == (0, len(v))
+
+
+def test_pooled_neutral_is_nearer_the_truth_where_the_skin_is_still():
+    """Every scan is noisy, the neutral too (each with its own drift and speckle); where an
+    expression leaves the skin still its reading is one more measurement of the neutral.  The
+    pooled neutral is nearer the true surface there (five more readings: about 1 / sqrt(6) of the
+    error where no expression moves), the moving skin keeps its own scan's reading, and the
+    cleaned shapes are nearer their truth than without pooling."""
+    v, f = grid()
+    rng = np.random.default_rng(11)
+    centres = [(-30, 25), (30, 25), (0, -30), (-25, -20), (25, -5)]
+    true = np.stack([bump(v, c) for c in centres])
+    neutral = v + noise(v, rng)
+    shapes = v[None] + true + np.stack([noise(v, rng) for _ in centres])
+    plain = clean_shapes(neutral, f, shapes)
+    pooled = clean_shapes(neutral, f, shapes, pool_neutral=True)
+    np.testing.assert_array_equal(plain.neutral, neutral)
+
+    def error(x, truth):
+        return np.linalg.norm(x - truth, axis=-1)
+
+    still = np.linalg.norm(true, axis=2).max(axis=0) < 0.01  # in every expression
+    assert still.mean() > 0.3
+    assert error(pooled.neutral, v)[still].mean() < 0.55 * error(neutral, v)[still].mean()
+    assert error(pooled.neutral, v).mean() < 0.7 * error(neutral, v).mean()
+    for k in range(len(shapes)):
+        moving = (pooled.weight[k] == 1.0) & ~pooled.repaired[k]
+        resting = (pooled.weight[k] == 0.0) & ~pooled.repaired[k]
+        assert moving.sum() > 50 and resting.sum() > 300
+        np.testing.assert_array_equal(pooled.vertices[k][moving], shapes[k][moving])
+        np.testing.assert_array_equal(pooled.vertices[k][resting], pooled.neutral[resting])
+    truth = v[None] + true
+    assert error(pooled.vertices, truth).mean() < 0.8 * error(plain.vertices, truth).mean()
+
+
+def test_pooled_neutral_takes_no_part_from_unobserved_vertices():
+    """A vertex no expression's scan saw (filled from its neighbours) keeps the neutral scan's
+    reading; one seen by some is pooled from those only."""
+    v, f = grid(21)
+    rng = np.random.default_rng(3)
+    neutral = v + rng.normal(0.0, 0.2, v.shape)
+    shapes = v[None] + rng.normal(0.0, 0.2, (3, *v.shape))
+    still = np.zeros((3, len(v)))
+    observed = np.ones((3, len(v)), bool)
+    observed[:, :10] = False
+    observed[1:, 10:20] = False
+    out = pooled_neutral(neutral, shapes, still, observed=observed)
+    np.testing.assert_array_equal(out[:10], neutral[:10])
+    np.testing.assert_allclose(out[10:20], 0.5 * (neutral[10:20] + shapes[0, 10:20]))
+    np.testing.assert_allclose(out[20:], (neutral[20:] + shapes[:, 20:].sum(axis=0)) / 4.0)
+    moving = np.ones((3, len(v)))
+    np.testing.assert_array_equal(pooled_neutral(neutral, shapes, moving), neutral)
 
 
 def closing_eye(v, rng):

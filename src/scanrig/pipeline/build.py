@@ -587,24 +587,32 @@ def _assemble(neutral: NeutralStage, results: list[ExpressionResult], opts: Buil
 
     The deltas are cleaned (:func:`scanrig.extract.clean_shapes`: zero below the
     noise floor, folds repaired) on all expressions at once, before the split and
-    the mask assignment, so both see motion, not noise.
+    the mask assignment, so both see motion, not noise.  A generated mesh's neutral is
+    measured again by every scan where its skin is still (``pool_neutral``); a user's mesh
+    keeps its own vertices.
     """
     s = neutral.mm_per_unit
     art = neutral.artist
-    rig_neutral = (art.vertices / s).astype(np.float32)
+    neutral_mm = art.vertices
+    rig_neutral = (neutral_mm / s).astype(np.float32)
     names = [r.name for r in results]
     shapes_mm = np.stack([r.vertices_mm for r in results]).astype(np.float64)
     cleaning = {}
     if opts.clean_deltas:
         collapsing = _closed_eye_faces(neutral, shapes_mm)
+        observed = np.stack([~r.filled for r in results])
+        on_the_scan = art.surface is None  # a user's mesh keeps its own neutral
         clean = extract.clean_shapes(art.vertices, art.faces, shapes_mm, source_index=art.source_index,
-                                     collapsing=collapsing, jobs=opts.jobs)
+                                     collapsing=collapsing, pool_neutral=on_the_scan, observed=observed,
+                                     jobs=opts.jobs)
         shapes_mm = clean.vertices
+        neutral_mm = clean.neutral
+        rig_neutral = (neutral_mm / s).astype(np.float32)
         for k, name in enumerate(names):
             cleaning[name] = {"folds_before_cleaning": int(clean.flips_before[k]),
                               "folds": int(clean.flips_after[k]), "folds_in_closed_eyes": int(clean.collapsed[k]),
                               "still_share": round(float(np.mean(clean.weight[k] == 0.0)), 4)}
-    disp = np.linalg.norm(shapes_mm - art.vertices[None], axis=2)
+    disp = np.linalg.norm(shapes_mm - neutral_mm[None], axis=2)
     for k, name in enumerate(names):  # on the rig's mesh as written (not the maps)
         cleaning.setdefault(name, {})["max_displacement_mm"] = float(disp[k].max()) if disp.size else 0.0
     shapes = (shapes_mm / s).astype(np.float32)
