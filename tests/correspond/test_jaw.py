@@ -52,10 +52,16 @@ def _texture(x, y, seed=0):
     return np.clip(0.55 + 0.08 * grey, 0, 1)[..., None] * np.array([1.0, 0.8, 0.7], np.float32)
 
 
-def _maps(jaw: np.ndarray, *, moved_texture_seed: int = 0) -> FaceMaps:
+#: With ``underside``: the chin's front ends here (mm), the map's rays graze the chin's underside
+#: down to ``THROAT_Y`` (no data), and the throat below lies ``THROAT_Z`` mm from the map's axis.
+UNDERSIDE_Y, THROAT_Y, THROAT_Z = -66.0, -80.0, 55.0
+
+
+def _maps(jaw: np.ndarray, *, moved_texture_seed: int = 0, underside: bool = False) -> FaceMaps:
     """The face with everything below the mouth moved by ``jaw`` (mm); the open mouth has no data.
 
     ``moved_texture_seed`` other than 0 gives the moved skin another texture (one no flow can match).
+    ``underside``: the chin's front ends early and the throat lies far behind it (see ``UNDERSIDE_Y``).
     """
     yy, xx = np.mgrid[0:N, 0:N].astype(np.float64)
     x, y = _mm(xx, yy)
@@ -64,6 +70,9 @@ def _maps(jaw: np.ndarray, *, moved_texture_seed: int = 0) -> FaceMaps:
     sx, sy = np.where(moved, x - jaw[0], x), np.where(moved, y - jaw[1], y)
     z = face_depth(sx, sy) + np.where(moved, jaw[2], 0.0)
     valid = moved | (y > MOUTH_Y)
+    if underside:
+        z = np.where(sy < THROAT_Y, THROAT_Z - sx**2 / 240.0 + np.where(moved, jaw[2], 0.0), z)
+        valid &= (sy >= UNDERSIDE_Y) | (sy < THROAT_Y)
     pos = np.stack([x, y, z], axis=-1)
     gy, gx = np.gradient(z, axis=(0, 1))
     normal = np.stack([-gx / MM_PER_PX, gy / MM_PER_PX, np.ones_like(z)], axis=-1)
@@ -114,6 +123,19 @@ def test_the_chin_is_tracked_to_its_true_motion(neutral):
     assert np.abs(chin.source_xy - expected).max() <= 1.5, np.abs(chin.source_xy - expected).max()
     # and on the chin: below the lower lip
     assert (chin.target_xy[:, 1] > tgt_lm[57, 1]).all()
+
+
+def test_the_chin_patch_stays_on_the_chin_front_when_it_ends_early():
+    """A short chin front (it ends 25 mm below the lower lip, under ``CHIN_BELOW_LIP``'s 30) with the
+    throat beyond the chin's hidden underside: the patch is centred on the front's lowest point,
+    not on the throat (tuning seed 106's patch had fitted its throat and lagged the chin)."""
+    target, tgt_lm = _maps(np.zeros(3), underside=True), _landmarks(np.zeros(3))
+    source, src_lm = _maps(JAW, underside=True), _landmarks(JAW)
+    chin = track_chin(source, target, src_lm, tgt_lm, _valid(src_lm, tgt_lm))
+    assert chin is not None
+    assert np.linalg.norm(chin.translation_mm - JAW) < 0.5, chin.translation_mm
+    _, front_end = _px(0.0, UNDERSIDE_Y)
+    assert (chin.target_xy[:, 1] <= front_end + 1).all()
 
 
 def test_a_chin_that_stays_put_is_not_called_dropped(neutral):

@@ -43,11 +43,14 @@ from scipy.spatial import cKDTree
 from ..core import EYE_CORNERS, INNER_EYE_CORNERS, OUTER_EYE_CORNERS, sample_texture
 from ..unwrap import FaceMaps
 
-__all__ = ["CHIN_BELOW_LIP", "CHIN_RADIUS", "ChinTrack", "track_chin"]
+__all__ = ["CHIN_BELOW_LIP", "CHIN_RADIUS", "CHIN_UNDERSIDE", "ChinTrack", "track_chin"]
 
 #: The chin patch's centre lies this far (3D) below the lower lip's centre (iBUG 57), in outer
 #: eye-corner distances (the truth's chin front: 0.35-0.38 on the tuning subjects).
 CHIN_BELOW_LIP = 0.33
+#: A step of the surface between two neighbouring rows with data, down the chin, larger than this
+#: (eye-corner distances: about 9 mm) is the chin's underside (see :func:`_chin_front`).
+CHIN_UNDERSIDE = 0.1
 #: The patch's radius (3D), eye-corner distances (about 21 mm).
 CHIN_RADIUS = 0.24
 #: Starts of the ICP: these multiples of the lower lip's 3D motion.
@@ -182,7 +185,9 @@ def track_chin(source: FaceMaps, target: FaceMaps, source_landmarks: np.ndarray,
     Returns
     -------
     ChinTrack or None
-        None when the landmarks it needs are missing, the neutral has no chin below the lip, or no
+        The patch is centred :data:`CHIN_BELOW_LIP` below the lower lip on the chin's front, or at
+        the front's lowest point where it ends sooner (:func:`_chin_front`).  None when the
+        landmarks it needs are missing, the neutral has no chin below the lip, or no
         start fits the expression's surface within :data:`MAX_RESIDUAL` and :data:`MIN_INLIERS`.
     """
     src_lm = np.asarray(source_landmarks, np.float64)
@@ -204,20 +209,20 @@ def track_chin(source: FaceMaps, target: FaceMaps, source_landmarks: np.ndarray,
     col = int(round(lip_xy[0]))
     if not 0 <= col < w:
         return None
-    rows = np.arange(int(np.ceil(lip_xy[1])), h)
-    rows = rows[target.valid[rows, col]]
+    rows = _chin_front(target, col, int(np.ceil(lip_xy[1])), scale)
+    if rows.size == 0:
+        return None
     lip_point = np.median(lip_t[both], axis=0)
     far = rows[np.linalg.norm(target.position[rows, col] - lip_point, axis=1) >= CHIN_BELOW_LIP * scale]
-    if far.size == 0:
-        return None
-    centre = target.position[far[0], col].astype(np.float64)
+    centre_row = far[0] if far.size else rows[-1]
+    centre = target.position[centre_row, col].astype(np.float64)
     eyes = _read(target, tgt_lm[list(EYE_CORNERS)])
     eyes = eyes[np.isfinite(eyes).all(1)]
     if not len(eyes):
         return None
     up = eyes.mean(axis=0) - lip_point  # the face's up, head frame
     up /= np.linalg.norm(up)
-    right = np.cross(up, target.normal[far[0], col].astype(np.float64))  # across the face, in its plane
+    right = np.cross(up, target.normal[centre_row, col].astype(np.float64))  # across the face, in its plane
     if np.linalg.norm(right) < 1e-6:
         return None
     right /= np.linalg.norm(right)
@@ -246,6 +251,23 @@ def track_chin(source: FaceMaps, target: FaceMaps, source_landmarks: np.ndarray,
         return None  # a dome fits in more places than one: the chin must drop with the lip
     return ChinTrack(translation_mm=t, lip_motion_mm=lip_motion, residual_mm=residual, inlier_fraction=inliers,
                      target_xy=pairs[0], source_xy=pairs[1])
+
+
+def _chin_front(target: FaceMaps, col: int, top: int, scale: float) -> np.ndarray:
+    """The neutral's rows with data in column ``col`` from row ``top`` (the lower lip) down the chin's
+    front: they end where the surface jumps by more than :data:`CHIN_UNDERSIDE` (eye-corner
+    distances) between two rows with data.  That jump is the chin's underside, which the map's
+    rays graze (no data), and the throat behind it; a patch centred there (tuning seed 106: its
+    chin front ends 29 mm below the lip, under ``CHIN_BELOW_LIP``'s 31) fitted the throat.
+    """
+    h = target.valid.shape[0]
+    rows = np.arange(max(0, top), h)
+    rows = rows[target.valid[rows, col]]
+    if rows.size < 2:
+        return rows
+    jumps = np.linalg.norm(np.diff(target.position[rows, col].astype(np.float64), axis=0), axis=1)
+    cut = np.flatnonzero(jumps > CHIN_UNDERSIDE * scale)
+    return rows[: cut[0] + 1] if cut.size else rows
 
 
 @dataclass
