@@ -70,9 +70,11 @@ def _maps(jaw: np.ndarray, *, moved_texture_seed: int = 0, underside: bool = Fal
     sx, sy = np.where(moved, x - jaw[0], x), np.where(moved, y - jaw[1], y)
     z = face_depth(sx, sy) + np.where(moved, jaw[2], 0.0)
     valid = moved | (y > MOUTH_Y)
-    if underside:
-        z = np.where(sy < THROAT_Y, THROAT_Z - sx**2 / 240.0 + np.where(moved, jaw[2], 0.0), z)
-        valid &= (sy >= UNDERSIDE_Y) | (sy < THROAT_Y)
+    if underside:  # the throat stays (the chin, dropping, hides its top)
+        throat = y < THROAT_Y + min(jaw[1], 0.0)
+        sx, sy = np.where(throat, x, sx), np.where(throat, y, sy)
+        z = np.where(throat, THROAT_Z - x**2 / 240.0, z)
+        valid = np.where(throat, True, valid & (sy >= UNDERSIDE_Y))
     pos = np.stack([x, y, z], axis=-1)
     gy, gx = np.gradient(z, axis=(0, 1))
     normal = np.stack([-gx / MM_PER_PX, gy / MM_PER_PX, np.ones_like(z)], axis=-1)
@@ -127,8 +129,8 @@ def test_the_chin_is_tracked_to_its_true_motion(neutral):
 
 def test_the_chin_patch_stays_on_the_chin_front_when_it_ends_early():
     """A short chin front (it ends 25 mm below the lower lip, under ``CHIN_BELOW_LIP``'s 30) with the
-    throat beyond the chin's hidden underside: the patch is centred on the front's lowest point,
-    not on the throat (tuning seed 106's patch had fitted its throat and lagged the chin)."""
+    throat, which stays, beyond the chin's hidden underside: the patch is centred on the front's
+    lowest point, not on the throat (tuning seed 106's patch had fitted its throat, the chin lagged)."""
     target, tgt_lm = _maps(np.zeros(3), underside=True), _landmarks(np.zeros(3))
     source, src_lm = _maps(JAW, underside=True), _landmarks(JAW)
     chin = track_chin(source, target, src_lm, tgt_lm, _valid(src_lm, tgt_lm))
@@ -136,6 +138,93 @@ def test_the_chin_patch_stays_on_the_chin_front_when_it_ends_early():
     assert np.linalg.norm(chin.translation_mm - JAW) < 0.5, chin.translation_mm
     _, front_end = _px(0.0, UNDERSIDE_Y)
     assert (chin.target_xy[:, 1] <= front_end + 1).all()
+
+
+#: A jaw that turns about its hinge (in front of the ears, behind the face): 17 degrees, as the
+#: built-in subject's, about the face's right (x), which drops the chin by about 30 mm.
+HINGE = np.array([0.0, -10.0, 20.0])
+TURN_DEG = 17.0
+
+
+def _turn(points: np.ndarray, degrees: float = TURN_DEG) -> np.ndarray:
+    """Points (..., 3) below the mouth turned by the jaw (about ``HINGE``), the others as they are."""
+    a = np.radians(degrees)
+    rot = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]])
+    turned = (points - HINGE) @ rot.T + HINGE
+    return np.where((points[..., 1] < MOUTH_Y)[..., None], turned, points)
+
+
+def _turned_maps(degrees: float = TURN_DEG) -> FaceMaps:
+    """The face with its jaw turned (:func:`_turn`), rasterised from the neutral's skin sampled every
+    quarter pixel: each map pixel keeps the outermost point (largest z) landing on it."""
+    ys, xs = np.mgrid[0:N:0.25, 0:N:0.25]
+    x, y = _mm(xs.ravel(), ys.ravel())
+    skin = np.stack([x, y, face_depth(x, y)], axis=1)
+    skin = skin[skin[:, 1] > -100.0]
+    moved = _turn(skin, degrees)
+    col, row = (np.rint(v).astype(int) for v in _px(moved[:, 0], moved[:, 1]))
+    keep = (col >= 0) & (col < N) & (row >= 0) & (row < N)
+    order = np.argsort(moved[keep, 2])  # the outermost last, so it is the one written
+    col, row, moved = col[keep][order], row[keep][order], moved[keep][order]
+    pos = np.zeros((N, N, 3), np.float32)
+    valid = np.zeros((N, N), bool)
+    pos[row, col] = moved
+    valid[row, col] = True
+    gy, gx = np.gradient(np.where(valid, pos[..., 2], np.nan), axis=(0, 1))
+    normal = np.stack([-gx / MM_PER_PX, gy / MM_PER_PX, np.ones((N, N))], axis=-1)
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    valid &= np.isfinite(normal).all(axis=-1)
+    color = np.full((N, N, 3), 0.5, np.float32)
+    keep3 = valid[..., None]
+    return FaceMaps(position=np.where(keep3, pos, 0).astype(np.float32), color=np.where(keep3, color, 0),
+                    normal=np.where(keep3, normal, 0).astype(np.float32), valid=valid)
+
+
+def _turned_landmarks(neutral_landmarks: np.ndarray, degrees: float = TURN_DEG) -> np.ndarray:
+    """The neutral's landmarks with the lower lip's where the jaw (:func:`_turn`) took them."""
+    out = neutral_landmarks.copy()
+    for i in (56, 57, 58):
+        x, y = _mm(*neutral_landmarks[i])
+        lip = _turn(np.array([x, y, face_depth(x, y)]), degrees)
+        out[i] = _px(lip[0], lip[1])
+    return out
+
+
+def test_a_turning_jaw_is_tracked_when_asked_to_turn_the_patch(neutral):
+    """The jaw turns 17 degrees about its hinge: the unturned dome fits it 7x worse (1.25 mm median
+    residual), while ``turning`` finds the turn and puts every pre-warp pair on its own skin."""
+    target, tgt_lm = neutral
+    source, src_lm = _turned_maps(), _turned_landmarks(tgt_lm)
+    ok = _valid(src_lm, tgt_lm)
+    plain = track_chin(source, target, src_lm, tgt_lm, ok)
+    turned = track_chin(source, target, src_lm, tgt_lm, ok, turning=True)
+    assert turned is not None and abs(turned.turn_deg - TURN_DEG) <= 5.0, turned and turned.turn_deg
+    assert turned.residual_mm < 0.3
+    # every pair: the expression pixel shows the neutral pixel's skin, turned with the jaw
+    rows, cols = np.rint(turned.target_xy[:, 1]).astype(int), np.rint(turned.target_xy[:, 0]).astype(int)
+    want = _turn(target.position[rows, cols].astype(np.float64))
+    got = source.position[np.rint(turned.source_xy[:, 1]).astype(int), np.rint(turned.source_xy[:, 0]).astype(int)]
+    assert np.linalg.norm(got - want, axis=1).max() < 2.0, np.linalg.norm(got - want, axis=1).max()
+    assert plain is None or plain.residual_mm > 3.0 * turned.residual_mm  # the unturned dome fits worse
+
+
+def test_the_correspondence_turns_the_patch_when_nothing_else_carries_the_chin(neutral):
+    """A jaw turned 24 degrees: the unturned patch fits nowhere and there is no jaw outline to fall
+    back on (the detector gave none), so the correspondence asks for the turned patch, and the
+    chin's skin lands where the jaw took it: within 4 px (2 mm; the turn is searched in 5-degree
+    steps), where an unmoved chin would be 60 px off."""
+    target, tgt_lm = neutral
+    source, src_lm = _turned_maps(24.0), _turned_landmarks(tgt_lm, 24.0)
+    ok = _valid(src_lm, tgt_lm)
+    assert track_chin(source, target, src_lm, tgt_lm, ok) is None
+    result = cs.correspond(source, target, src_lm, tgt_lm, ok)
+    assert result.stats["chin"] is not None and result.stats["chin"]["turn_deg"] >= 15.0, result.stats["chin"]
+    cx, cy = _px(0.0, -62.0)
+    ys, xs = np.mgrid[int(cy) - 10:int(cy) + 11:5, int(cx) - 10:int(cx) + 11:5]
+    skin = _turn(target.position[ys, xs].astype(np.float64), 24.0)
+    want = np.stack(_px(skin[..., 0], skin[..., 1]), axis=-1)
+    err = np.linalg.norm(result.source_xy[ys, xs] - want, axis=-1)
+    assert np.isfinite(err).all() and err.max() < 4.0, err.max()
 
 
 def test_a_chin_that_stays_put_is_not_called_dropped(neutral):

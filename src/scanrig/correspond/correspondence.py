@@ -113,7 +113,7 @@ def _contour_follows_jaw(source_lm: np.ndarray, target_lm: np.ndarray, ok: np.nd
     if lip_drop is None or len(ok) <= int(max(CHIN)):
         return False
     chin = np.array(CHIN)[ok[np.array(CHIN)]]
-    if chin.size == 0:
+    if chin.size < 2:  # one point of the chin's three does not carry it
         return False
     chin_drop = float(np.median(source_lm[chin, 1] - target_lm[chin, 1]))
     return lip_drop > _JAW_OPEN_PX * scale and chin_drop >= _CHIN_FOLLOWS * lip_drop
@@ -300,6 +300,8 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
         drop = _lip_drop(src_lm, tgt_lm, lm_ok)
         if drop is not None and drop > _JAW_OPEN_PX * scale:  # an open jaw: its chin, on the geometry
             chin = track_chin(source, target, src_lm, tgt_lm, lm_ok)
+            if chin is None and not _contour_follows_jaw(src_lm, tgt_lm, lm_ok, scale):
+                chin = track_chin(source, target, src_lm, tgt_lm, lm_ok, turning=True)  # nothing else would
             if chin is not None:  # the chin's skin points replace the outline, which slides over it
                 jaw_contour = False
         lap("track_chin")

@@ -21,9 +21,15 @@ of eight points around it, each paired with the expression pixel whose surface p
 to where the patch put it, become pre-warp points (skin points, unlike the contour).
 
 The translation is a model of the chin's motion, not of the jaw's: a jaw that turns by 20
-degrees turns the patch by as much, and the points at its rim (15 mm out) are then up to 5 mm
-off, which the flow is left to correct.  The virtual subjects' jawOpen turns the chin by 2-6
-degrees only, so this was not measured on a real jaw's rotation.
+degrees turns the patch by as much.  The ICT subjects' jawOpen turns the chin by 2-6 degrees,
+which the translation fits; the built-in subject's jaw turns 17 degrees about its hinge, and
+there the unturned dome fits a smaller drop elsewhere (tuning seed 112: 8 mm along the face's
+up against the lip's 17, refused).  Where no unturned patch is accepted and the detector's jaw
+outline cannot carry the chin either, :func:`scanrig.correspond.correspond` asks again with
+``turning``: the patch turned by each of :data:`TURNS_DEG` before its translation is fitted
+(112: 15 degrees, residual 0.76 -> 0.13 mm, jawOpen 2.77 -> 0.72 mm mean, p95 20.7 -> 5.3).
+It is not the first choice: where the outline follows the jaw (built-in seeds 113, 126, 127;
+ICT 110, 111) a turned patch in its place scored 0.14-0.24 mm worse.
 
 Convention
 ----------
@@ -49,10 +55,14 @@ __all__ = ["CHIN_BELOW_LIP", "CHIN_RADIUS", "CHIN_UNDERSIDE", "ChinTrack", "trac
 #: eye-corner distances (the truth's chin front: 0.35-0.38 on the tuning subjects).
 CHIN_BELOW_LIP = 0.33
 #: A step of the surface between two neighbouring rows with data, down the chin, larger than this
-#: (eye-corner distances: about 9 mm) is the chin's underside (see :func:`_chin_front`).
+#: (eye-corner distances: about 9 mm) is the chin's underside (see :func:`_chin_centres`).
 CHIN_UNDERSIDE = 0.1
 #: The patch's radius (3D), eye-corner distances (about 21 mm).
 CHIN_RADIUS = 0.24
+#: With ``turning``, the patch is turned by each of these (degrees, about the face's right) before
+#: its translation is fitted: a jaw that opens about its hinge turns the chin by 10-25 degrees,
+#: which a translation of the unturned dome fits elsewhere.
+TURNS_DEG = (0.0, 5.0, 10.0, 15.0, 20.0, 25.0)
 #: Starts of the ICP: these multiples of the lower lip's 3D motion.
 STARTS = (0.7, 0.85, 1.0)
 #: A fit is kept when its patch's median point-to-plane residual is under this (eye-corner distances:
@@ -84,7 +94,7 @@ class ChinTrack:
     Attributes
     ----------
     translation_mm : (3,) float
-        The patch's motion, head frame (mm).
+        The patch's motion, head frame (mm): its centre's, after the turn (``turn_deg``).
     lip_motion_mm : (3,) float
         The lower lip landmarks' median motion (mm), where the ICP started from.
     residual_mm : float
@@ -93,6 +103,9 @@ class ChinTrack:
         Share of the patch within the outlier distance of the expression's surface.
     target_xy, source_xy : (K, 2) float
         Pre-warp point pairs: neutral map pixels and the expression map pixels of the same skin.
+    turn_deg : float
+        How far the patch was turned about the face's right before its translation was fitted
+        (degrees; positive drops the chin's front); 0 unless ``track_chin(turning=True)``.
     """
 
     translation_mm: np.ndarray
@@ -101,6 +114,7 @@ class ChinTrack:
     inlier_fraction: float
     target_xy: np.ndarray
     source_xy: np.ndarray
+    turn_deg: float = 0.0
 
     def patch_weight(self, shape: tuple[int, int], falloff_px: float) -> np.ndarray:
         """(H, W) float32: 1 over the tracked patch (the convex hull of ``target_xy``), falling off
@@ -123,6 +137,7 @@ class ChinTrack:
         return {"translation_mm": [round(float(v), 3) for v in self.translation_mm],
                 "lip_motion_mm": [round(float(v), 3) for v in self.lip_motion_mm],
                 "residual_mm": round(self.residual_mm, 3), "inlier_fraction": round(self.inlier_fraction, 3),
+                "turn_deg": round(float(self.turn_deg), 1),
                 "points": int(len(self.target_xy))}
 
 
@@ -169,7 +184,7 @@ def _icp_translation(patch: np.ndarray, tree: cKDTree, cloud: np.ndarray, normal
 
 
 def track_chin(source: FaceMaps, target: FaceMaps, source_landmarks: np.ndarray, target_landmarks: np.ndarray,
-               valid: np.ndarray) -> ChinTrack | None:
+               valid: np.ndarray, *, turning: bool = False) -> ChinTrack | None:
     """The neutral's (target's) chin patch moved onto the expression (source) by translation-only ICP.
 
     Parameters
@@ -181,12 +196,18 @@ def track_chin(source: FaceMaps, target: FaceMaps, source_landmarks: np.ndarray,
         and the face's up) are used.
     valid : (68,) bool
         Landmarks found in both maps.
+    turning : bool
+        Also try the patch turned about the face's right by each of :data:`TURNS_DEG` before its
+        translation is fitted (the best fit of all is kept).
 
     Returns
     -------
     ChinTrack or None
-        The patch is centred :data:`CHIN_BELOW_LIP` below the lower lip on the chin's front, or at
-        the front's lowest point where it ends sooner (:func:`_chin_front`).  None when the
+        The patch is centred :data:`CHIN_BELOW_LIP` below the lower lip on the chin's front; where
+        the front ends sooner, the better of a patch at its lowest point and one beyond the chin's
+        underside (:func:`_chin_centres`).  With ``turning``, each patch is also tried turned by
+        :data:`TURNS_DEG` (:func:`scanrig.correspond.correspond` asks for that only when neither the
+        unturned patch nor the detector's jaw outline can carry the chin).  None when the
         landmarks it needs are missing, the neutral has no chin below the lip, or no
         start fits the expression's surface within :data:`MAX_RESIDUAL` and :data:`MIN_INLIERS`.
     """
@@ -209,23 +230,14 @@ def track_chin(source: FaceMaps, target: FaceMaps, source_landmarks: np.ndarray,
     col = int(round(lip_xy[0]))
     if not 0 <= col < w:
         return None
-    rows = _chin_front(target, col, int(np.ceil(lip_xy[1])), scale)
-    if rows.size == 0:
-        return None
     lip_point = np.median(lip_t[both], axis=0)
-    far = rows[np.linalg.norm(target.position[rows, col] - lip_point, axis=1) >= CHIN_BELOW_LIP * scale]
-    centre_row = far[0] if far.size else rows[-1]
-    centre = target.position[centre_row, col].astype(np.float64)
+    centres = _chin_centres(target, col, int(np.ceil(lip_xy[1])), lip_point, scale)
     eyes = _read(target, tgt_lm[list(EYE_CORNERS)])
     eyes = eyes[np.isfinite(eyes).all(1)]
-    if not len(eyes):
+    if not centres or not len(eyes):
         return None
     up = eyes.mean(axis=0) - lip_point  # the face's up, head frame
     up /= np.linalg.norm(up)
-    right = np.cross(up, target.normal[centre_row, col].astype(np.float64))  # across the face, in its plane
-    if np.linalg.norm(right) < 1e-6:
-        return None
-    right /= np.linalg.norm(right)
 
     # the expression's surface below the lips' top (every other pixel at 512)
     step = max(1, w // 256)
@@ -242,32 +254,51 @@ def track_chin(source: FaceMaps, target: FaceMaps, source_landmarks: np.ndarray,
     grid_pos, grid_xy = target.position[ys, xs], np.stack([xs, ys], axis=-1).astype(np.float64)
     grid_ok = target.valid[ys, xs]
 
-    chin = _fit_patch(centre, (right, up), grid_pos, grid_ok, grid_xy, surface, [k * lip_motion for k in STARTS],
-                      scale)
-    if chin is None:
-        return None
-    t, residual, inliers, pairs = chin
-    if float(t @ up) > MIN_FOLLOW * float(lip_motion @ up):
-        return None  # a dome fits in more places than one: the chin must drop with the lip
-    return ChinTrack(translation_mm=t, lip_motion_mm=lip_motion, residual_mm=residual, inlier_fraction=inliers,
-                     target_xy=pairs[0], source_xy=pairs[1])
+    tracks = []
+    for row in centres:
+        centre = target.position[row, col].astype(np.float64)
+        right = np.cross(up, target.normal[row, col].astype(np.float64))  # across the face, in its plane
+        if np.linalg.norm(right) < 1e-6:
+            continue
+        right /= np.linalg.norm(right)
+        chin = _fit_patch(centre, (right, up), grid_pos, grid_ok, grid_xy, surface,
+                          [k * lip_motion for k in STARTS], scale, turns=TURNS_DEG if turning else (0.0,))
+        if chin is None:
+            continue
+        t, residual, inliers, turn, pairs = chin
+        if float(t @ up) > MIN_FOLLOW * float(lip_motion @ up):
+            continue  # a dome fits in more places than one: the chin must drop with the lip
+        tracks.append(ChinTrack(translation_mm=t, lip_motion_mm=lip_motion, residual_mm=residual,
+                                inlier_fraction=inliers, target_xy=pairs[0], source_xy=pairs[1], turn_deg=turn))
+    return min(tracks, key=lambda track: track.residual_mm) if tracks else None
 
 
-def _chin_front(target: FaceMaps, col: int, top: int, scale: float) -> np.ndarray:
-    """The neutral's rows with data in column ``col`` from row ``top`` (the lower lip) down the chin's
-    front: they end where the surface jumps by more than :data:`CHIN_UNDERSIDE` (eye-corner
-    distances) between two rows with data.  That jump is the chin's underside, which the map's
-    rays graze (no data), and the throat behind it; a patch centred there (tuning seed 106: its
-    chin front ends 29 mm below the lip, under ``CHIN_BELOW_LIP``'s 31) fitted the throat.
+def _chin_centres(target: FaceMaps, col: int, top: int, lip_point: np.ndarray, scale: float) -> list[int]:
+    """Rows of column ``col`` (below row ``top``, the lower lip's) where the chin patch may be centred.
+
+    The first neutral pixel :data:`CHIN_BELOW_LIP` (3D) from ``lip_point`` on the chin's front,
+    which ends where the surface jumps by more than :data:`CHIN_UNDERSIDE` between two rows with
+    data: the chin's underside, which the map's rays graze (no data), and the throat behind it.
+    Where the front ends sooner, its lowest pixel, and after it the first pixel that far beyond the
+    underside; :func:`track_chin` keeps the better fit.  On tuning seed 106 the front ends 29 mm
+    below the lip (``CHIN_BELOW_LIP``: 31): the patch beyond it fitted the throat and the chin lagged
+    (jawOpen 1.73 mm, 1.26 on the front); on 131 the front's patch, half of it over the underside,
+    fits no drop and the throat's does (1.82 mm; without it 2.63).
     """
     h = target.valid.shape[0]
     rows = np.arange(max(0, top), h)
     rows = rows[target.valid[rows, col]]
-    if rows.size < 2:
-        return rows
-    jumps = np.linalg.norm(np.diff(target.position[rows, col].astype(np.float64), axis=0), axis=1)
-    cut = np.flatnonzero(jumps > CHIN_UNDERSIDE * scale)
-    return rows[: cut[0] + 1] if cut.size else rows
+    if rows.size == 0:
+        return []
+    points = target.position[rows, col].astype(np.float64)
+    reaches = np.linalg.norm(points - lip_point, axis=1) >= CHIN_BELOW_LIP * scale
+    cut = np.flatnonzero(np.linalg.norm(np.diff(points, axis=0), axis=1) > CHIN_UNDERSIDE * scale)
+    end = int(cut[0]) + 1 if cut.size else rows.size
+    front = rows[:end][reaches[:end]]
+    if front.size:
+        return [int(front[0])]
+    beyond = rows[end:][reaches[end:]]
+    return [int(rows[end - 1])] + ([int(beyond[0])] if beyond.size else [])
 
 
 @dataclass
@@ -282,17 +313,24 @@ class _Surface:
 
 
 def _fit_patch(centre: np.ndarray, axes: tuple, grid_pos: np.ndarray, grid_ok: np.ndarray, grid_xy: np.ndarray,
-               surface: _Surface, starts: list, scale: float):
-    """The neutral's patch around ``centre`` moved onto ``surface`` from the best of ``starts``:
-    ``(translation, residual, inliers, (target_xy, source_xy))``, or None when no start fits.
+               surface: _Surface, starts: list, scale: float, *, turns=(0.0,)):
+    """The neutral's patch around ``centre`` moved onto ``surface`` from the best of ``starts``, turned
+    first by each of ``turns`` (degrees, about the face's right: positive drops the chin's front):
+    ``(translation, residual, inliers, turn, (target_xy, source_xy))``, or None when no start fits.
     ``axes`` are two unit vectors across the patch (the face's right and up), for its pairs."""
     near = grid_ok & (np.linalg.norm(grid_pos - centre, axis=-1) < CHIN_RADIUS * scale)
     if near.sum() < 12:
         return None
     patch, patch_xy = grid_pos[near].astype(np.float64), grid_xy[near]
-    fits = [_icp_translation(patch, surface.tree, surface.cloud, surface.normals, start, surface.outlier_mm)
-            for start in starts]
-    t, residual, inliers = min(fits, key=lambda f: (f[1] if f[2] >= MIN_INLIERS else np.inf))
+    fits = []
+    for turn in turns:
+        rotation = _rotation(axes[0], np.radians(turn))
+        turned = (patch - centre) @ rotation.T + centre
+        for start in starts:
+            t, residual, inliers = _icp_translation(turned, surface.tree, surface.cloud, surface.normals, start,
+                                                    surface.outlier_mm)
+            fits.append((residual if inliers >= MIN_INLIERS else np.inf, t, residual, inliers, turn, rotation))
+    _, t, residual, inliers, turn, rotation = min(fits, key=lambda f: f[0])
     if not (residual <= MAX_RESIDUAL * scale and inliers >= MIN_INLIERS):
         return None
     # the pairs: the patch point nearest the centre and eight around it on each ring
@@ -300,8 +338,14 @@ def _fit_patch(centre: np.ndarray, axes: tuple, grid_pos: np.ndarray, grid_ok: n
     ring = np.cos(angles)[:, None] * axes[0] + np.sin(angles)[:, None] * axes[1]
     offsets = CHIN_RADIUS * scale * np.concatenate([np.zeros((1, 3))] + [r * ring for r in RINGS])
     chosen = np.unique(cKDTree(patch).query(centre + offsets)[1])
-    dist, idx = surface.tree.query(patch[chosen] + t)
+    dist, idx = surface.tree.query((patch[chosen] - centre) @ rotation.T + centre + t)
     good = dist < 0.5 * surface.outlier_mm
     if not good.any():
         return None
-    return t, residual, inliers, (patch_xy[chosen][good], surface.xy[idx[good]])
+    return t, residual, inliers, turn, (patch_xy[chosen][good], surface.xy[idx[good]])
+
+
+def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """(3, 3) rotation by ``angle`` (radians) about the unit ``axis`` (Rodrigues' formula)."""
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
