@@ -55,7 +55,7 @@ from .scans import uv_to_pixels
 __all__ = [
     "MIN_NOISE_MM", "NOISE_HIGH", "NOISE_LOW", "CleanShapes", "bake_texture", "clean_shapes", "distrust_rims",
     "ONTO_SURFACE_MAX_MM", "extract_shape", "fill_from_neutral", "fill_invalid", "flipped_faces", "harmonic_fill",
-    "noise_weights", "onto_surface", "POOL_HIGH", "POOL_LOW", "pooled_neutral", "repair_folds",
+    "noise_weights", "onto_surface", "pooled_neutral", "repair_folds",
 ]
 
 
@@ -246,13 +246,6 @@ NOISE_HIGH = 2.0
 #: Displacements over this many times a vertex's noise level are motion the fold repair keeps
 #: (:func:`repair_folds` ``keep``): a closing lid stays closed, the still skin it covers follows it.
 KEEP_NOISE = 4.0
-#: A vertex takes part in the pooled neutral (:func:`pooled_neutral`) with an expression where its
-#: motion there is under ``POOL_LOW`` noise levels, not at all over ``POOL_HIGH``: the neutral is
-#: a mean, so a vertex let in for reading still when it moves a little costs less there than in
-#: the shapes.  Chosen on the quick population's tuning seeds 100-111 (mean error 1.018 mm without
-#: pooling; 0.979 with the shapes' 1 / 2, 0.958 with 2 / 3.5, 0.967 with 3 / 5).
-POOL_LOW = 2.0
-POOL_HIGH = 3.5
 #: The smallest noise level any vertex gets (mm): even an exact scan is rounded to a map pixel.
 MIN_NOISE_MM = 0.05
 #: The weight is smoothed over this many times the smoothing radius, then cut to exact 0 and 1 at these values.
@@ -602,9 +595,10 @@ def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
     pool_neutral : bool
         Measure the neutral again from every scan where it is still (:func:`pooled_neutral`) and
         clean the shapes against that (:attr:`CleanShapes.neutral`): a still vertex of an
-        expression takes the pooled neutral, a moving one keeps its own scan's reading.  Which
-        readings are still enough to pool is :func:`noise_weights` with ``POOL_LOW`` and
-        ``POOL_HIGH`` (not ``low`` and ``high``).
+        expression takes the pooled neutral, a moving one keeps its own scan's reading.  A reading
+        is as still as the noise floor says (``1 -`` :attr:`CleanShapes.weight`): on the tuning
+        seeds, pooling also the readings under 2 to 3.5 noise levels gained with three expressions
+        and lost with nine (their small motions add up in the mean).
     observed : (K, V) bool, optional
         With ``pool_neutral``: the vertices each expression's scan saw (see :func:`pooled_neutral`).
     jobs : int
@@ -624,9 +618,7 @@ def clean_shapes(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
     weight, noise = noise_weights(neutral, faces, shapes, source_index=source_index, low=low, high=high,
                                   min_noise=min_noise, radius=radius)
     if pool_neutral:
-        moving, _ = noise_weights(neutral, faces, shapes, source_index=source_index, low=POOL_LOW, high=POOL_HIGH,
-                                  min_noise=min_noise, radius=radius)
-        neutral = pooled_neutral(neutral, shapes, moving, observed=observed)
+        neutral = pooled_neutral(neutral, shapes, weight, observed=observed)
     out = np.empty_like(shapes)
     repaired = np.zeros((k, len(neutral)), bool)
     before = np.zeros(k, np.int64)
