@@ -4,8 +4,9 @@ The paper's three steps, one module each, composed by :func:`correspond`:
 
 * :mod:`.prewarp`: the Delaunay landmark pre-warp (:func:`prewarp`), and inside a
   closing eye the pre-warp's say (:func:`eye_closure_weight`);
-* :mod:`.jaw`: an open jaw's chin found on the geometry (:func:`track_chin`), whose skin
-  points pre-warp where the detector's jaw outline slides over the skin;
+* :mod:`.jaw`: an open jaw's chin found on the geometry (:func:`track_chin`; turned first where
+  nothing else carries a jaw that opens about its hinge), whose skin points pre-warp where the
+  detector's jaw outline slides over the skin;
 * :mod:`.flow`: the flow images and DIS optical flow with confidence and fill
   (:func:`dense_flow`, :func:`normalised_grey`);
 * :mod:`.warp`: resampling maps through a field (:func:`warp_maps`); points are read from fields

@@ -49,7 +49,7 @@ from scipy.spatial import cKDTree
 from ..core import EYE_CORNERS, INNER_EYE_CORNERS, OUTER_EYE_CORNERS, sample_texture
 from ..unwrap import FaceMaps
 
-__all__ = ["CHIN_BELOW_LIP", "CHIN_RADIUS", "CHIN_UNDERSIDE", "ChinTrack", "track_chin"]
+__all__ = ["CHIN_BELOW_LIP", "CHIN_RADIUS", "CHIN_UNDERSIDE", "TURNS_DEG", "ChinTrack", "track_chin"]
 
 #: The chin patch's centre lies this far (3D) below the lower lip's centre (iBUG 57), in outer
 #: eye-corner distances (the truth's chin front: 0.35-0.38 on the tuning subjects).
