@@ -314,10 +314,17 @@ def pooled_neutral(neutral: np.ndarray, shapes: np.ndarray, weight: np.ndarray, 
         take no part.
     """
     neutral = np.asarray(neutral, dtype=np.float64)
-    shapes = np.asarray(shapes, dtype=np.float64).reshape(-1, *neutral.shape)
-    still = 1.0 - np.asarray(weight, dtype=np.float64).reshape(len(shapes), len(neutral))
+    shapes = np.asarray(shapes, dtype=np.float64)
+    weight = np.asarray(weight, dtype=np.float64)
+    k, v = len(shapes), len(neutral)
+    if shapes.shape != (k, v, 3) or weight.shape != (k, v) or (observed is not None
+                                                               and np.shape(observed) != (k, v)):
+        raise ValueError(f"pooled_neutral: neutral {neutral.shape}, shapes {shapes.shape}, weight {weight.shape}"
+                         f"{'' if observed is None else f', observed {np.shape(observed)}'}: expected (V, 3), "
+                         "(K, V, 3), (K, V) and (K, V)")
+    still = 1.0 - weight
     if observed is not None:
-        still = still * np.asarray(observed, dtype=bool).reshape(still.shape)
+        still = still * np.asarray(observed, dtype=bool)
     total = neutral + np.einsum("kv,kvc->vc", still, shapes)
     return total / (1.0 + still.sum(axis=0))[:, None]
 

@@ -244,6 +244,8 @@ def test_pooled_neutral_takes_no_part_from_unobserved_vertices():
     np.testing.assert_allclose(out[20:], (neutral[20:] + shapes[:, 20:].sum(axis=0)) / 4.0)
     moving = np.ones((3, len(v)))
     np.testing.assert_array_equal(pooled_neutral(neutral, shapes, moving), neutral)
+    with pytest.raises(ValueError, match="expected"):  # one expression's weights short
+        pooled_neutral(neutral, shapes, still[:2])
 
 
 def closing_eye(v, rng):

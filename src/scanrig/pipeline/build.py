@@ -594,7 +594,6 @@ def _assemble(neutral: NeutralStage, results: list[ExpressionResult], opts: Buil
     s = neutral.mm_per_unit
     art = neutral.artist
     neutral_mm = art.vertices
-    rig_neutral = (neutral_mm / s).astype(np.float32)
     names = [r.name for r in results]
     shapes_mm = np.stack([r.vertices_mm for r in results]).astype(np.float64)
     cleaning = {}
@@ -607,7 +606,6 @@ def _assemble(neutral: NeutralStage, results: list[ExpressionResult], opts: Buil
                                      jobs=opts.jobs)
         shapes_mm = clean.vertices
         neutral_mm = clean.neutral
-        rig_neutral = (neutral_mm / s).astype(np.float32)
         for k, name in enumerate(names):
             cleaning[name] = {"folds_before_cleaning": int(clean.flips_before[k]),
                               "folds": int(clean.flips_after[k]), "folds_in_closed_eyes": int(clean.collapsed[k]),
@@ -615,6 +613,7 @@ def _assemble(neutral: NeutralStage, results: list[ExpressionResult], opts: Buil
     disp = np.linalg.norm(shapes_mm - neutral_mm[None], axis=2)
     for k, name in enumerate(names):  # on the rig's mesh as written (not the maps)
         cleaning.setdefault(name, {})["max_displacement_mm"] = float(disp[k].max()) if disp.size else 0.0
+    rig_neutral = (neutral_mm / s).astype(np.float32)
     shapes = (shapes_mm / s).astype(np.float32)
     textures = np.stack([r.texture for r in results])  # 8-bit, as in their PNGs (0.2 GB for 62, not 0.8)
     lm_vertices = _landmark_vertices(art.map_xy, neutral.landmarks_xy, neutral.landmarks_valid)
