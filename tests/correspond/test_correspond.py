@@ -665,3 +665,84 @@ def test_parse_edits_checks_a_document_as_the_file_would_be_checked(tmp_path):
         cs.parse_edits({"pins": [{"source": [0.4, 7], "target": [0.4, 0.7]}]}, path)
     assert str(info.value).startswith(str(path)) and "pins[0].source" in str(info.value)
     assert not path.exists()
+
+
+# --------------------------------------------------------------------------- (9) noisy scans
+
+
+def _recoloured(maps: FaceMaps, color: np.ndarray) -> FaceMaps:
+    return FaceMaps(position=maps.position, normal=maps.normal, valid=maps.valid,
+                    color=(np.clip(color, 0, 1) * maps.valid[..., None]).astype(np.float32))
+
+
+def test_noisy_scans_are_smoothed_and_the_smoothing_follows_the_truth():
+    # a sensor's colour noise (12 % per texel, different in each scan) over a 70 px drop of the lower
+    # face (an open jaw: the lower lip drops), whose other mouth and jaw landmarks were not found:
+    # the pre-warp leaves most of it to the flow (8.4 px mean error)
+    source, target, s_lm, t_lm, valid, truth = make_pair(bump=70.0)
+    valid = valid.copy()
+    valid[[i for i in list(range(0, 17)) + list(range(48, 68)) if i not in (56, 57, 58)]] = False
+    rng = np.random.default_rng(7)
+    source = _recoloured(source, source.color + rng.normal(0, 0.12, source.color.shape))
+    target = _recoloured(target, target.color + rng.normal(0, 0.12, target.color.shape))
+    region = interior(target, truth, source)
+    r = cs.correspond(source, target, s_lm, t_lm, valid)
+    assert r.stats["coarse"]["used"] and r.stats["smoothing"] > 0.2  # the flow's noise calls for some
+    assert {"smooth", "flow_forward_coarse"} <= set(r.stats["timings_ms"])
+    plain = cs.correspond(source, target, s_lm, t_lm, valid, coarse_blur_px=0, smoothing_px=0)
+    smoothed = cs.correspond(source, target, s_lm, t_lm, valid, coarse_blur_px=0)
+    e0, e = epe(plain, truth, region), epe(smoothed, truth, region)
+    assert e.mean() < 0.95 * e0.mean(), (e.mean(), e0.mean())  # 0.70 against 0.76 px when written
+    assert e.mean() < 0.8 and np.percentile(e, 95) < 1.8, (e.mean(), np.percentile(e, 95))
+    # The coarse pass does not pay on this pair (1.01 px alone, 0.86 with the smoothing): its
+    # texture is strong at every scale, and the sharp flow alone follows the drop.  It pays on the
+    # population's open jaws (benchmarks/README.md), which a unit test does not reproduce.
+    assert epe(r, truth, region).mean() < 1.0
+
+
+def test_a_clean_pair_is_not_smoothed(result):
+    assert result.stats["smoothing"] == 0.0 and "smooth" not in result.stats["timings_ms"]
+
+
+def test_the_coarse_pass_is_dropped_where_the_scans_share_no_texture():
+    source, target, s_lm, t_lm, valid, truth = make_pair(bump=70.0)  # an open jaw's drop
+    rng = np.random.default_rng(11)
+    grey = [np.repeat(0.5 + 0.05 * rng.standard_normal((N, N, 1)), 3, axis=2) for _ in range(2)]
+    source, target = _recoloured(source, grey[0]), _recoloured(target, grey[1])
+    r = cs.correspond(source, target, s_lm, t_lm, valid, smoothing_px=0)
+    assert not r.stats["coarse"]["used"]
+    assert r.stats["coarse"]["inconsistency_px"] > cs.COARSE_MAX_INCONSISTENCY_PX
+    without = cs.correspond(source, target, s_lm, t_lm, valid, coarse_blur_px=0, smoothing_px=0)
+    np.testing.assert_array_equal(r.source_xy, without.source_xy)  # as if it had never run
+    assert without.stats["coarse"] is None
+
+
+def test_the_coarse_pass_runs_only_when_the_jaw_opens():
+    for bump, opens in ((10.0, False), (70.0, True)):  # the lower lip drops by 11 / 67 px at 1024
+        source, target, s_lm, t_lm, valid, truth = make_pair(bump=bump)
+        r = cs.correspond(source, target, s_lm, t_lm, valid)
+        assert (r.stats["coarse"] is not None and r.stats["coarse"]["used"]) == opens
+        e = epe(r, truth, interior(target, truth, source))
+        assert e.mean() < 0.5, (bump, e.mean())
+
+
+def test_smoothing_takes_the_jitter_out_and_leaves_what_is_held():
+    h = w = 256
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    rng = np.random.default_rng(5)
+    step = np.where(yy < 128, -6.0, 6.0).astype(np.float32)  # the lips part along row 128
+    truth = np.stack([xx + 0.02 * xx, yy + step], axis=-1)  # a stretch and a step
+    jittered = truth + rng.normal(0, 0.8, truth.shape).astype(np.float32)
+    valid = np.ones((h, w), bool)
+    valid[:, :20] = False  # the map's rim: keeps its values, gives none
+    jittered[:, :20] = np.nan
+    hold = (np.abs(yy - 127.5) < 24).astype(np.float32)
+    out = cs.smooth_displacement(jittered, valid, 6.0, hold=hold)
+    assert out.dtype == jittered.dtype and not np.shares_memory(out, jittered)
+    free = valid & (hold == 0)
+    before = np.linalg.norm(jittered - truth, axis=2)[free]
+    after = np.linalg.norm(out - truth, axis=2)[free]
+    assert after.mean() < 0.25 * before.mean(), (after.mean(), before.mean())  # the stretch passes through
+    np.testing.assert_array_equal(out[hold == 1], jittered[hold == 1])
+    assert np.isnan(out[:, :20]).all()
+    np.testing.assert_array_equal(cs.smooth_displacement(jittered, valid, 0.0), jittered)

@@ -21,7 +21,11 @@ section 4.3):
    gracefully (stretches) instead of tearing or spiking.  Over an open jaw's chin,
    tracked on the geometry (:func:`scanrig.correspond.track_chin`), the fill holds
    the pre-warp instead: the chin's skin points are measured, its neighbours' flow
-   is not;
+   is not.  A coarse pass on images blurred by :data:`COARSE_BLUR_PX` runs first and
+   carries the motion the pre-warp leaves (an open jaw's cheeks), unless its flow is
+   inconsistent (:data:`COARSE_MAX_INCONSISTENCY_PX`: scans too noisy to share the
+   blurred texture); the final displacement is smoothed (:data:`SMOOTHING_PX`), except
+   across the lips' line;
 3. **compose and resample**: ``source_xy = prewarp(target_xy + flow)``; the
    expression's position, colour and normal maps are resampled there
    (:func:`warp_maps`), giving the expression in the neutral's UV.  Only
@@ -61,17 +65,19 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from ..core import CHIN, JAW, N_LANDMARKS, sample_texture
 from ..unwrap import FaceMaps
 from .edits import Edits, _draw_dots, _polygon_mask
-from .flow import _flow_pass, flow_image, pin_bumps
+from .flow import _flow_pass, flow_image, pin_bumps, smooth_displacement
 from .jaw import track_chin
 from .prewarp import _vet_landmarks, eye_closure_weight, pin_closing_corners, prewarp, uncross_lids
 from .warp import _kernels, _remap, warp_maps
 
-__all__ = ["Correspondence", "correspond"]
+__all__ = ["COARSE_BLUR_PX", "COARSE_LIP_DROP_PX", "COARSE_MAX_INCONSISTENCY_PX", "Correspondence", "LIP_HOLD",
+           "SMOOTHING_FROM_PX", "SMOOTHING_FULL_PX", "SMOOTHING_PX", "correspond"]
 
 #: The jaw contour (dlib 0-16): points of the face's outline in a frontal view, not of its skin.  They
 #: slide along the skin as the outline changes, and add only noise where the jaw does not move (blink,
@@ -97,6 +103,42 @@ _JAW_OPEN_PX = 20.0
 #: patch's points instead of the patch: 1.58).
 _CHIN_HOLD_PX = 8.0
 _CHIN_FOLLOWS = 0.4
+#: Where the jaw opens wide (the lower lip drops by more than ``COARSE_LIP_DROP_PX``, px at 1024), a
+#: coarse flow pass runs first, on flow images whose luminance is blurred by ``COARSE_BLUR_PX`` (a
+#: Gaussian sigma, px at 1024, :func:`flow_image`'s ``blur_px``): the skin's larger features carry the
+#: open jaw's cheeks and chin, 10-25 px past the pre-warp at 512, where the texel-scale texture (and a
+#: sensor's noise, different in every scan) leaves the single sharp pass short.  jawOpen's lower lip
+#: drops by 82-194 px on the tuning subjects, other expressions' by up to 50 (seed 100's puff); run
+#: on 103's sneer (24 px) the coarse pass followed the nose's changing shading (0.60 -> 0.96 mm).
+#: With the smoothing below, jawOpen on tuning seeds 100-111 (quick, 512): 1.56 -> 1.41 mm mean,
+#: better on 11 of 12; on tuning seeds 112-135, looked at only after the choice: 1.36 -> 1.16, 22 of 24.
+COARSE_LIP_DROP_PX = 60.0
+COARSE_BLUR_PX = 3.2
+#: ... unless its flow is this inconsistent (the median forward-backward error, px at 1024): then the
+#: blurred images share too little texture for their flow to be trusted, the coarse pass is dropped
+#: and the sharp pass starts from the pre-warp.  The Kinect v1 scans of dark skin of tuning seeds 100
+#: and 102: 2.7-3.6 px, where the coarse pass raised blink's error by 0.08-0.16 mm; the other ten
+#: subjects (three of them Kinect v1): 0.3-2.1 px.
+COARSE_MAX_INCONSISTENCY_PX = 2.4
+#: The final correspondence's displacement is smoothed by a Gaussian of this sigma (px at 1024,
+#: :func:`smooth_displacement`): the flow's pixel-scale jitter, largest on noisy scans (its local
+#: standard deviation 0.8 px at 512 on a Kinect v1 subject, 0.1-0.4 px on the others), slides the
+#: skin along the surface without any motion of its own.  Not across the lips' line, which parts when
+#: the mouth opens: within ``LIP_HOLD`` sigmas of the neutral's inner lips the field is kept as it is
+#: and gives nothing to its neighbours' average (see ``_lip_hold``); nor at pins.  Alone, on six
+#: tuning subjects (100, 103, 104, 105, 108, 109): 1.04 -> 1.02 mm mean (6 px at 512; 3 px: 1.03),
+#: smile better on the four noisiest; with the lips held, the same means as without and the lips'
+#: line kept (``test_jaw_open_does_not_tear_or_fold``).
+SMOOTHING_PX = 12.0
+LIP_HOLD = 2.0
+#: How much of the smoothing a pair gets follows its sharp pass's median forward-backward error (px
+#: at 1024): none up to ``SMOOTHING_FROM_PX``, all from ``SMOOTHING_FULL_PX``, a ramp between.  Clean
+#: scans' flow is right at the texel scale, and smoothing it blurs their textures' register (the
+#: built-in subject's jawOpen, structure sensor: texture PSNR 30.1 -> 30.0 dB, smile 0.174 -> 0.188
+#: mm on photogrammetry subject 105); the noisy ones' is not (tuning seeds 100-111: Kinect v1
+#: 0.9-1.2 px, the others 0.2-0.9).
+SMOOTHING_FROM_PX = 0.4
+SMOOTHING_FULL_PX = 1.0
 
 
 def _lip_drop(source_lm: np.ndarray, target_lm: np.ndarray, ok: np.ndarray) -> float | None:
@@ -105,6 +147,20 @@ def _lip_drop(source_lm: np.ndarray, target_lm: np.ndarray, ok: np.ndarray) -> f
         return None
     lip = _LOWER_LIP[ok[_LOWER_LIP]]
     return float(np.median(source_lm[lip, 1] - target_lm[lip, 1])) if lip.size else None
+
+
+def _lip_hold(target_lm: np.ndarray, ok: np.ndarray, shape: tuple[int, int], radius: float) -> np.ndarray | None:
+    """(H, W) float32: 1 within ``radius`` px of the neutral's lip line (its mouth corners and inner lips,
+    iBUG 48, 54 and 60-67, those found), falling to 0 over another ``radius / 2``; None without them."""
+    idx = [i for i in (48, *range(60, 65), 54, *range(65, 68)) if i < len(ok) and ok[i]]
+    if len(idx) < 3:
+        return None
+    h, w = shape
+    line = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(line, [np.round(target_lm[idx]).astype(np.int32).reshape(-1, 1, 2)], 1)
+    cv2.polylines(line, [np.round(target_lm[idx]).astype(np.int32).reshape(-1, 1, 2)], True, 1)
+    dist = cv2.distanceTransform(1 - line, cv2.DIST_L2, 5)
+    return np.clip(1.0 - (dist - radius) / max(0.5 * radius, 1e-6), 0.0, 1.0).astype(np.float32)
 
 
 def _contour_follows_jaw(source_lm: np.ndarray, target_lm: np.ndarray, ok: np.ndarray, scale: float) -> bool:
@@ -180,7 +236,8 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
                edits: Edits | None = None, method: str = "both", anchors=8, finest_scale: int | None = None,
                passes: int = 1, min_confidence: float = 0.2, sigma: float | None = None,
                jaw_contour: bool | None = None, refined_eyes=(False, False),
-               target_bridged: np.ndarray | None = None, pin_corners: bool = True) -> Correspondence:
+               target_bridged: np.ndarray | None = None, pin_corners: bool = True,
+               coarse_blur_px: float = COARSE_BLUR_PX, smoothing_px: float = SMOOTHING_PX) -> Correspondence:
     """Dense correspondence of an expression (source) to the neutral (target).
 
     Parameters
@@ -207,8 +264,16 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
         Finest DIS level of the forward flow (:func:`dense_flow`); default 1
         for maps wider than 640 px (half resolution: ~60 ms at 1024), else 0.
     passes : int
-        Flow passes; a second one, starting from the first's correspondence,
+        Sharp flow passes; a second one, starting from the first's correspondence,
         helps large non-rigid stretch (a wide-open jaw) for ~100 ms more.
+    coarse_blur_px : float
+        Before them, a coarse pass on flow images blurred by this (px at 1024;
+        0: none), kept unless its flow is inconsistent (see
+        :data:`COARSE_BLUR_PX`, :data:`COARSE_MAX_INCONSISTENCY_PX`);
+        ``stats["coarse"]`` says which.
+    smoothing_px : float
+        The final displacement's Gaussian smoothing (px at 1024; 0: none; see
+        :data:`SMOOTHING_PX`).
     min_confidence : float
         ``warped.valid`` needs at least this confidence.
     sigma : float, optional
@@ -296,9 +361,10 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
     #    pins (protected) + landmarks + border anchors
     prewarp_ok = lm_ok.copy()
     chin = None
+    drop = _lip_drop(src_lm, tgt_lm, lm_ok) if len(lm_ok) == N_LANDMARKS else None
+    jaw_opens = drop is not None and drop > _JAW_OPEN_PX * scale
     if jaw_contour is None and method == "both" and len(lm_ok) == N_LANDMARKS:
-        drop = _lip_drop(src_lm, tgt_lm, lm_ok)
-        if drop is not None and drop > _JAW_OPEN_PX * scale:  # an open jaw: its chin, on the geometry
+        if jaw_opens:  # an open jaw: its chin, on the geometry
             chin = track_chin(source, target, src_lm, tgt_lm, lm_ok)
             if chin is None and not _contour_follows_jaw(src_lm, tgt_lm, lm_ok, scale):
                 chin = track_chin(source, target, src_lm, tgt_lm, lm_ok, turning=True)  # nothing else would
@@ -331,10 +397,33 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
         fb_err = np.zeros((h, w), np.float32)
         flow = np.zeros((h, w, 2), np.float32)
         tolerances = {"photometric": float("nan"), "fb_px": float("nan")}
+    coarse = None
+    if method != "landmarks" and coarse_blur_px > 0 and drop is not None and drop > COARSE_LIP_DROP_PX * scale:
+        blur = coarse_blur_px * scale
+        coarse_xy, coarse_disp, _, _, _, coarse_tol = _flow_pass(
+            flow_image(source, sigma=sigma, exclude=occ_src, blur_px=blur),
+            flow_image(target, sigma=sigma, exclude=occ_tgt, blur_px=blur), src_ok, tgt_ok, xy, xy_disp,
+            finest_scale=finest_scale, pin_weight=pin_weight, lap=lap, suffix="_coarse", hold_weight=chin_hold)
+        inconsistency = coarse_tol["typical_fb_px"]
+        coarse = {"used": bool(inconsistency <= COARSE_MAX_INCONSISTENCY_PX * scale),
+                  "inconsistency_px": round(float(inconsistency), 3)}
+        if coarse["used"]:
+            xy, xy_disp = coarse_xy, coarse_disp
     for p in range(max(1, int(passes)) if method != "landmarks" else 0):
         xy, xy_disp, conf, fb_err, flow, tolerances = _flow_pass(
             src_img, tgt_img, src_ok, tgt_ok, xy, xy_disp, finest_scale=finest_scale,
             pin_weight=pin_weight, lap=lap, suffix="" if p == 0 else f"_{p + 1}", hold_weight=chin_hold)
+    smoothing = 0.0
+    if method != "landmarks" and smoothing_px > 0:
+        lo, hi = SMOOTHING_FROM_PX * scale, SMOOTHING_FULL_PX * scale
+        smoothing = float(np.clip((tolerances["typical_fb_px"] - lo) / (hi - lo), 0.0, 1.0))
+    if smoothing > 0:
+        hold = _lip_hold(tgt_lm, lm_ok, (h, w), LIP_HOLD * smoothing_px * scale)
+        if pin_weight is not None:
+            hold = pin_weight if hold is None else np.maximum(hold, pin_weight)
+        hold = 1.0 - smoothing * (1.0 - (np.zeros((h, w), np.float32) if hold is None else hold))
+        xy = smooth_displacement(xy, target.valid, smoothing_px * scale, hold=hold)
+        lap("smooth")
     if chin_hold is not None and method != "landmarks":
         conf = np.where(chin_hold >= 0.5, np.maximum(conf, np.float32(min_confidence)), conf)
     if pin_weight is not None and method != "landmarks":  # a pin holds whatever the flow made around it
@@ -401,6 +490,8 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
                       "residual_rms_px": landmark_rms, "residual_rms_used_px": used_rms},
         "triangles": int(len(info["triangles"])),
         "chin": chin.to_dict() if chin is not None else None,
+        "coarse": coarse,
+        "smoothing": round(smoothing, 3),
     }
     return Correspondence(source_xy=source_xy, warped=warped, confidence=conf,
                           landmark_residual_px=landmark_rms, stats=stats,

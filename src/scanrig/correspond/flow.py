@@ -30,7 +30,7 @@ from ..unwrap import FaceMaps
 from .warp import _kernels as _warp_kernels
 from .warp import _remap
 
-__all__ = ["NEUTRAL_GREY", "dense_flow", "flow_image", "normalised_grey", "pin_bumps"]
+__all__ = ["NEUTRAL_GREY", "dense_flow", "flow_image", "normalised_grey", "pin_bumps", "smooth_displacement"]
 
 #: Grey level of "no information" in flow images (the mean of a normalised image).
 NEUTRAL_GREY = 128
@@ -189,7 +189,7 @@ def _local_normalise(image: np.ndarray, weight: np.ndarray, sigma: float) -> np.
 
 
 def flow_image(maps: FaceMaps, *, sigma: float | None = None, dark: float = 0.35,
-               exclude: np.ndarray | None = None, geometry_weight: float = 0.0) -> np.ndarray:
+               exclude: np.ndarray | None = None, geometry_weight: float = 0.0, blur_px: float = 0.0) -> np.ndarray:
     """The image optical flow runs on: locally normalised luminance, uint8.
 
     Luminance minus its Gaussian local mean, divided by its local standard
@@ -224,6 +224,11 @@ def flow_image(maps: FaceMaps, *, sigma: float | None = None, dark: float = 0.35
         normal map under a fixed frontal light (a texture-free cue; off by
         default because the shape, unlike the skin texture, changes between
         expressions).
+    blur_px : float
+        Gaussian sigma (pixels) by which the luminance is first blurred, over
+        valid pixels only (normalised convolution): the coarse flow pass's
+        image, in which a sensor's texel noise, different in every scan, is
+        averaged away and the skin's larger features remain (0: none).
 
     Returns
     -------
@@ -238,6 +243,9 @@ def flow_image(maps: FaceMaps, *, sigma: float | None = None, dark: float = 0.35
         valid = np.ascontiguousarray(valid & ~np.asarray(exclude, dtype=bool))
     lum = _luminance(maps.color)
     m = valid.astype(np.float32)
+    if blur_px > 0:
+        sums = cv2.GaussianBlur(cv2.merge([lum * m, m]), (0, 0), float(blur_px), borderType=cv2.BORDER_REFLECT)
+        lum = np.where(valid, sums[..., 0] / np.maximum(sums[..., 1], 1e-6), lum).astype(np.float32)
     if dark > 0:
         level = _blur_moments([lum * m, m], 5.0 * sigma)
         weight = np.empty((h, w), np.float32)
@@ -272,6 +280,34 @@ def normalised_grey(luminance: np.ndarray, weight: np.ndarray, valid: np.ndarray
 
 
 # --------------------------------------------------------------------------- flow
+
+
+def smooth_displacement(xy: np.ndarray, valid: np.ndarray, sigma_px: float, *,
+                        hold: np.ndarray | None = None) -> np.ndarray:
+    """The correspondence ``xy`` (H, W, 2) with its displacement from the pixel grid Gaussian-smoothed.
+
+    A normalised convolution over the pixels that are ``valid`` (H, W) and finite, so the map's rim
+    and holes pull nothing in; other pixels keep their value.  ``hold`` (H, W, in [0, 1]) keeps the
+    unsmoothed field in that proportion and gives its pixels that much less weight in their
+    neighbours' average: where the field has an edge of its own (the lips parting) or was put there
+    (a pin), nothing is averaged across it.  Returns a new (H, W, 2) array of ``xy``'s dtype.
+    """
+    if sigma_px <= 0:
+        return xy
+    h, w = valid.shape
+    gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
+    grid = np.stack([gx, gy], axis=-1)
+    disp = xy.astype(np.float32) - grid
+    use = np.isfinite(disp).all(axis=-1) & np.asarray(valid, dtype=bool)
+    keep = np.zeros((h, w), np.float32) if hold is None else np.clip(np.asarray(hold, dtype=np.float32), 0.0, 1.0)
+    weight = np.where(use, 1.0 - keep, 0.0).astype(np.float32)
+    zeroed = np.where(use[..., None], disp, 0.0).astype(np.float32) * weight[..., None]
+    sums = cv2.GaussianBlur(cv2.merge([zeroed[..., 0], zeroed[..., 1], weight]), (0, 0), float(sigma_px),
+                            borderType=cv2.BORDER_REFLECT)
+    reached = sums[..., 2:] > 1e-3  # a pixel amid held ones keeps its own field
+    smooth = np.where(reached, grid + sums[..., :2] / np.maximum(sums[..., 2:], 1e-6), disp + grid)
+    smooth = (1.0 - keep[..., None]) * smooth + keep[..., None] * (disp + grid)
+    return np.where(use[..., None], smooth, xy).astype(xy.dtype)
 
 
 def push_pull(values: np.ndarray, weight: np.ndarray) -> np.ndarray:
@@ -446,4 +482,4 @@ def _flow_pass(src_img, tgt_img, src_ok, tgt_ok, xy, xy_disp, *, finest_scale, p
     out_disp = np.empty_like(q)
     wk.compose(q, disp_q, out, out_disp)
     lap("compose" + suffix)
-    return out, out_disp, conf, fb_err, flow, {"photometric": tau_p, "fb_px": tau_fb}
+    return out, out_disp, conf, fb_err, flow, {"photometric": tau_p, "fb_px": tau_fb, "typical_fb_px": typical_fb}

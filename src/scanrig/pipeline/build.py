@@ -941,6 +941,10 @@ def solve_expression(prepared: PreparedExpression, neutral: NeutralStage, *, edi
         "landmark_residual_mm": float(corr.landmark_residual_px * mm_per_px),
         # an open jaw's chin, tracked on the geometry (scanrig.correspond.track_chin), or None
         "chin_track": corr.stats.get("chin"),
+        # the coarse flow pass (run where the jaw opens wide; used unless its flow was inconsistent),
+        # and the share of the final smoothing the flow's noise called for (scanrig.correspond)
+        "coarse_flow": corr.stats.get("coarse"),
+        "flow_smoothing": corr.stats.get("smoothing"),
         "flow_confidence": float(conf.mean()) if conf.size else 0.0,
         "filled_vertices": int(filled.sum()),
         "filled_fraction": float(filled.mean()),
