@@ -21,11 +21,11 @@ section 4.3):
    gracefully (stretches) instead of tearing or spiking.  Over an open jaw's chin,
    tracked on the geometry (:func:`scanrig.correspond.track_chin`), the fill holds
    the pre-warp instead: the chin's skin points are measured, its neighbours' flow
-   is not.  A coarse pass on images blurred by :data:`COARSE_BLUR_PX` runs first and
-   carries the motion the pre-warp leaves (an open jaw's cheeks), unless its flow is
-   inconsistent (:data:`COARSE_MAX_INCONSISTENCY_PX`: scans too noisy to share the
-   blurred texture); the final displacement is smoothed (:data:`SMOOTHING_PX`), except
-   across the lips' line;
+   is not.  Where the jaw opens wide, a coarse pass on images blurred by
+   :data:`COARSE_BLUR_PX` runs first and carries the motion the pre-warp leaves (the
+   cheeks), unless its flow is inconsistent (:data:`COARSE_MAX_INCONSISTENCY_PX`: scans
+   too noisy to share the blurred texture); the final displacement is smoothed
+   (:data:`SMOOTHING_PX`) as far as the flow's noise calls for, never across the lips' line;
 3. **compose and resample**: ``source_xy = prewarp(target_xy + flow)``; the
    expression's position, colour and normal maps are resampled there
    (:func:`warp_maps`), giving the expression in the neutral's UV.  Only
@@ -110,8 +110,8 @@ _CHIN_FOLLOWS = 0.4
 #: sensor's noise, different in every scan) leaves the single sharp pass short.  jawOpen's lower lip
 #: drops by 82-194 px on the tuning subjects, other expressions' by up to 50 (seed 100's puff); run
 #: on 103's sneer (24 px) the coarse pass followed the nose's changing shading (0.60 -> 0.96 mm).
-#: With the smoothing below, jawOpen on tuning seeds 100-111 (quick, 512): 1.56 -> 1.41 mm mean,
-#: better on 11 of 12; on tuning seeds 112-135, looked at only after the choice: 1.36 -> 1.16, 22 of 24.
+#: With the smoothing below, jawOpen on tuning seeds 100-111 (quick, 512): 1.56 -> 1.42 mm mean,
+#: better on 11 of 12; on tuning seeds 112-135, looked at only after the choice: 1.36 -> 1.19, 22 of 24.
 COARSE_LIP_DROP_PX = 60.0
 COARSE_BLUR_PX = 3.2
 #: ... unless its flow is this inconsistent (the median forward-backward error, px at 1024): then the
@@ -267,13 +267,14 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
         Sharp flow passes; a second one, starting from the first's correspondence,
         helps large non-rigid stretch (a wide-open jaw) for ~100 ms more.
     coarse_blur_px : float
-        Before them, a coarse pass on flow images blurred by this (px at 1024;
-        0: none), kept unless its flow is inconsistent (see
-        :data:`COARSE_BLUR_PX`, :data:`COARSE_MAX_INCONSISTENCY_PX`);
-        ``stats["coarse"]`` says which.
+        Where the lower lip drops by more than :data:`COARSE_LIP_DROP_PX`, a coarse
+        pass before them on flow images blurred by this (px at 1024; 0: none),
+        kept unless its flow is inconsistent (:data:`COARSE_MAX_INCONSISTENCY_PX`);
+        ``stats["coarse"]`` says whether it ran and was kept (None: it did not run).
     smoothing_px : float
         The final displacement's Gaussian smoothing (px at 1024; 0: none; see
-        :data:`SMOOTHING_PX`).
+        :data:`SMOOTHING_PX`), applied in the share ``stats["smoothing"]`` that
+        the sharp pass's inconsistency calls for (:data:`SMOOTHING_FROM_PX`).
     min_confidence : float
         ``warped.valid`` needs at least this confidence.
     sigma : float, optional
