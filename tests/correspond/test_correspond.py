@@ -746,3 +746,5 @@ def test_smoothing_takes_the_jitter_out_and_leaves_what_is_held():
     np.testing.assert_array_equal(out[hold == 1], jittered[hold == 1])
     assert np.isnan(out[:, :20]).all()
     np.testing.assert_array_equal(cs.smooth_displacement(jittered, valid, 0.0), jittered)
+    with pytest.raises(ValueError, match=r"xy \(256, 256, 2\), valid \(128, 256\)"):
+        cs.smooth_displacement(jittered, valid[:128], 6.0)

@@ -422,8 +422,7 @@ def correspond(source: FaceMaps, target: FaceMaps, source_landmarks, target_land
         hold = _lip_hold(tgt_lm, lm_ok, (h, w), LIP_HOLD * smoothing_px * scale)
         if pin_weight is not None:
             hold = pin_weight if hold is None else np.maximum(hold, pin_weight)
-        hold = 1.0 - smoothing * (1.0 - (np.zeros((h, w), np.float32) if hold is None else hold))
-        xy = smooth_displacement(xy, target.valid, smoothing_px * scale, hold=hold)
+        xy = smooth_displacement(xy, target.valid, smoothing_px * scale, hold=hold, strength=smoothing)
         lap("smooth")
     if chin_hold is not None and method != "landmarks":
         conf = np.where(chin_hold >= 0.5, np.maximum(conf, np.float32(min_confidence)), conf)

@@ -244,7 +244,7 @@ def flow_image(maps: FaceMaps, *, sigma: float | None = None, dark: float = 0.35
     lum = _luminance(maps.color)
     m = valid.astype(np.float32)
     if blur_px > 0:
-        sums = cv2.GaussianBlur(cv2.merge([lum * m, m]), (0, 0), float(blur_px), borderType=cv2.BORDER_REFLECT)
+        sums = _blur_moments([lum * m, m], float(blur_px))
         lum = np.where(valid, sums[..., 0] / np.maximum(sums[..., 1], 1e-6), lum).astype(np.float32)
     if dark > 0:
         level = _blur_moments([lum * m, m], 5.0 * sigma)
@@ -283,18 +283,22 @@ def normalised_grey(luminance: np.ndarray, weight: np.ndarray, valid: np.ndarray
 
 
 def smooth_displacement(xy: np.ndarray, valid: np.ndarray, sigma_px: float, *,
-                        hold: np.ndarray | None = None) -> np.ndarray:
+                        hold: np.ndarray | None = None, strength: float = 1.0) -> np.ndarray:
     """The correspondence ``xy`` (H, W, 2) with its displacement from the pixel grid Gaussian-smoothed.
 
     A normalised convolution over the pixels that are ``valid`` (H, W) and finite, so the map's rim
     and holes pull nothing in; other pixels keep their value.  ``hold`` (H, W, in [0, 1]) keeps the
     unsmoothed field in that proportion and gives its pixels that much less weight in their
     neighbours' average: where the field has an edge of its own (the lips parting) or was put there
-    (a pin), nothing is averaged across it.  Returns a new (H, W, 2) array of ``xy``'s dtype.
+    (a pin), nothing is averaged across it.  ``strength`` (in [0, 1]) takes only that share of the
+    smoothing's change.  Returns a new (H, W, 2) array of ``xy``'s dtype.
     """
-    if sigma_px <= 0:
+    h, w = np.shape(valid)
+    if np.shape(xy) != (h, w, 2) or (hold is not None and np.shape(hold) != (h, w)):
+        raise ValueError(f"smooth_displacement: xy {np.shape(xy)}, valid {np.shape(valid)}"
+                         f"{'' if hold is None else f', hold {np.shape(hold)}'}: expected (H, W, 2), (H, W), (H, W)")
+    if sigma_px <= 0 or strength <= 0:
         return xy
-    h, w = valid.shape
     gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
     grid = np.stack([gx, gy], axis=-1)
     disp = xy.astype(np.float32) - grid
@@ -306,8 +310,8 @@ def smooth_displacement(xy: np.ndarray, valid: np.ndarray, sigma_px: float, *,
                             borderType=cv2.BORDER_REFLECT)
     reached = sums[..., 2:] > 1e-3  # a pixel amid held ones keeps its own field
     smooth = np.where(reached, grid + sums[..., :2] / np.maximum(sums[..., 2:], 1e-6), disp + grid)
-    smooth = (1.0 - keep[..., None]) * smooth + keep[..., None] * (disp + grid)
-    return np.where(use[..., None], smooth, xy).astype(xy.dtype)
+    change = (1.0 - keep[..., None]) * float(min(strength, 1.0)) * (smooth - (disp + grid))
+    return np.where(use[..., None], disp + grid + change, xy).astype(xy.dtype)
 
 
 def push_pull(values: np.ndarray, weight: np.ndarray) -> np.ndarray:
