@@ -227,6 +227,36 @@ def test_the_correspondence_turns_the_patch_when_nothing_else_carries_the_chin(n
     assert np.isfinite(err).all() and err.max() < 4.0, err.max()
 
 
+def test_a_patch_that_fits_better_without_dropping_does_not_hide_the_chin(neutral):
+    """The expression's surface holds, besides the dropped chin (its depth noisy, 0.3 mm), an exact
+    copy of the neutral's chin that has hardly dropped, within reach of the first ICP start: the best
+    fit by residual is that copy, which the chin-must-drop test rejects.  The track must then be the
+    dropped chin, not none at all (tuning seed 1451: a fit 16 mm behind the chin that did not drop;
+    the open jaw lost its chin and scored 4.1 mm mean instead of 2.0)."""
+    target, tgt_lm = neutral
+    jaw = np.array([0.0, -12.0, -8.0])
+    source = _maps(jaw)
+    src_lm = tgt_lm.copy()
+    src_lm[[56, 57, 58]] += np.array([jaw[0], -jaw[1]]) / MM_PER_PX  # the lip drops with the jaw
+    position, normal = source.position.copy(), source.normal.copy()
+    color, valid = source.color.copy(), source.valid.copy()
+    rng = np.random.default_rng(0)
+    noisy = valid & (np.arange(N)[:, None] > _px(0.0, -62.0)[1] - 40)
+    position[..., 2] += np.where(noisy, rng.normal(0.0, 0.3, (N, N)), 0.0).astype(np.float32)
+    # the copy: the neutral's chin, 0.7 of the lip's motion plus 2.6 mm back up (it drops 5.8 mm,
+    # under half the lip's 12), written into pixels at the map's lower left corner
+    cx, cy = (int(v) for v in _px(0.0, -62.0))
+    r = int(28.0 / MM_PER_PX)
+    chin_block, corner = (slice(cy - r, cy + r), slice(cx - r, cx + r)), (slice(N - 2 * r, N), slice(0, 2 * r))
+    position[corner] = target.position[chin_block] + (0.7 * jaw + np.array([0.0, 2.6, 0.0])).astype(np.float32)
+    normal[corner], color[corner], valid[corner] = (target.normal[chin_block], target.color[chin_block],
+                                                    target.valid[chin_block])
+    source = FaceMaps(position=position, color=color, normal=normal, valid=valid)
+    chin = track_chin(source, target, src_lm, tgt_lm, _valid(src_lm, tgt_lm))
+    assert chin is not None
+    assert np.linalg.norm(chin.translation_mm - jaw) < 0.5, chin.translation_mm
+
+
 def test_a_chin_that_stays_put_is_not_called_dropped(neutral):
     """The lower lip drops (its landmarks move) but the chin does not: no chin track, whatever the lip says."""
     target, tgt_lm = neutral

@@ -262,12 +262,11 @@ def track_chin(source: FaceMaps, target: FaceMaps, source_landmarks: np.ndarray,
             continue
         right /= np.linalg.norm(right)
         chin = _fit_patch(centre, (right, up), grid_pos, grid_ok, grid_xy, surface,
-                          [k * lip_motion for k in STARTS], scale, turns=TURNS_DEG if turning else (0.0,))
+                          [k * lip_motion for k in STARTS], scale, turns=TURNS_DEG if turning else (0.0,),
+                          follows=lambda t: float(t @ up) <= MIN_FOLLOW * float(lip_motion @ up))
         if chin is None:
             continue
         t, residual, inliers, turn, pairs = chin
-        if float(t @ up) > MIN_FOLLOW * float(lip_motion @ up):
-            continue  # a dome fits in more places than one: the chin must drop with the lip
         tracks.append(ChinTrack(translation_mm=t, lip_motion_mm=lip_motion, residual_mm=residual,
                                 inlier_fraction=inliers, target_xy=pairs[0], source_xy=pairs[1], turn_deg=turn))
     return min(tracks, key=lambda track: track.residual_mm) if tracks else None
@@ -313,11 +312,16 @@ class _Surface:
 
 
 def _fit_patch(centre: np.ndarray, axes: tuple, grid_pos: np.ndarray, grid_ok: np.ndarray, grid_xy: np.ndarray,
-               surface: _Surface, starts: list, scale: float, *, turns=(0.0,)):
+               surface: _Surface, starts: list, scale: float, *, turns=(0.0,), follows=None):
     """The neutral's patch around ``centre`` moved onto ``surface`` from the best of ``starts``, turned
     first by each of ``turns`` (degrees, about the face's right: positive drops the chin's front):
     ``(translation, residual, inliers, turn, (target_xy, source_xy))``, or None when no start fits.
-    ``axes`` are two unit vectors across the patch (the face's right and up), for its pairs."""
+    ``axes`` are two unit vectors across the patch (the face's right and up), for its pairs.
+    ``follows(translation) -> bool``, when given, says which fits may be kept at all (the chin
+    dropping with the lip, :data:`MIN_FOLLOW`): it is asked of every start before the best is
+    chosen, since a dome fits in more places than one, and the one that stays put can have the
+    lowest residual of all (tuning seed 1451: 0.77 mm, 76 % inliers, not dropping; the right fit
+    0.79 mm, 100 %)."""
     near = grid_ok & (np.linalg.norm(grid_pos - centre, axis=-1) < CHIN_RADIUS * scale)
     if near.sum() < 12:
         return None
@@ -329,9 +333,10 @@ def _fit_patch(centre: np.ndarray, axes: tuple, grid_pos: np.ndarray, grid_ok: n
         for start in starts:
             t, residual, inliers = _icp_translation(turned, surface.tree, surface.cloud, surface.normals, start,
                                                     surface.outlier_mm)
-            fits.append((residual if inliers >= MIN_INLIERS else np.inf, t, residual, inliers, turn, rotation))
-    _, t, residual, inliers, turn, rotation = min(fits, key=lambda f: f[0])
-    if not (residual <= MAX_RESIDUAL * scale and inliers >= MIN_INLIERS):
+            usable = inliers >= MIN_INLIERS and (follows is None or follows(t))
+            fits.append((residual if usable else np.inf, t, residual, inliers, turn, rotation))
+    score, t, residual, inliers, turn, rotation = min(fits, key=lambda f: f[0])
+    if not (np.isfinite(score) and residual <= MAX_RESIDUAL * scale):
         return None
     # the pairs: the patch point nearest the centre and eight around it on each ring
     angles = np.arange(8) * np.pi / 4
