@@ -121,15 +121,31 @@ DENSE_RELAX = 1.0
 #: 1         0.031   0.040   0.87 / 0.96 / 0.93 / 0.99 / 0.70 / 0.90
 #: 0.9       0.029   0.036   0.90 / 0.96 / 0.87 / 0.98 / 0.70 / 0.91
 #: 0.85      0.028   0.033   0.82 / 0.96 / 0.87 / 0.98 / 0.75 / 0.90
-#: **0.8**   0.028   0.028   0.92 / 0.96 / 0.85 / 0.97 / 0.76 / 0.89
+#: 0.8       0.028   0.028   0.92 / 0.96 / 0.85 / 0.97 / 0.76 / 0.89
 #: 0.75      0.027   0.024   0.91 / 0.96 / 0.71 / 0.97 / 0.61 / 0.89
 #: 0.5       0.028   0.008   blink 0.43-0.68 on five of the six
 #: ========  ======  ======  =====================================
 #:
 #: Blink is the other weakly seen expression (the lids are a small part of the face: its
-#: information on 104 is about jawForward's): 0.8 is the lowest exponent that takes no
-#: subject's four correlations under 0.8 (104's blink was under it already, and rises).
-DENSE_PULL_EXPONENT = 0.8
+#: information on 104 is about jawForward's): 0.8 was then the lowest exponent that took no
+#: subject's four correlations under 0.8.  Since the eyes' apertures have rows of their own
+#: (:data:`DENSE_APERTURE_WEIGHT`) blink has evidence besides the lid points' positions, and the
+#: exponent was measured again on tuning seeds 100-111 (rigs of the fifth stop of 2026-12-25,
+#: three held-out expressions; mean blink correlation, its lowest, the subjects with one of the
+#: four under 0.8):
+#:
+#: ========  ======  ======================  ==================  ====
+#: exponent  moving  static (worst subject)  blink mean / lowest  < 0.8
+#: ========  ======  ======================  ==================  ====
+#: 0.8       0.0226  0.0182 (0.041, 100)     0.914 / 0.83        0
+#: **0.7**   0.0222  0.0118 (0.035, 109)     0.902 / 0.81        0
+#: 0.65      0.0220  0.0076 (0.028, 109)     0.894 / 0.74        2
+#: 0.6       0.0223  0.0059 (0.028, 109)     0.864 / 0.58        2
+#: ========  ======  ======================  ==================  ====
+#:
+#: 0.7 is again the lowest that takes no subject's four correlations under 0.8 (jawForward's
+#: false weight on 100 0.107 -> 0.054; 108's blink 0.83 -> 0.82, at 0.65 0.74).
+DENSE_PULL_EXPONENT = 0.7
 #: The weight of the eyes' apertures in the flow step (:func:`aperture_rows`), times their lid
 #: points' own.  The lid points' positions carry a blink, but also whatever the pose and the
 #: tracker's coupling move them by; the distance between facing lid points is what a blink
