@@ -54,3 +54,20 @@ def test_and_the_face_around_them_stays_accurate(blink_rig):
     score = score_rig_object(rig, gt)["expressions"]["blink"]["error_mm"]
     assert score["mean"] < 0.6 and score["p95"] < 1.6, score
     assert np.isfinite(score["max"])
+
+
+#: Population tuning subject 684: Kinect v1 colour, glasses rims round the eyes, make-up.  Its
+#: left eye's sclera stands 1.1 ring spreads above the lid (the rims and the eye shadow in the
+#: skin ring widen the spread): under the second split's bound before it was lowered
+#: (:data:`scanrig.landmarks.LIGHT_MIN_SEPARATION`, 1.5 -> 1.0), and that eye closed 2 % of the
+#: truth's closure (today about 100 %).  Its right eye still fails the split (its threshold 0.67
+#: is under :data:`scanrig.landmarks.LIGHT_MIN_THRESHOLD`) and closes 12 %: not asserted.
+GLASSES_SEED = 684
+
+
+def test_an_eye_behind_glasses_rims_closes(tmp_path, ict_dir):
+    synthesize_variation(tmp_path / "scans", draw_variation(GLASSES_SEED), expressions=["neutral", "blink"],
+                         ict_dir=ict_dir)
+    rig = build(tmp_path / "scans", tmp_path / "rig", resolution=512, use_cache=False)
+    ours, truth = lid_closures(rig, load_groundtruth(tmp_path / "scans" / "groundtruth"), "neutral")
+    assert ours.get("blink left") is not None and ours["blink left"] >= MIN_SHARE * truth["blink left"], (ours, truth)

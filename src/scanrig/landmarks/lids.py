@@ -71,8 +71,17 @@ MIN_THRESHOLD = 1.0
 #: 0.21 / 0.42 -> 0.60 / 0.56; blink's error unchanged, 0.19-1.6 mm mean), 0.56 / 0.54 / 0.06 with
 #: every eye split this way (102's and 111's eyes, which passed the first test, closing less);
 #: without the bounds, 108's eyes 0.06 / 0.26 -> 0.19 / 0.19.  The refined points there are within
-#: 6 px (at 512) of the truth's, the detector's up to 11.5 px off.
-LIGHT_MIN_SEPARATION = 1.5
+#: 6 px (at 512) of the truth's, the detector's up to 11.5 px off.  The separation's bound was
+#: 1.5 until the fifth stop of 2026-12-25: on six tuning subjects drawn like the population's
+#: worst (Kinect v1 colour, glasses, make-up: seeds 292, 307, 673, 684, 1174, 1451) 9 of 12 eyes
+#: were left as detected, their sclera 1.0-1.44 ring spreads above the lid (the rims and the
+#: eye shadow in the ring widen its spread), and closed 2-29 % of the truth's closure in blink.
+#: At 1.0, seven of them refined: closure median / mean over the 36 eyes of those six and of
+#: 100-111 0.63 / 0.53 -> 0.71 / 0.61 (292's left eye 0.03 -> 0.86, 684's 0.02 -> 1.04, 673's right
+#: 0.49 -> 0.80, its left 0.84 -> 0.70), blink's error 0.579 -> 0.574 mm (three of the six worse
+#: by 0.01-0.03); seeds 112-135 (after the choice): two eyes more refined (0.08 -> 0.18, 0.43 ->
+#: 0.59), blink 0.370 -> 0.370 mm.
+LIGHT_MIN_SEPARATION = 1.0
 LIGHT_MIN_THRESHOLD = 1.0
 #: The upper lid's margin lies this share of the eye's width (corner to corner) above the top of
 #: the sclera seen: the lashes shade the sclera's upper band, and the margin has a thickness.
