@@ -165,12 +165,32 @@ def test_eyes_left_as_detected_when_nothing_can_be_seen(neutral):
         out = refine_lids(*args)
         assert not out.refined.any()
         np.testing.assert_array_equal(out.points, pts)
-    missing = usable.copy()
-    missing[38] = False
-    assert not refine_lids(color, valid, pts, missing).refined.any()
+    for lost in ([39], [38, 40]):  # a corner; both points of a lid pair
+        missing = usable.copy()
+        missing[lost] = False
+        assert not refine_lids(color, valid, pts, missing).refined.any()
     # an expression eye the neutral could not refine is not refined either
     blind = refine_lids(color, valid, pts, usable, neutral=type(lids)(lids.points, np.zeros(2, bool), lids.thresholds))
     assert not blind.refined.any()
+
+
+@pytest.mark.parametrize("lost", [41, 38], ids=["lower lid point", "upper lid point"])
+def test_a_neutral_lid_point_lost_in_a_hole_is_found_on_the_sclera(neutral, lost):
+    """One of the neutral's lid points is unusable (a hole of the scan under it: its coordinates
+    are garbage): it stands in from its partner's column, and the eye is refined as if it had been
+    found; the point is known afterwards."""
+    lids, lid = neutral
+    pts, usable = detected()
+    pts[lost] = (-60.0, 170.0)
+    usable[lost] = False
+    color, valid, _ = eye_map(10.0)
+    out = refine_lids(color, valid, pts, usable)
+    assert out.refined[0] and out.known[lost]
+    np.testing.assert_allclose(out.points[list(RIGHT_EYE)], lids.points[list(RIGHT_EYE)], atol=1.5)
+    for u, d in zip(UPPER, LOWER):
+        x = out.points[u, 0]
+        assert abs(out.points[u, 1] - (lid(x, -1) - INSET)) < 1.5
+        assert abs(out.points[d, 1] - lid(x, +1)) < 1.5
 
 
 def test_pairs_use_refined_lids_only_where_both_scans_have_them(neutral):

@@ -51,8 +51,14 @@ __all__ = ["CLOSED_GAP_PX", "EYE_ZONE", "LIGHT_MIN_SEPARATION", "LIGHT_MIN_THRES
 #: The eyes (subject's right, then left), each as dlib's six points: outer corner, upper lid
 #: (two), inner corner, lower lid (two; ``eye[5]`` below ``eye[1]``, ``eye[4]`` below ``eye[2]``).
 EYES = (tuple(RIGHT_EYE), tuple(LEFT_EYE))
-#: An eye more than this share of a hole (inside its grown outline) is left as detected.
-MAX_HOLE_FRACTION = 0.15
+#: An eye more than this share of a hole (inside its grown outline) is left as detected.  0.15
+#: until the fifth stop of 2026-12-25; with a lost lid point standing in from its partner
+#: (:func:`_stand_in_for_lost_lids`: the hole under the point is often what lost it), the eyes of
+#: the tuning seeds 100-135 and the six drawn like the population's worst with holes of 0.16-0.22
+#: were measured at 0.25: their closure in blink 0.01 -> 0.53 (1451's left), 0.29 -> 0.83 (131's),
+#: 0.53 -> 0.58 (102's; its right 0.77 -> 0.71), 0.59 -> 1.11 (100's right), blink's error on
+#: those five 0.794 -> 0.761 mm mean, jawOpen's 1.957 -> 1.981 (102's 1.64 -> 1.76).
+MAX_HOLE_FRACTION = 0.25
 #: On the neutral, the sclera class must stand this far (in ring spreads) above the lid class,
 #: and its threshold at least :data:`MIN_THRESHOLD` above the skin ring's median: a lower one
 #: takes lit skin for sclera (the population's tuning subjects: 1.0-4.2 where the refined lids
@@ -112,11 +118,16 @@ class Lids:
         Per eye (subject's right, left): refined.
     thresholds : (2,) float64
         Per eye, the sclera threshold used (NaN where not refined), for the expressions.
+    known : (68,) bool or None
+        The landmarks usable after the refinement: those given usable, and the four lid points
+        of each refined eye, read on the map (on the neutral, one of them may have been
+        unusable: a hole of the scan under it, see :func:`refine_lids`).  None: as given.
     """
 
     points: np.ndarray
     refined: np.ndarray
     thresholds: np.ndarray
+    known: np.ndarray | None = None
 
 
 def refine_lids(color: np.ndarray, valid: np.ndarray, points_xy: np.ndarray, usable: np.ndarray, *,
@@ -160,8 +171,10 @@ def refine_lids(color: np.ndarray, valid: np.ndarray, points_xy: np.ndarray, usa
             # neutral's refined points place the search
             lost = [i for i in idx if not (usable[i] and np.isfinite(pts[i]).all())]
             pts[lost] = neutral.points[lost]
-        elif not usable[idx].all() or not np.isfinite(pts[idx]).all():
-            continue
+        else:
+            lost = [i for i in idx if not (usable[i] and np.isfinite(pts[i]).all())]
+            if lost and not _stand_in_for_lost_lids(pts, idx, lost):
+                continue
         outline = pts[idx]
         width = float(np.linalg.norm(outline[3] - outline[0]))
         lo = np.maximum(np.floor(outline.min(0) - 2.0 * width).astype(int), 0)
@@ -207,7 +220,34 @@ def refine_lids(color: np.ndarray, valid: np.ndarray, points_xy: np.ndarray, usa
             pts[idx[up], 1] = min(pts[idx[up], 1], pts[idx[down], 1] - CLOSED_GAP_PX)
         refined[e] = True
         used[e] = t
-    return Lids(points=pts, refined=refined, thresholds=used)
+    known = usable.copy()
+    for e, eye in enumerate(EYES):
+        if refined[e]:
+            known[[eye[1], eye[2], eye[4], eye[5]]] = True
+    return Lids(points=pts, refined=refined, thresholds=used, known=known)
+
+
+def _stand_in_for_lost_lids(pts: np.ndarray, idx: list[int], lost: list[int]) -> bool:
+    """Put each lost lid point of one eye (``idx``: its six landmarks) in its partner's column,
+    mirrored across the corners' line, in place in ``pts``; False (nothing changed) where a corner
+    or both points of a pair are lost.
+
+    A neutral's lid point is lost where the scan has a hole under it (a sensor's miss at the lid's
+    rim: on the tuning seeds 7 of 96 neutral eyes, which then closed 0-53 % of the truth's
+    closure).  Only its column matters to :func:`refine_lids`, which finds the lids' rows on the
+    sclera; the stand-in row only shapes the outline the search area grows from.
+    """
+    partner = {idx[1]: idx[5], idx[5]: idx[1], idx[2]: idx[4], idx[4]: idx[2]}
+    if any(i not in partner or partner[i] in lost for i in lost):
+        return False
+    a, b = pts[idx[0]], pts[idx[3]]
+    if not (np.isfinite(a).all() and np.isfinite(b).all()) or abs(b[0] - a[0]) < 1.0:
+        return False
+    for i in lost:
+        x, y = pts[partner[i]]
+        y_line = a[1] + (x - a[0]) / (b[0] - a[0]) * (b[1] - a[1])
+        pts[i] = (x, 2.0 * y_line - y)
+    return True
 
 
 def paired_lids(expression: Lids | None, neutral: Lids | None, expression_xy: np.ndarray,

@@ -654,15 +654,24 @@ def _closed_eye_faces(neutral: NeutralStage, shapes_mm: np.ndarray) -> np.ndarra
     """
     art = neutral.artist
     eyes_xy = neutral.lids.points if neutral.lids is not None else neutral.landmarks_xy
-    openings = landmarks.in_the_eye_openings(art.map_xy, eyes_xy, neutral.landmarks_valid)  # (2, V)
+    eyes_known = _neutral_eyes_known(neutral)
+    openings = landmarks.in_the_eye_openings(art.map_xy, eyes_xy, eyes_known)  # (2, V)
     opening_faces = openings[:, art.faces].any(axis=2)  # (2, F)
-    lids = _landmark_vertices(art.map_xy, eyes_xy, neutral.landmarks_valid)
+    lids = _landmark_vertices(art.map_xy, eyes_xy, eyes_known)
     known, at = lids >= 0, lids.clip(0)
     out = np.zeros((len(shapes_mm), len(art.faces)), bool)
     for k, shape in enumerate(shapes_mm):
         closes = correspond.closing_eyes(shape[at], art.vertices[at], known, max_ratio=NARROWED_EYE)
         out[k] = (opening_faces & np.array(closes)[:, None]).any(axis=0)
     return out
+
+
+def _neutral_eyes_known(neutral: NeutralStage) -> np.ndarray:
+    """(68,) bool: the neutral's landmarks known, its refined eyes' lid points included (one may
+    stand in for a point lost in a hole of the scan: :class:`scanrig.landmarks.Lids`)."""
+    if neutral.lids is None or neutral.lids.known is None:
+        return neutral.landmarks_valid
+    return neutral.landmarks_valid | neutral.lids.known
 
 
 def _landmark_vertices(map_xy: np.ndarray, landmarks_xy: np.ndarray, valid: np.ndarray,
@@ -865,7 +874,7 @@ def prepare_expression(scan: Scan, neutral: NeutralStage, *, detector: landmarks
     for eye, paired in zip((RIGHT_EYE, LEFT_EYE), prewarp_xy[2]):
         if paired:  # lid points read on both maps, whatever the detector made of them
             lid_points = [eye[1], eye[2], eye[4], eye[5]]
-            usable[lid_points] = neutral.landmarks_valid[lid_points]
+            usable[lid_points] = True
     timings["unwrap_s"] = time.perf_counter() - t
     return PreparedExpression(scan=scan, landmarks=lm, mm_per_unit=float(s), alignment=alignment, maps=maps,
                               landmarks_xy=lm_xy, usable=usable, timings=timings, prewarp_xy=prewarp_xy)
@@ -888,7 +897,11 @@ def solve_expression(prepared: PreparedExpression, neutral: NeutralStage, *, edi
     t = time.perf_counter()
     src_xy, tgt_xy, refined_eyes = prepared.prewarp_xy or (prepared.landmarks_xy, neutral.landmarks_xy,
                                                            (False, False))
-    tgt_xy = np.where(neutral.landmarks_valid[:, None], tgt_xy, np.nan)  # what the neutral lacks is unknown
+    known = neutral.landmarks_valid.copy()
+    for eye, paired in zip((RIGHT_EYE, LEFT_EYE), refined_eyes):
+        if paired:  # the lid points read on both maps
+            known[[eye[1], eye[2], eye[4], eye[5]]] = True
+    tgt_xy = np.where(known[:, None], tgt_xy, np.nan)  # what the neutral lacks is unknown
     corr = correspond.correspond(maps, neutral.maps, src_xy, tgt_xy, prepared.usable, edits=edits,
                                  method=opts.correspondence, refined_eyes=refined_eyes,
                                  target_bridged=neutral.bridged, pin_corners=lm.source != "manual")
