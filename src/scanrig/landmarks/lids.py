@@ -82,7 +82,7 @@ MIN_THRESHOLD = 1.0
 #: worst (Kinect v1 colour, glasses, make-up: seeds 292, 307, 673, 684, 1174, 1451) 9 of 12 eyes
 #: were left as detected, their sclera 1.0-1.44 ring spreads above the lid (the rims and the
 #: eye shadow in the ring widen its spread), and closed 2-29 % of the truth's closure in blink.
-#: At 1.0, seven of them refined: closure median / mean over the 36 eyes of those six and of
+#: At 1.0, six of them refined: closure median / mean over the 36 eyes of those six and of
 #: 100-111 0.63 / 0.53 -> 0.71 / 0.61 (292's left eye 0.03 -> 0.86, 684's 0.02 -> 1.04, 673's right
 #: 0.49 -> 0.80, its left 0.84 -> 0.70), blink's error 0.579 -> 0.574 mm (three of the six worse
 #: by 0.01-0.03); seeds 112-135 (after the choice): two eyes more refined (0.08 -> 0.18, 0.43 ->
