@@ -165,7 +165,7 @@ def test_eyes_left_as_detected_when_nothing_can_be_seen(neutral):
         out = refine_lids(*args)
         assert not out.refined.any()
         np.testing.assert_array_equal(out.points, pts)
-    for lost in ([39], [38, 40]):  # a corner; both points of a lid pair
+    for lost in ([39], [37, 38, 40, 41]):  # a corner; every lid point
         missing = usable.copy()
         missing[lost] = False
         assert not refine_lids(color, valid, pts, missing).refined.any()
@@ -174,19 +174,38 @@ def test_eyes_left_as_detected_when_nothing_can_be_seen(neutral):
     assert not blind.refined.any()
 
 
-@pytest.mark.parametrize("lost", [41, 38], ids=["lower lid point", "upper lid point"])
+@pytest.mark.parametrize("lost", [[41], [38], [37, 38], [38, 40]],
+                         ids=["lower lid point", "upper lid point", "both upper points", "one pair"])
 def test_a_neutral_lid_point_lost_in_a_hole_is_found_on_the_sclera(neutral, lost):
-    """One of the neutral's lid points is unusable (a hole of the scan under it: its coordinates
-    are garbage): it stands in from its partner's column, and the eye is refined as if it had been
-    found; the point is known afterwards."""
+    """Some of the neutral's lid points are unusable (a hole of the scan under them: their
+    coordinates are garbage): each stands in from its partner's column, or a whole pair from the
+    other pair, and the eye is refined as if they had been found; they are known afterwards."""
     lids, lid = neutral
     pts, usable = detected()
     pts[lost] = (-60.0, 170.0)
     usable[lost] = False
     color, valid, _ = eye_map(10.0)
     out = refine_lids(color, valid, pts, usable)
-    assert out.refined[0] and out.known[lost]
+    assert out.refined[0] and out.known[lost].all()
     np.testing.assert_allclose(out.points[list(RIGHT_EYE)], lids.points[list(RIGHT_EYE)], atol=1.5)
+    for u, d in zip(UPPER, LOWER):
+        x = out.points[u, 0]
+        assert abs(out.points[u, 1] - (lid(x, -1) - INSET)) < 1.5
+        assert abs(out.points[d, 1] - lid(x, +1)) < 1.5
+
+
+def test_a_hole_over_the_eyeball_counts_as_eyeball():
+    """A depth sensor misses the wet eyeball: the middle of the opening (the iris and the sclera
+    beside it, a quarter of the eye's grown outline) is a hole of the scan.  The eye is refined all
+    the same, and the lids land on the opening's edge, over the hole as beside it."""
+    color, valid, lid = eye_map(10.0)
+    yy, xx = np.mgrid[0:valid.shape[0], 0:valid.shape[1]].astype(np.float64)
+    opening = ((xx - CENTRE[0]) / HALF_WIDTH) ** 2 + ((yy - CENTRE[1]) / 10.0) ** 2 <= 1.0
+    valid &= ~(opening & (np.abs(xx - CENTRE[0]) < 16.0))
+    color[~valid] = 0.0
+    pts, usable = detected()
+    out = refine_lids(color, valid, pts, usable)
+    assert out.refined[0]
     for u, d in zip(UPPER, LOWER):
         x = out.points[u, 0]
         assert abs(out.points[u, 1] - (lid(x, -1) - INSET)) < 1.5

@@ -25,9 +25,11 @@ moves, and the detector's, on an eye it takes for open, is too high).
 in both scans, so a point never pairs dlib's definition of a lid with this
 one's.
 
-An eye is left as detected when its six points are not all usable, when more
-than :data:`MAX_HOLE_FRACTION` of it is a hole of the scan (a sensor's miss on
-the wet eyeball: nothing to see there), or, on the neutral, when the sclera
+An eye is left as detected when a corner or both lid pairs are not usable (a
+lid point lost in a hole stands in from its partner, a lost pair from the other
+pair), when more than :data:`MAX_HOLE_FRACTION` of it is a hole of the scan
+(a sensor's miss on the wet eyeball: the holes inside the outline count as
+eyeball, but then there is little left to see), or, on the neutral, when the sclera
 does not stand out from the lid (:data:`MIN_SEPARATION`, :data:`MIN_THRESHOLD`;
 :data:`LIGHT_MIN_SEPARATION`, :data:`LIGHT_MIN_THRESHOLD` for the second split).
 
@@ -51,14 +53,20 @@ __all__ = ["CLOSED_GAP_PX", "EYE_ZONE", "LIGHT_MIN_SEPARATION", "LIGHT_MIN_THRES
 #: The eyes (subject's right, then left), each as dlib's six points: outer corner, upper lid
 #: (two), inner corner, lower lid (two; ``eye[5]`` below ``eye[1]``, ``eye[4]`` below ``eye[2]``).
 EYES = (tuple(RIGHT_EYE), tuple(LEFT_EYE))
-#: An eye more than this share of a hole (inside its grown outline) is left as detected.  0.15
-#: until the fifth stop of 2026-12-25; with a lost lid point standing in from its partner
-#: (:func:`_stand_in_for_lost_lids`: the hole under the point is often what lost it), the eyes of
-#: the tuning seeds 100-135 and the six drawn like the population's worst with holes of 0.16-0.22
-#: were measured at 0.25: their closure in blink 0.01 -> 0.53 (1451's left), 0.29 -> 0.83 (131's),
-#: 0.53 -> 0.58 (102's; its right 0.77 -> 0.71), 0.59 -> 1.11 (100's right), blink's error on
-#: those five 0.794 -> 0.761 mm mean, jawOpen's 1.957 -> 1.981 (102's 1.64 -> 1.76).
-MAX_HOLE_FRACTION = 0.25
+#: An eye more than this share of a hole (inside its grown outline) is left as detected.  The
+#: holes inside the detected outline count as the eyeball for the lids' extent (:func:`refine_lids`):
+#: a wet eyeball is what a depth sensor misses.  0.15 until the fifth stop of 2026-12-25; with a
+#: lost lid point standing in from its partner or the other pair (:func:`_stand_in_for_lost_lids`:
+#: the hole under the point is often what lost it) and the holes taken for the eyeball, 0.5.  Eyes
+#: of the tuning seeds with holes of 0.16-0.37 of the outline, each closing eye's share of the
+#: truth's closure in blink: 1451's left 0.01 -> 0.54, 131's 0.29 -> 0.88 (its right 0.59 -> 0.50),
+#: 102's 0.77 / 0.53 -> 0.80 / 0.82, 122's left 0.04 -> 0.30, 100's right 0.59 -> 1.11, 292's right
+#: (0.30) 0.04 -> 0.05; blink's error over those seven subjects 0.690 -> 0.701 mm (100's 0.84 ->
+#: 0.88, 102's 0.70 -> 0.74).  The built-in head (both inner lid points of its right eye lost at 512
+#: and 1024, a hole of 0.29): that eye 0.36 -> 0.84 (smileBlink's 0.53 -> 0.90), blink's texture
+#: 36.2 -> 37.3 dB, jawOpen 0.632 / 2.04 -> 0.511 / 1.03 mm (at 1024).  At 0.25 without the
+#: holes taken for the eyeball: 1451's left 0.53, 131's 0.83, 100's right 1.11, 102's 0.71 / 0.58.
+MAX_HOLE_FRACTION = 0.5
 #: On the neutral, the sclera class must stand this far (in ring spreads) above the lid class,
 #: and its threshold at least :data:`MIN_THRESHOLD` above the skin ring's median: a lower one
 #: takes lit skin for sclera (the population's tuning subjects: 1.0-4.2 where the refined lids
@@ -203,7 +211,8 @@ def refine_lids(color: np.ndarray, valid: np.ndarray, points_xy: np.ndarray, usa
                 continue
         else:
             t = float(neutral.thresholds[e])
-        hull = _sclera_hull((score > t) & inside, poly.astype(bool))
+        # a hole inside the outline is the eyeball: its wet surface is what a sensor misses
+        hull = _sclera_hull(((score > t) & inside) | (~ok & poly.astype(bool)), poly.astype(bool))
         for up, down in ((1, 5), (2, 4)):
             top = _column_extent(hull, local[up, 0])
             bottom = _column_extent(hull, local[down, 0])
@@ -228,25 +237,37 @@ def refine_lids(color: np.ndarray, valid: np.ndarray, points_xy: np.ndarray, usa
 
 
 def _stand_in_for_lost_lids(pts: np.ndarray, idx: list[int], lost: list[int]) -> bool:
-    """Put each lost lid point of one eye (``idx``: its six landmarks) in its partner's column,
-    mirrored across the corners' line, in place in ``pts``; False (nothing changed) where a corner
-    or both points of a pair are lost.
+    """Stand-ins for one eye's lost lid points (``idx``: its six landmarks), in place in ``pts``;
+    False (nothing changed) where a corner is lost or both pairs are.
+
+    A point whose partner across the eye is known takes the partner's column, its row mirrored
+    across the corners' line; a pair lost together takes the column a third of the way from its
+    own corner (dlib's lid points sit about there) and the rows of the other pair.
 
     A neutral's lid point is lost where the scan has a hole under it (a sensor's miss at the lid's
     rim: on the tuning seeds 7 of 96 neutral eyes, which then closed 0-53 % of the truth's
-    closure).  Only its column matters to :func:`refine_lids`, which finds the lids' rows on the
-    sclera; the stand-in row only shapes the outline the search area grows from.
+    closure; the built-in head's right eye loses both inner lid points at 512 and at 1024).  Only
+    its column matters to :func:`refine_lids`, which finds the lids' rows on the sclera; the
+    stand-in row only shapes the outline the search area grows from.
     """
-    partner = {idx[1]: idx[5], idx[5]: idx[1], idx[2]: idx[4], idx[4]: idx[2]}
-    if any(i not in partner or partner[i] in lost for i in lost):
-        return False
+    pairs = ((idx[1], idx[5]), (idx[2], idx[4]))  # (upper, lower): the outer pair, the inner one
     a, b = pts[idx[0]], pts[idx[3]]
-    if not (np.isfinite(a).all() and np.isfinite(b).all()) or abs(b[0] - a[0]) < 1.0:
+    if idx[0] in lost or idx[3] in lost or not (np.isfinite(a).all() and np.isfinite(b).all()):
         return False
-    for i in lost:
-        x, y = pts[partner[i]]
-        y_line = a[1] + (x - a[0]) / (b[0] - a[0]) * (b[1] - a[1])
-        pts[i] = (x, 2.0 * y_line - y)
+    if abs(b[0] - a[0]) < 1.0 or all(p in lost and q in lost for p, q in pairs):
+        return False
+    for upper, lower in pairs:
+        for i, partner in ((upper, lower), (lower, upper)):
+            if i in lost and partner not in lost:
+                x, y = pts[partner]
+                y_line = a[1] + (x - a[0]) / (b[0] - a[0]) * (b[1] - a[1])
+                pts[i] = (x, 2.0 * y_line - y)
+    for k, (upper, lower) in enumerate(pairs):
+        if upper in lost and lower in lost:
+            other_upper, other_lower = pairs[1 - k]
+            x = a[0] + (1.0 + k) / 3.0 * (b[0] - a[0])
+            pts[upper] = (x, pts[other_upper, 1])
+            pts[lower] = (x, pts[other_lower, 1])
     return True
 
 
