@@ -245,7 +245,7 @@ def _stand_in_for_lost_lids(pts: np.ndarray, idx: list[int], lost: list[int]) ->
     own corner (dlib's lid points sit about there) and the rows of the other pair.
 
     A neutral's lid point is lost where the scan has a hole under it (a sensor's miss at the lid's
-    rim: on the tuning seeds 7 of 96 neutral eyes, which then closed 0-53 % of the truth's
+    rim: on the tuning seeds 7 of 84 neutral eyes, which then closed 0-66 % of the truth's
     closure; the built-in head's right eye loses both inner lid points at 512 and at 1024).  Only
     its column matters to :func:`refine_lids`, which finds the lids' rows on the sclera; the
     stand-in row only shapes the outline the search area grows from.
