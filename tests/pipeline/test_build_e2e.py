@@ -70,11 +70,13 @@ def test_targets_are_clean_and_rig_glb_plays_what_the_viewer_plays(built):
     from scanrig.extract import flipped_faces
 
     root, rig, _ = built
-    lm = rig.neutral[rig.landmark_vertices]
+    lmv = rig.landmark_vertices  # -1 where the neutral lost a landmark (the built-in head: 38 and 40)
     near_eye = np.zeros(len(rig.neutral), bool)
     for eye in (RIGHT_EYE, LEFT_EYE):
-        width = np.linalg.norm(lm[eye[0]] - lm[eye[3]])
-        near_eye |= np.linalg.norm(rig.neutral - lm[list(eye)].mean(axis=0), axis=1) < 0.75 * width
+        assert lmv[eye[0]] >= 0 and lmv[eye[3]] >= 0
+        width = np.linalg.norm(rig.neutral[lmv[eye[0]]] - rig.neutral[lmv[eye[3]]])
+        centre = rig.neutral[[lmv[i] for i in eye if lmv[i] >= 0]].mean(axis=0)
+        near_eye |= np.linalg.norm(rig.neutral - centre, axis=1) < 0.75 * width
     masked = {n: rig.evaluate({n: 1.0}) for n in rig.names}
     for k, name in enumerate(rig.names):
         quality = rig.metadata["quality"][name]
