@@ -65,6 +65,15 @@ def opening(points):
     return float(np.mean([points[d, 1] - points[u, 1] for u, d in zip(UPPER, LOWER)]))
 
 
+def assert_on_the_opening(points, lid):
+    """Each refined upper lid point :data:`INSET` above the opening's edge in its column, each lower
+    one on it, to 1.5 px."""
+    for u, d in zip(UPPER, LOWER):
+        x = points[u, 0]
+        assert abs(points[u, 1] - (lid(x, -1) - INSET)) < 1.5, (u, points[u], lid(x, -1))
+        assert abs(points[d, 1] - lid(x, +1)) < 1.5, (d, points[d], lid(x, +1))
+
+
 @pytest.fixture(scope="module")
 def neutral():
     color, valid, lid = eye_map(10.0)
@@ -76,10 +85,7 @@ def test_neutral_lids_land_on_the_opening(neutral):
     lids, lid = neutral
     assert lids.refined.tolist() == [True, False]
     assert np.isfinite(lids.thresholds[0]) and np.isnan(lids.thresholds[1])
-    for u, d in zip(UPPER, LOWER):
-        x = lids.points[u, 0]
-        assert abs(lids.points[u, 1] - (lid(x, -1) - INSET)) < 1.5, (u, lids.points[u], lid(x, -1))
-        assert abs(lids.points[d, 1] - lid(x, +1)) < 1.5, (d, lids.points[d], lid(x, +1))
+    assert_on_the_opening(lids.points, lid)
     untouched = np.setdiff1d(np.arange(68), list(UPPER + LOWER))
     pts, _ = detected()
     np.testing.assert_array_equal(lids.points[untouched], pts[untouched])
@@ -147,10 +153,7 @@ def test_a_faint_sclera_beside_a_dark_iris_is_split_from_the_skin_alone(monkeypa
     pts, usable = detected()
     refined = refine_lids(color, valid, pts, usable)
     assert refined.refined[0]
-    for u, d in zip(UPPER, LOWER):
-        x = refined.points[u, 0]
-        assert abs(refined.points[u, 1] - (lid(x, -1) - INSET)) < 1.5
-        assert abs(refined.points[d, 1] - lid(x, +1)) < 1.5
+    assert_on_the_opening(refined.points, lid)
     monkeypatch.setattr(lid_module, "LIGHT_MIN_THRESHOLD", np.inf)  # the whole eye's split alone
     assert not refine_lids(color, valid, pts, usable).refined[0]
 
@@ -188,10 +191,7 @@ def test_a_neutral_lid_point_lost_in_a_hole_is_found_on_the_sclera(neutral, lost
     out = refine_lids(color, valid, pts, usable)
     assert out.refined[0] and out.known[lost].all()
     np.testing.assert_allclose(out.points[list(RIGHT_EYE)], lids.points[list(RIGHT_EYE)], atol=1.5)
-    for u, d in zip(UPPER, LOWER):
-        x = out.points[u, 0]
-        assert abs(out.points[u, 1] - (lid(x, -1) - INSET)) < 1.5
-        assert abs(out.points[d, 1] - lid(x, +1)) < 1.5
+    assert_on_the_opening(out.points, lid)
 
 
 def test_a_hole_over_the_eyeball_counts_as_eyeball():
@@ -206,10 +206,7 @@ def test_a_hole_over_the_eyeball_counts_as_eyeball():
     pts, usable = detected()
     out = refine_lids(color, valid, pts, usable)
     assert out.refined[0]
-    for u, d in zip(UPPER, LOWER):
-        x = out.points[u, 0]
-        assert abs(out.points[u, 1] - (lid(x, -1) - INSET)) < 1.5
-        assert abs(out.points[d, 1] - lid(x, +1)) < 1.5
+    assert_on_the_opening(out.points, lid)
 
 
 def test_pairs_use_refined_lids_only_where_both_scans_have_them(neutral):

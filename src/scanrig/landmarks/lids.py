@@ -46,13 +46,16 @@ import numpy as np
 
 from ..core import LEFT_EYE, RIGHT_EYE
 
-__all__ = ["CLOSED_GAP_PX", "EYE_ZONE", "LIGHT_MIN_SEPARATION", "LIGHT_MIN_THRESHOLD", "Lids", "MAX_HOLE_FRACTION",
+__all__ = ["CLOSED_GAP_PX", "EYE_LIDS", "EYE_ZONE", "LIGHT_MIN_SEPARATION", "LIGHT_MIN_THRESHOLD", "Lids", "MAX_HOLE_FRACTION",
            "MIN_SEPARATION", "MIN_THRESHOLD", "UPPER_LID_INSET", "in_the_eye_openings", "near_the_eyes", "paired_lids",
            "refine_lids"]
 
 #: The eyes (subject's right, then left), each as dlib's six points: outer corner, upper lid
 #: (two), inner corner, lower lid (two; ``eye[5]`` below ``eye[1]``, ``eye[4]`` below ``eye[2]``).
 EYES = (tuple(RIGHT_EYE), tuple(LEFT_EYE))
+#: Per eye (subject's right, left), its four lid points (upper two, lower two): what
+#: :func:`refine_lids` moves and :func:`paired_lids` pairs.
+EYE_LIDS = tuple((eye[1], eye[2], eye[4], eye[5]) for eye in EYES)
 #: An eye more than this share of a hole (inside its grown outline) is left as detected.  The
 #: holes inside the detected outline count as the eyeball for the lids' extent (:func:`refine_lids`):
 #: a wet eyeball is what a depth sensor misses.  0.15 until the fifth stop of 2026-12-25; with a
@@ -230,9 +233,9 @@ def refine_lids(color: np.ndarray, valid: np.ndarray, points_xy: np.ndarray, usa
         refined[e] = True
         used[e] = t
     known = usable.copy()
-    for e, eye in enumerate(EYES):
-        if refined[e]:
-            known[[eye[1], eye[2], eye[4], eye[5]]] = True
+    for lid_points, done in zip(EYE_LIDS, refined):
+        if done:
+            known[list(lid_points)] = True
     return Lids(points=pts, refined=refined, thresholds=used, known=known)
 
 
@@ -281,9 +284,9 @@ def paired_lids(expression: Lids | None, neutral: Lids | None, expression_xy: np
     paired = [False, False]
     if expression is None or neutral is None:
         return src, tgt, (False, False)
-    for e, eye in enumerate(EYES):
+    for e, lid_points in enumerate(EYE_LIDS):
         if expression.refined[e] and neutral.refined[e]:
-            lids = [eye[1], eye[2], eye[4], eye[5]]
+            lids = list(lid_points)
             src[lids] = expression.points[lids]
             tgt[lids] = neutral.points[lids]
             paired[e] = True

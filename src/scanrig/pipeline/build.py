@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 
 from .. import align, correspond, extract, landmarks, masks, mesh, unwrap
 from .._version import __version__
-from ..core import LEFT_EYE, RIGHT_EYE, InputError, ScanrigError, StageError, to_uint8, transform_points
+from ..core import InputError, ScanrigError, StageError, to_uint8, transform_points
 from ..rig import SAFE_NAME_PATTERN, Rig
 from ..scans import Scan, find_scans, load_scan
 from . import results
@@ -871,10 +871,9 @@ def prepare_expression(scan: Scan, neutral: NeutralStage, *, detector: landmarks
     if points is None and lm.source != "manual" and neutral.lids is not None:
         lids = landmarks.refine_lids(maps.color, maps.valid, lm_xy, usable, neutral=neutral.lids)
     prewarp_xy = landmarks.paired_lids(lids, neutral.lids, lm_xy, neutral.landmarks_xy)
-    for eye, paired in zip((RIGHT_EYE, LEFT_EYE), prewarp_xy[2]):
+    for lid_points, paired in zip(landmarks.EYE_LIDS, prewarp_xy[2]):
         if paired:  # lid points read on both maps, whatever the detector made of them
-            lid_points = [eye[1], eye[2], eye[4], eye[5]]
-            usable[lid_points] = True
+            usable[list(lid_points)] = True
     timings["unwrap_s"] = time.perf_counter() - t
     return PreparedExpression(scan=scan, landmarks=lm, mm_per_unit=float(s), alignment=alignment, maps=maps,
                               landmarks_xy=lm_xy, usable=usable, timings=timings, prewarp_xy=prewarp_xy)
@@ -898,9 +897,9 @@ def solve_expression(prepared: PreparedExpression, neutral: NeutralStage, *, edi
     src_xy, tgt_xy, refined_eyes = prepared.prewarp_xy or (prepared.landmarks_xy, neutral.landmarks_xy,
                                                            (False, False))
     known = neutral.landmarks_valid.copy()
-    for eye, paired in zip((RIGHT_EYE, LEFT_EYE), refined_eyes):
+    for lid_points, paired in zip(landmarks.EYE_LIDS, refined_eyes):
         if paired:  # the lid points read on both maps
-            known[[eye[1], eye[2], eye[4], eye[5]]] = True
+            known[list(lid_points)] = True
     tgt_xy = np.where(known[:, None], tgt_xy, np.nan)  # what the neutral lacks is unknown
     corr = correspond.correspond(maps, neutral.maps, src_xy, tgt_xy, prepared.usable, edits=edits,
                                  method=opts.correspondence, refined_eyes=refined_eyes,
