@@ -39,6 +39,7 @@ from .prewarp import (
     pin_closing_corners,
     prewarp,
     prewarp_field,
+    prewarp_in_3d,
     uncross_lids,
 )
 from .warp import warp_maps
@@ -49,6 +50,7 @@ __all__ = [
     "Correspondence", "DETECTED_LID_BAND", "EDITS_SUFFIX", "Edits", "LID_BAND", "LIP_HOLD", "NEUTRAL_GREY",
     "SMOOTHING_PX", "closing_eyes",
     "correspond", "dense_flow", "eye_closure_weight", "pin_closing_corners",
-    "find_edits", "flow_image", "load_edits", "parse_edits", "normalised_grey", "prewarp", "prewarp_field", "push_pull",
+    "find_edits", "flow_image", "load_edits", "parse_edits", "normalised_grey", "prewarp", "prewarp_field",
+    "prewarp_in_3d", "push_pull",
     "smooth_displacement", "track_chin", "uncross_lids", "warp_maps",
 ]

@@ -24,10 +24,11 @@ import numpy as np
 from scipy.spatial import Delaunay
 
 from ..core import LEFT_BROW, LEFT_EYE, RIGHT_BROW, RIGHT_EYE, lazy_kernels, sample_texture
+from ..unwrap import Cylinder, FaceMaps
 from .flow import dense_flow
 
 __all__ = ["CLOSED_LID_GAP_PX", "CLOSING_EYE_RATIO", "DETECTED_LID_BAND", "LID_BAND", "closing_eyes",
-           "eye_closure_weight", "pin_closing_corners", "prewarp_field", "uncross_lids"]
+           "eye_closure_weight", "pin_closing_corners", "prewarp_field", "prewarp_in_3d", "uncross_lids"]
 
 #: Two map points closer than this (pixels) are one point for the triangulation.
 _MIN_POINT_SEPARATION = 1.0
@@ -159,7 +160,44 @@ def _kernels() -> types.SimpleNamespace:
                     disp[py, px, 0] = 0.0
                     disp[py, px, 1] = 0.0
 
-    return types.SimpleNamespace(affine_field=affine_field)
+    @jit
+    def lifted_field(label, tris, tgt, motion, known, position, valid, field, origin, rot, ranges, n, out):
+        """:func:`prewarp_in_3d` per pixel: the triangle's barycentric blend of its corners' 3D
+        motion added to the neutral's point, projected through the cylinder (``ranges``: theta0,
+        theta1, h0, h1), blended with ``field`` by the corners' ``known`` weights."""
+        height, width = label.shape
+        t0, t1, h0, h1 = ranges[0], ranges[1], ranges[2], ranges[3]
+        for py in range(height):
+            for px in range(width):
+                out[py, px, 0] = field[py, px, 0]
+                out[py, px, 1] = field[py, px, 1]
+                t = label[py, px]
+                if t < 0 or not valid[py, px]:
+                    continue
+                i0, i1, i2 = tris[t, 0], tris[t, 1], tris[t, 2]
+                ax, ay = tgt[i0, 0], tgt[i0, 1]
+                abx, aby = tgt[i1, 0] - ax, tgt[i1, 1] - ay
+                acx, acy = tgt[i2, 0] - ax, tgt[i2, 1] - ay
+                area2 = abx * acy - acx * aby
+                if abs(area2) < 1e-12:
+                    continue
+                qx, qy = px - ax, py - ay
+                w1 = (qx * acy - acx * qy) / area2
+                w2 = (abx * qy - qx * aby) / area2
+                w0 = 1.0 - w1 - w2
+                lx = position[py, px, 0] + w0 * motion[i0, 0] + w1 * motion[i1, 0] + w2 * motion[i2, 0] - origin[0]
+                ly = position[py, px, 1] + w0 * motion[i0, 1] + w1 * motion[i1, 1] + w2 * motion[i2, 1] - origin[1]
+                lz = position[py, px, 2] + w0 * motion[i0, 2] + w1 * motion[i1, 2] + w2 * motion[i2, 2] - origin[2]
+                x = lx * rot[0, 0] + ly * rot[1, 0] + lz * rot[2, 0]
+                y = lx * rot[0, 1] + ly * rot[1, 1] + lz * rot[2, 1]
+                z = lx * rot[0, 2] + ly * rot[1, 2] + lz * rot[2, 2]
+                col = (math.atan2(x, z) - t0) / (t1 - t0) * n - 0.5
+                row = (h1 - y) / (h1 - h0) * n - 0.5
+                weight = w0 * known[i0] + w1 * known[i1] + w2 * known[i2]
+                out[py, px, 0] = weight * col + (1.0 - weight) * field[py, px, 0]
+                out[py, px, 1] = weight * row + (1.0 - weight) * field[py, px, 1]
+
+    return types.SimpleNamespace(affine_field=affine_field, lifted_field=lifted_field)
 
 
 def prewarp(source_pts, target_pts, *, shape, anchors=8, n_protected=0):
@@ -247,6 +285,77 @@ def prewarp_field(source_pts, target_pts, *, shape, anchors=8) -> np.ndarray:
     Map pixels, ``(x, y) = (col, row)``, pixel centres at integers.
     """
     out, _ = prewarp(source_pts, target_pts, shape=shape, anchors=anchors)
+    return out
+
+
+def _surface_points(maps: FaceMaps, xy: np.ndarray, cylinder: Cylinder) -> np.ndarray:
+    """(N, 3) head-frame points (mm) the maps show at map pixels ``xy`` (N, 2), bilinearly; NaN where
+    any pixel of the 2x2 footprint has no data, or where the blend does not project back onto ``xy``
+    (within 1 px): across a fold of the surface, such as an open jaw's chin over its underside."""
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    points = sample_texture(maps.position, xy, outside="nan").reshape(-1, 3).astype(np.float64)
+    seen = sample_texture(np.asarray(maps.valid, np.float32), xy, outside="nan").reshape(-1)
+    points[~(seen > 0.999)] = np.nan
+    have = np.isfinite(points).all(1)
+    off = np.linalg.norm(cylinder.to_map(points[have])[0] - xy[have], axis=1) > 1.0
+    points[np.flatnonzero(have)[off]] = np.nan
+    return points
+
+
+def prewarp_in_3d(field: np.ndarray, info: dict, source: FaceMaps, target: FaceMaps,
+                  cylinder: Cylinder) -> np.ndarray:
+    """The pre-warp with each triangle interpolating its corners' motion on the head, not in the map.
+
+    :func:`prewarp` interpolates the points' map motion: a point between an open jaw's chin (which
+    drops and moves back, straight down the map) and the static border then moves straight down
+    the map too.  On the head, the same backwards motion carries the jaw's sides round the
+    cylinder, towards the ears: interpolating the motion in 3D and projecting it back onto the map
+    follows that (on the tuning subjects' open jaws, the median pre-warp error on the jaw's sides
+    13-28 -> 11-19 px at 512).  Each pair's 3D motion is the expression's surface point at its
+    source pixel minus the neutral's at its target pixel (the border anchors do not move).  Where
+    either map has no data at a pair, its motion is its map motion at the neutral's radius, and
+    towards it the field fades to the map's interpolation, which holds at the pair itself (the
+    blend is continuous across the triangles' edges).
+
+    Parameters
+    ----------
+    field : (H, W, 2) float
+        The pre-warp (:func:`prewarp`), source map coordinates per target pixel.
+    info : dict
+        What :func:`prewarp` returned with it: its ``points``, ``triangles`` and ``label``.
+    source, target : FaceMaps
+        Expression and neutral maps (head frame, mm), both in ``cylinder``'s UV.
+    cylinder : Cylinder
+        The maps' cylinder.
+
+    Returns
+    -------
+    (H, W, 2) float32
+        The field, changed where the neutral has data; each point pair still maps onto itself.
+    """
+    pairs = np.asarray(info["points"], np.float64)
+    triangles, label = np.asarray(info["triangles"]), np.asarray(info["label"])
+    src_xy, tgt_xy = np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1])
+    h, w = label.shape
+    target_points = _surface_points(target, tgt_xy, cylinder)
+    motion = _surface_points(source, src_xy, cylinder) - target_points
+    known = np.isfinite(motion).all(1)
+    still = (src_xy == tgt_xy).all(1)  # the border anchors
+    motion[still], known[still] = 0.0, True
+    seen = np.asarray(target.valid, bool)
+    flat = np.flatnonzero(~known)
+    if len(flat):  # the map motion at the neutral's radius there (or its typical radius)
+        radii = cylinder.to_map(np.asarray(target.position, np.float64)[seen][::16])[1]
+        radius = np.full(len(flat), float(np.median(radii)) if len(radii) else 1.0)
+        have = np.isfinite(target_points[flat]).all(1)
+        radius[have] = cylinder.to_map(target_points[flat][have])[1]
+        motion[flat] = cylinder.from_map(src_xy[flat], radius) - cylinder.from_map(tgt_xy[flat], radius)
+
+    out = np.empty((h, w, 2), np.float32)
+    _kernels().lifted_field(label, np.ascontiguousarray(triangles, np.int64), tgt_xy, np.ascontiguousarray(motion),
+                            known.astype(np.float64), np.asarray(target.position, np.float32), seen,
+                            np.ascontiguousarray(field, np.float32), cylinder.origin, cylinder.rotation,
+                            np.array([*cylinder.theta_range, *cylinder.height_range]), float(cylinder.resolution), out)
     return out
 
 

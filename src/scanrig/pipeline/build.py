@@ -903,7 +903,8 @@ def solve_expression(prepared: PreparedExpression, neutral: NeutralStage, *, edi
     tgt_xy = np.where(known[:, None], tgt_xy, np.nan)  # what the neutral lacks is unknown
     corr = correspond.correspond(maps, neutral.maps, src_xy, tgt_xy, prepared.usable, edits=edits,
                                  method=opts.correspondence, refined_eyes=refined_eyes,
-                                 target_bridged=neutral.bridged, pin_corners=lm.source != "manual")
+                                 target_bridged=neutral.bridged, pin_corners=lm.source != "manual",
+                                 cylinder=neutral.cylinder)
     timings["correspond_s"] = time.perf_counter() - t
 
     # rigid refinement from the texture correspondence (ICP on the forehead is blind to yaw, roll, slide)
