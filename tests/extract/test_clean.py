@@ -80,6 +80,27 @@ def test_noise_floor_zero_where_still_exact_where_moving(noisy_set, floor):
     assert res.flips_after.tolist() == [0] * len(shapes)
 
 
+def test_with_three_expressions_the_still_skins_noise_is_removed_too():
+    """The population benchmark's quick builds have three expressions: a vertex's lowest reading
+    of three is well under the noise at half the vertices, so the noise level is at least its
+    median over the mesh (a scanner's noise is much the same over the face).  The still skin
+    then keeps little of its noise, and the motion stays exact."""
+    v, f = grid()
+    rng = np.random.default_rng(11)
+    centres = [(-30, 25), (30, 25), (0, -30)]
+    true = np.stack([bump(v, c) for c in centres])
+    shapes = v[None] + true + np.stack([noise(v, rng) for _ in centres])
+    res = clean_shapes(v, f, shapes)
+    motion = np.linalg.norm(true, axis=2)
+    still, moving = motion < 1e-3, motion > 2.0
+    delta = np.linalg.norm(res.vertices - v[None], axis=2)
+    assert np.mean(np.linalg.norm(shapes - v[None], axis=2)[still] > 0.1) > 0.5
+    # (the lowest of three readings as the noise level left 8 % of it over 0.2 mm, 0.061 mm on average)
+    assert np.mean(delta[still] > 0.2) < 0.06 and delta[still].mean() < 0.05
+    np.testing.assert_array_equal(res.vertices[moving], shapes[moving])
+    assert res.noise.min() >= np.median(res.noise) - 1e-12
+
+
 def test_noise_weights_do_not_read_common_motion_as_noise():
     """A vertex that moves in most expressions (a mouth corner) keeps its motion: the noise
     level is capped at twice its median over the mesh."""
