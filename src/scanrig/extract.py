@@ -53,9 +53,9 @@ from .mesh import ArtistMesh
 from .scans import uv_to_pixels
 
 __all__ = [
-    "MIN_NOISE_MM", "NOISE_HIGH", "NOISE_LOW", "CleanShapes", "bake_texture", "clean_shapes", "distrust_rims",
-    "ONTO_SURFACE_MAX_MM", "extract_shape", "fill_from_neutral", "fill_invalid", "flipped_faces", "harmonic_fill",
-    "noise_weights", "onto_surface", "pooled_neutral", "repair_folds",
+    "MIN_NOISE_MM", "NOISE_FLOOR", "NOISE_HIGH", "NOISE_LOW", "CleanShapes", "bake_texture", "clean_shapes",
+    "distrust_rims", "ONTO_SURFACE_MAX_MM", "extract_shape", "fill_from_neutral", "fill_invalid", "flipped_faces",
+    "harmonic_fill", "noise_weights", "onto_surface", "pooled_neutral", "repair_folds",
 ]
 
 
@@ -248,6 +248,14 @@ NOISE_HIGH = 2.0
 KEEP_NOISE = 4.0
 #: The smallest noise level any vertex gets (mm): even an exact scan is rounded to a map pixel.
 MIN_NOISE_MM = 0.05
+#: ...and the smallest as a share of the median level over the mesh (:func:`noise_weights`).  On the
+#: tuning seeds' quick builds (three expressions, 512; "the 18": 100-111 and the six drawn like the
+#: sealed population's worst subject), mean error / blink / smile (mm): none 0.977 / 0.572 / 0.918,
+#: 1.0 0.943 / 0.540 / 0.888, 1.5 0.900 / 0.488 / 0.858, 2.0 (a level the same everywhere) 0.888 /
+#: 0.453 / 0.867 (smile worse on 11 of 18: true motion read as noise); 112-135 at 1.0 / 1.5: 0.675 /
+#: 0.651.  Nine expressions (benchmarks/bench_deltas.py: the built-in subject, seeds 100-103, 512):
+#: stored error 0.825 / 0.784 / 0.742 mm for none / 1.0 / 1.5, every subject better than none.
+NOISE_FLOOR = 1.5
 #: The weight is smoothed over this many times the smoothing radius, then cut to exact 0 and 1 at these values.
 SPREAD = 2.0
 CUT = (0.1, 0.9)
@@ -397,13 +405,10 @@ def noise_weights(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
     ``sigma`` (with fewer than three expressions, the same quantile over the
     vertices of each expression).  It is bounded above by twice its median over
     the mesh, so a vertex that moves in nearly every expression (a mouth corner)
-    does not read its motion as noise, and below by that median (and
-    ``min_noise``): a scanner's noise is much the same over the face, and with a
-    few expressions the quantile is their lowest reading, which at half the
-    vertices is well under the noise.  On the tuning seeds' quick builds (three
-    expressions, 512): 100-111 and the six like the sealed population's worst
-    subject 0.977 -> 0.943 mm mean, blink 0.572 -> 0.540, every subject's smile
-    and jawOpen better; 112-135 0.693 -> 0.675 mm, 23 of 24 subjects better.
+    does not read its motion as noise, and below by :data:`NOISE_FLOOR` times
+    that median (and ``min_noise``): a scanner's noise is much the same over the
+    face, and with a few expressions the quantile is their lowest reading, which
+    at many vertices is well under the noise.
 
     The weight of expression ``k`` at a vertex is a smoothstep of its smoothed
     displacement magnitude from ``low * sigma`` (0: noise) to ``high * sigma``
@@ -444,7 +449,7 @@ def noise_weights(neutral: np.ndarray, faces: np.ndarray, shapes: np.ndarray, *,
         level = np.broadcast_to(np.quantile(mag, quantile, axis=1).max(), (n,))
     level = smooth(np.asarray(level, dtype=np.float64)[:, None], 4.0 * radius)[:, 0]
     typical = float(np.median(level)) if n else min_noise
-    sigma = np.clip(level, max(typical, min_noise), max(2.0 * typical, min_noise))
+    sigma = np.clip(level, max(NOISE_FLOOR * typical, min_noise), max(2.0 * typical, min_noise))
     weight = _smoothstep(low * sigma[None], high * sigma[None], mag)
     weight = smooth(weight.T, SPREAD * radius).T
     weight = _smoothstep(CUT[0], CUT[1], weight)
