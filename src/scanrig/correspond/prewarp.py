@@ -331,7 +331,8 @@ def prewarp_in_3d(field: np.ndarray, info: dict, source: FaceMaps, target: FaceM
     Returns
     -------
     (H, W, 2) float32
-        The field, changed where the neutral has data; each point pair still maps onto itself.
+        The field, changed where the neutral has data; each point pair still maps onto its source
+        (within the pixel its surface points are checked to project back to).
     """
     pairs = np.asarray(info["points"], np.float64)
     triangles, label = np.asarray(info["triangles"]), np.asarray(info["label"])
