@@ -60,8 +60,8 @@ from .frontal import (
     render_frontal,
 )
 from .lids import (CLOSED_GAP_PX, EYE_LIDS, EYE_ZONE, LIGHT_MIN_SEPARATION, LIGHT_MIN_THRESHOLD, MAX_HOLE_FRACTION,
-                   MIN_SEPARATION, MIN_THRESHOLD, UPPER_LID_INSET, Lids, in_the_eye_openings, near_the_eyes,
-                   paired_lids, refine_lids)
+                   MIN_SEPARATION, MIN_THRESHOLD, UPPER_LID_INSET, Lids, in_the_eye_openings, lid_points_of,
+                   near_the_eyes, paired_lids, refine_lids)
 from .outliers import MAX_NEIGHBOUR_DEVIATION_MM, MAX_RIGID_DISPLACEMENT_MM, landmark_outliers
 from .search import MIN_VALID, NOSE_POINTS, REFINE_ANGLE_DEG, detect_in_view
 
@@ -69,7 +69,7 @@ __all__ = [
     "MAX_NEIGHBOUR_DEVIATION_MM", "MAX_RIGID_DISPLACEMENT_MM", "landmark_outliers", "detect_in_reference_view",
     "CLOSED_GAP_PX", "HOLE_BRIDGE_FRACTION", "Lids", "MAX_HOLE_FRACTION", "MIN_SEPARATION", "MIN_THRESHOLD",
     "LIGHT_MIN_SEPARATION", "LIGHT_MIN_THRESHOLD", "UPPER_LID_INSET",
-    "paired_lids", "refine_lids", "EYE_LIDS", "EYE_ZONE", "in_the_eye_openings", "near_the_eyes",
+    "paired_lids", "refine_lids", "EYE_LIDS", "EYE_ZONE", "lid_points_of", "in_the_eye_openings", "near_the_eyes",
     "COMMON_UNITS", "DlibDetector", "MESH_TO_IBUG68", "MeshDetector", "face_mesh_module", "face_mesh_points",
     "mediapipe_available",
     "quiet_native_stderr", "FACE_FILL", "FACE_FILL_RANGE", "FrontalView", "INNER_EYE_DISTANCE_MM",

@@ -44,11 +44,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..core import LEFT_EYE, RIGHT_EYE
+from ..core import LEFT_EYE, N_LANDMARKS, RIGHT_EYE
 
-__all__ = ["CLOSED_GAP_PX", "EYE_LIDS", "EYE_ZONE", "LIGHT_MIN_SEPARATION", "LIGHT_MIN_THRESHOLD", "Lids", "MAX_HOLE_FRACTION",
-           "MIN_SEPARATION", "MIN_THRESHOLD", "UPPER_LID_INSET", "in_the_eye_openings", "near_the_eyes", "paired_lids",
-           "refine_lids"]
+__all__ = ["CLOSED_GAP_PX", "EYE_LIDS", "EYE_ZONE", "LIGHT_MIN_SEPARATION", "LIGHT_MIN_THRESHOLD", "Lids",
+           "MAX_HOLE_FRACTION", "MIN_SEPARATION", "MIN_THRESHOLD", "UPPER_LID_INSET", "in_the_eye_openings",
+           "lid_points_of", "near_the_eyes", "paired_lids", "refine_lids"]
 
 #: The eyes (subject's right, then left), each as dlib's six points: outer corner, upper lid
 #: (two), inner corner, lower lid (two; ``eye[5]`` below ``eye[1]``, ``eye[4]`` below ``eye[2]``).
@@ -56,6 +56,17 @@ EYES = (tuple(RIGHT_EYE), tuple(LEFT_EYE))
 #: Per eye (subject's right, left), its four lid points (upper two, lower two): what
 #: :func:`refine_lids` moves and :func:`paired_lids` pairs.
 EYE_LIDS = tuple((eye[1], eye[2], eye[4], eye[5]) for eye in EYES)
+
+
+def lid_points_of(eyes) -> np.ndarray:
+    """(68,) bool: the four lid points (:data:`EYE_LIDS`) of each eye true in ``eyes`` (subject's
+    right, left): the points read on the map of a refined (or paired) eye."""
+    out = np.zeros(N_LANDMARKS, bool)
+    for lid_points, chosen in zip(EYE_LIDS, eyes):
+        if chosen:
+            out[list(lid_points)] = True
+    return out
+
 #: An eye more than this share of a hole (inside its grown outline) is left as detected.  The
 #: holes inside the detected outline count as the eyeball for the lids' extent (:func:`refine_lids`):
 #: a wet eyeball is what a depth sensor misses.  0.15 until the fifth stop of 2026-12-25; with a
@@ -232,11 +243,7 @@ def refine_lids(color: np.ndarray, valid: np.ndarray, points_xy: np.ndarray, usa
             pts[idx[up], 1] = min(pts[idx[up], 1], pts[idx[down], 1] - CLOSED_GAP_PX)
         refined[e] = True
         used[e] = t
-    known = usable.copy()
-    for lid_points, done in zip(EYE_LIDS, refined):
-        if done:
-            known[list(lid_points)] = True
-    return Lids(points=pts, refined=refined, thresholds=used, known=known)
+    return Lids(points=pts, refined=refined, thresholds=used, known=usable | lid_points_of(refined))
 
 
 def _stand_in_for_lost_lids(pts: np.ndarray, idx: list[int], lost: list[int]) -> bool:

@@ -871,9 +871,7 @@ def prepare_expression(scan: Scan, neutral: NeutralStage, *, detector: landmarks
     if points is None and lm.source != "manual" and neutral.lids is not None:
         lids = landmarks.refine_lids(maps.color, maps.valid, lm_xy, usable, neutral=neutral.lids)
     prewarp_xy = landmarks.paired_lids(lids, neutral.lids, lm_xy, neutral.landmarks_xy)
-    for lid_points, paired in zip(landmarks.EYE_LIDS, prewarp_xy[2]):
-        if paired:  # lid points read on both maps, whatever the detector made of them
-            usable[list(lid_points)] = True
+    usable |= landmarks.lid_points_of(prewarp_xy[2])  # read on both maps, whatever the detector made of them
     timings["unwrap_s"] = time.perf_counter() - t
     return PreparedExpression(scan=scan, landmarks=lm, mm_per_unit=float(s), alignment=alignment, maps=maps,
                               landmarks_xy=lm_xy, usable=usable, timings=timings, prewarp_xy=prewarp_xy)
@@ -896,10 +894,7 @@ def solve_expression(prepared: PreparedExpression, neutral: NeutralStage, *, edi
     t = time.perf_counter()
     src_xy, tgt_xy, refined_eyes = prepared.prewarp_xy or (prepared.landmarks_xy, neutral.landmarks_xy,
                                                            (False, False))
-    known = neutral.landmarks_valid.copy()
-    for lid_points, paired in zip(landmarks.EYE_LIDS, refined_eyes):
-        if paired:  # the lid points read on both maps
-            known[list(lid_points)] = True
+    known = neutral.landmarks_valid | landmarks.lid_points_of(refined_eyes)  # paired lids: read on both maps
     tgt_xy = np.where(known[:, None], tgt_xy, np.nan)  # what the neutral lacks is unknown
     corr = correspond.correspond(maps, neutral.maps, src_xy, tgt_xy, prepared.usable, edits=edits,
                                  method=opts.correspondence, refined_eyes=refined_eyes,
